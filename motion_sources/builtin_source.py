@@ -1,0 +1,184 @@
+#!/usr/bin/env python3
+"""Publishes the built-in motion program as MotionFrame messages over zenoh.
+
+    python motion_sources/builtin_source.py --connect tcp/127.0.0.1:7447 \\
+        --prefix exbody --source builtin_py --rate-hz 50 [--duration-secs S]
+
+Frames go to ``<prefix>/motion/<source>`` on a steady clock: frame k is due at
+``start + k / rate`` on the monotonic clock and carries ``stamp_secs = k / rate`` (program
+time), so there is no drift; when the process falls more than one period behind it skips
+ahead on the same grid instead of bursting. ``seq`` counts published frames from 0.
+
+``--dump N [--dt 0.02]`` prints N frames as JSON lines ``{"t", "clip", "label", "joints",
+"root_z"}`` (t = i * dt) without opening zenoh, for cross-language comparisons.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from builtin_motion import BuiltinProgram  # noqa: E402
+from exbody_msgs import DEFAULT_PREFIX, Keys, MotionFrame, encode, validate  # noqa: E402
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on (repeatable); none by default")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer")
+    p.add_argument("--scouting", action="store_true",
+                   help="enable multicast scouting (disabled by default)")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX)
+    p.add_argument("--source", default="builtin_py")
+    p.add_argument("--rate-hz", type=float, default=50.0)
+    p.add_argument("--duration-secs", type=float, default=None,
+                   help="stop after this much program time (default: run until stopped)")
+    p.add_argument("--dump", type=int, default=None, metavar="N",
+                   help="print N frames as JSON lines and exit (no zenoh)")
+    p.add_argument("--dt", type=float, default=0.02, help="time step of --dump")
+    p.add_argument("--motions", default=None, help="motions TOML (default: builtin_motions.toml)")
+    p.add_argument("--twin-config", default=None, help="twin TOML (default: g1_twin.toml)")
+    args = p.parse_args(argv)
+    if not (args.rate_hz > 0 and math.isfinite(args.rate_hz)):
+        p.error("--rate-hz must be > 0")
+    if args.dump is not None and args.dump < 0:
+        p.error("--dump must be >= 0")
+    if not args.source or "/" in args.source or any(c in args.source for c in "*$?#"):
+        p.error("--source must be a non-empty key segment")
+    return args
+
+
+def make_program(args: argparse.Namespace) -> BuiltinProgram:
+    kwargs = {}
+    if args.motions:
+        kwargs["motions_path"] = args.motions
+    if args.twin_config:
+        kwargs["twin_config_path"] = args.twin_config
+    return BuiltinProgram(**kwargs)
+
+
+def dump(program: BuiltinProgram, n: int, dt: float) -> None:
+    out = sys.stdout
+    for i in range(n):
+        t = i * dt
+        f = program.frame_at(t)
+        out.write(json.dumps({"t": t, "clip": f.clip, "label": f.label,
+                              "joints": f.joint_pos_rad, "root_z": f.root_z}) + "\n")
+    out.flush()
+
+
+def zenoh_config(mode: str, connect: list[str], listen: list[str], scouting: bool):
+    import zenoh
+
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", "true" if scouting else "false")
+    config.insert_json5("connect/endpoints", json.dumps(connect))
+    # A peer listens on tcp/[::]:0 by default: listen only where asked.
+    config.insert_json5("listen/endpoints", json.dumps(listen))
+    return config
+
+
+def make_frame(program: BuiltinProgram, source: str, seq: int, t: float) -> MotionFrame:
+    f = program.frame_at(t)
+    return MotionFrame(
+        source=source,
+        seq=seq,
+        stamp_secs=t,
+        label=f.label,
+        root_pos_m=[0.0, 0.0, f.root_z],
+        root_quat_wxyz=[1.0, 0.0, 0.0, 0.0],
+        joint_pos_rad=f.joint_pos_rad,
+        root_lin_vel_mps=None,
+        root_ang_vel_radps=None,
+        keypoints_m=None,
+    )
+
+
+def publish(args: argparse.Namespace, program: BuiltinProgram) -> int:
+    import zenoh
+
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    keys = Keys(args.prefix)
+    key = keys.motion(args.source)
+    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting))
+    pub = session.declare_publisher(key)
+    period = 1.0 / args.rate_hz
+    print(f"builtin_source: publishing `{key}` at {args.rate_hz:g} Hz "
+          f"(mode {args.mode}, connect {args.connect or '-'}, listen {args.listen or '-'})",
+          flush=True)
+    seq = 0
+    k = 0  # frame index on the time grid
+    skipped = 0
+    start = time.monotonic()
+    last_status = start
+    last_status_seq = 0
+    try:
+        while not stop.is_set():
+            t = k * period
+            if args.duration_secs is not None and t > args.duration_secs + 1e-9:
+                break
+            due = start + t
+            now = time.monotonic()
+            if due > now:
+                if stop.wait(due - now):
+                    break
+            elif now - due > period:
+                # Fell behind (suspended, overloaded): resume on the grid, do not burst.
+                k_now = int((now - start) / period)
+                skipped += k_now - k
+                k = k_now
+                continue
+            msg = make_frame(program, args.source, seq, t)
+            validate(msg)
+            pub.put(encode(msg))
+            seq += 1
+            k += 1
+            now = time.monotonic()
+            if now - last_status >= 1.0:
+                rate = (seq - last_status_seq) / (now - last_status)
+                print(f"builtin_source: seq={seq} t={t:.2f}s clip={program.frame_at(t).clip} "
+                      f"rate={rate:.1f}Hz skipped={skipped}", flush=True)
+                last_status = now
+                last_status_seq = seq
+    except KeyboardInterrupt:
+        pass
+    finally:
+        try:
+            time.sleep(0.1)  # let the last frames leave before the transport closes
+            pub.undeclare()
+        finally:
+            session.close()
+    print(f"builtin_source: stopped after {seq} frames", flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    program = make_program(args)
+    if args.dump is not None:
+        dump(program, args.dump, args.dt)
+        return 0
+    return publish(args, program)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,984 @@
+"""Python mirror of the exbody wire schema (``server/schema/src/*.rs``).
+
+Every message on the bus is a CBOR array ``[schema_version, kind, body]``: ``kind`` names
+the message type and ``body`` is a CBOR map of its fields (the Rust struct field names).
+``Option`` fields are CBOR null when absent, fixed arrays ``[f64; N]`` are CBOR arrays,
+``Control.command`` is tagged by ``op`` (``{"op": "select_source", "name": "cam0"}``,
+``{"op": "pause"}``).
+
+Decoding is strict and mirrors the Rust side: a wrong version, an unknown kind, a missing
+or wrongly typed field, a wrong length, a non-finite or out-of-range number, or a quaternion
+whose norm is not 1 raises :class:`SchemaError`, never another exception. The semantic checks
+(:func:`validate`) follow each Rust ``Message::validate`` in the same order and with the same
+field names, so both sides refuse the same payloads with the same error.
+
+Encoding writes every float field as a CBOR float64 (Python ints given for float fields are
+converted), so values round-trip bit for bit; u64 fields are CBOR ints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import cbor2
+
+SCHEMA_VERSION = 1
+"""The schema version written by this module. Decoders refuse any other."""
+
+MAX_ABS_VALUE = 1.0e4
+"""Largest absolute value accepted for any physical quantity (m, rad, m/s, N m)."""
+
+MAX_ABS_VELOCITY_CMD = 5.0
+"""Largest absolute component of a :class:`VelocityCommand`."""
+
+QUAT_NORM_TOLERANCE = 1.0e-3
+
+EXBODY2_JOINTS: tuple[str, ...] = (
+    "left_hip_pitch_joint",
+    "left_hip_roll_joint",
+    "left_hip_yaw_joint",
+    "left_knee_joint",
+    "left_ankle_pitch_joint",
+    "left_ankle_roll_joint",
+    "right_hip_pitch_joint",
+    "right_hip_roll_joint",
+    "right_hip_yaw_joint",
+    "right_knee_joint",
+    "right_ankle_pitch_joint",
+    "right_ankle_roll_joint",
+    "waist_yaw_joint",
+    "waist_roll_joint",
+    "waist_pitch_joint",
+    "left_shoulder_pitch_joint",
+    "left_shoulder_roll_joint",
+    "left_shoulder_yaw_joint",
+    "left_elbow_joint",
+    "right_shoulder_pitch_joint",
+    "right_shoulder_roll_joint",
+    "right_shoulder_yaw_joint",
+    "right_elbow_joint",
+)
+ACTION_DIM = len(EXBODY2_JOINTS)
+
+KEY_BODIES: tuple[str, ...] = (
+    "left_hip_roll_link",
+    "left_knee_link",
+    "left_ankle_roll_link",
+    "left_shoulder_roll_link",
+    "left_elbow_link",
+    "left_rubber_hand",
+    "right_hip_roll_link",
+    "right_knee_link",
+    "right_ankle_roll_link",
+    "right_shoulder_roll_link",
+    "right_elbow_link",
+    "right_rubber_hand",
+)
+NUM_KEY_BODIES = len(KEY_BODIES)
+
+U64_MAX = (1 << 64) - 1
+U16_MAX = (1 << 16) - 1
+
+
+# --------------------------------------------------------------------------------------------
+# Errors
+# --------------------------------------------------------------------------------------------
+
+
+class SchemaError(Exception):
+    """A payload (or message) the schema refuses.
+
+    ``category`` mirrors the Rust ``SchemaError`` variant: ``"malformed"``, ``"version"``,
+    ``"unknown_kind"``, ``"wrong_kind"``, ``"wrong_length"``, ``"bad_value"``, ``"invalid"``.
+    ``field``, ``index``, ``value``, ``expected``, ``got`` are set where the variant has them.
+    The message text follows the Rust ``Display`` form.
+    """
+
+    def __init__(
+        self,
+        category: str,
+        message: str,
+        *,
+        field: str | None = None,
+        index: int | None = None,
+        value: Any = None,
+        expected: Any = None,
+        got: Any = None,
+    ) -> None:
+        super().__init__(message)
+        self.category = category
+        self.field = field
+        self.index = index
+        self.value = value
+        self.expected = expected
+        self.got = got
+
+    @classmethod
+    def malformed(cls, kind: str, reason: str) -> "SchemaError":
+        return cls(
+            "malformed",
+            f"payload is not valid CBOR or does not match `{kind}`: {reason}",
+            expected=kind,
+        )
+
+    @classmethod
+    def version(cls, got: int) -> "SchemaError":
+        return cls(
+            "version",
+            f"schema version {got} is not supported (this build speaks {SCHEMA_VERSION})",
+            got=got,
+        )
+
+    @classmethod
+    def unknown_kind(cls, kind: str) -> "SchemaError":
+        return cls("unknown_kind", f"unknown message kind `{kind}`", got=kind)
+
+    @classmethod
+    def wrong_kind(cls, expected: str, got: str) -> "SchemaError":
+        return cls(
+            "wrong_kind",
+            f"message kind `{got}` where `{expected}` was expected",
+            expected=expected,
+            got=got,
+        )
+
+    @classmethod
+    def wrong_length(cls, field: str, expected: int, got: int) -> "SchemaError":
+        return cls(
+            "wrong_length",
+            f"`{field}` has {got} values, expected {expected}",
+            field=field,
+            expected=expected,
+            got=got,
+        )
+
+    @classmethod
+    def bad_value(cls, field: str, index: int, value: float) -> "SchemaError":
+        return cls(
+            "bad_value",
+            f"`{field}`[{index}] is not finite or out of range: {_fmt_float(value)}",
+            field=field,
+            index=index,
+            value=value,
+        )
+
+    @classmethod
+    def invalid(cls, field: str, reason: str) -> "SchemaError":
+        return cls("invalid", f"`{field}`: {reason}", field=field)
+
+
+def _fmt_float(v: float) -> str:
+    # Rust's Display for f64: NaN, inf, -inf, shortest round-trip digits otherwise.
+    if math.isnan(v):
+        return "NaN"
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    if v == int(v) and abs(v) < 1e16:
+        return str(int(v)) if v != 0 or math.copysign(1.0, v) > 0 else "-0"
+    return repr(v)
+
+
+# --------------------------------------------------------------------------------------------
+# Messages
+# --------------------------------------------------------------------------------------------
+
+# Field type codes used by the (de)serialiser:
+#   ("str",)            text
+#   ("opt_str",)        text or null
+#   ("u64",), ("u16",)  unsigned ints
+#   ("f64",)            float
+#   ("bool",)           bool
+#   ("farr", n)         fixed-length float array [f64; n]
+#   ("opt_farr", n)     Option<[f64; n]>
+#   ("fvec",)           Vec<f64>
+#   ("opt_fvec",)       Option<Vec<f64>>
+#   ("barr", n)         [bool; n]
+#   ("svec",)           Vec<String>
+#   ("command",)        ControlCommand
+
+
+@dataclass(kw_only=True)
+class MotionFrame:
+    """One frame of a robot-space motion reference (source -> server)."""
+
+    KIND: ClassVar[str] = "motion_frame"
+    FIELDS: ClassVar[tuple] = (
+        ("source", ("str",)),
+        ("seq", ("u64",)),
+        ("stamp_secs", ("f64",)),
+        ("label", ("opt_str",)),
+        ("root_pos_m", ("farr", 3)),
+        ("root_quat_wxyz", ("farr", 4)),
+        ("joint_pos_rad", ("fvec",)),
+        ("root_lin_vel_mps", ("opt_farr", 3)),
+        ("root_ang_vel_radps", ("opt_farr", 3)),
+        ("keypoints_m", ("opt_fvec",)),
+    )
+
+    source: str
+    seq: int
+    stamp_secs: float
+    label: str | None = None
+    root_pos_m: list[float]
+    root_quat_wxyz: list[float]
+    joint_pos_rad: list[float]
+    root_lin_vel_mps: list[float] | None = None
+    root_ang_vel_radps: list[float] | None = None
+    keypoints_m: list[float] | None = None
+
+
+@dataclass(kw_only=True)
+class VelocityCommand:
+    """A base velocity command in the robot's heading frame (source -> server)."""
+
+    KIND: ClassVar[str] = "velocity_command"
+    FIELDS: ClassVar[tuple] = (
+        ("source", ("str",)),
+        ("seq", ("u64",)),
+        ("vx_mps", ("f64",)),
+        ("vy_mps", ("f64",)),
+        ("wz_radps", ("f64",)),
+    )
+
+    source: str
+    seq: int
+    vx_mps: float
+    vy_mps: float
+    wz_radps: float
+
+
+CONTROL_OPS: tuple[str, ...] = (
+    "resume",
+    "pause",
+    "reset",
+    "select_source",
+    "select_policy",
+    "shutdown",
+)
+"""Every ``op`` of ``ControlCommand`` (Rust variant names in snake_case)."""
+
+CONTROL_OPS_WITH_NAME: frozenset[str] = frozenset({"select_source", "select_policy"})
+
+
+@dataclass
+class ControlCommand:
+    """What a control request asks for: ``op`` and, for ``select_*``, ``name``."""
+
+    op: str
+    name: str | None = None
+
+    @classmethod
+    def resume(cls) -> "ControlCommand":
+        return cls("resume")
+
+    @classmethod
+    def pause(cls) -> "ControlCommand":
+        return cls("pause")
+
+    @classmethod
+    def reset(cls) -> "ControlCommand":
+        return cls("reset")
+
+    @classmethod
+    def shutdown(cls) -> "ControlCommand":
+        return cls("shutdown")
+
+    @classmethod
+    def select_source(cls, name: str) -> "ControlCommand":
+        return cls("select_source", name)
+
+    @classmethod
+    def select_policy(cls, name: str) -> "ControlCommand":
+        return cls("select_policy", name)
+
+
+@dataclass(kw_only=True)
+class Control:
+    """One control request (viewer -> server)."""
+
+    KIND: ClassVar[str] = "control"
+    FIELDS: ClassVar[tuple] = (
+        ("sender", ("str",)),
+        ("seq", ("u64",)),
+        ("command", ("command",)),
+    )
+
+    sender: str
+    seq: int
+    command: ControlCommand
+
+
+@dataclass(kw_only=True)
+class TwinState:
+    """The twin's state after one control tick (server -> viewer)."""
+
+    KIND: ClassVar[str] = "twin_state"
+    FIELDS: ClassVar[tuple] = (
+        ("tick", ("u64",)),
+        ("sim_time_secs", ("f64",)),
+        ("base_pos_m", ("farr", 3)),
+        ("base_quat_wxyz", ("farr", 4)),
+        ("base_lin_vel_mps", ("farr", 3)),
+        ("base_ang_vel_radps", ("farr", 3)),
+        ("joint_pos_rad", ("fvec",)),
+        ("joint_vel_radps", ("fvec",)),
+        ("joint_torque_nm", ("fvec",)),
+        ("joint_target_rad", ("fvec",)),
+        ("ref_joint_pos_rad", ("fvec",)),
+        ("foot_contact", ("barr", 2)),
+        ("source", ("str",)),
+        ("controller", ("str",)),
+        ("label", ("opt_str",)),
+        ("paused", ("bool",)),
+        ("fallen", ("bool",)),
+        ("rejected_msgs", ("u64",)),
+    )
+
+    tick: int
+    sim_time_secs: float
+    base_pos_m: list[float]
+    base_quat_wxyz: list[float]
+    base_lin_vel_mps: list[float]
+    base_ang_vel_radps: list[float]
+    joint_pos_rad: list[float]
+    joint_vel_radps: list[float]
+    joint_torque_nm: list[float]
+    joint_target_rad: list[float]
+    ref_joint_pos_rad: list[float]
+    foot_contact: list[bool]
+    source: str
+    controller: str
+    label: str | None = None
+    paused: bool
+    fallen: bool
+    rejected_msgs: int
+
+
+@dataclass(kw_only=True)
+class SessionInfo:
+    """Session metadata (server -> viewer), on change, at 1 Hz and on query."""
+
+    KIND: ClassVar[str] = "session_info"
+    FIELDS: ClassVar[tuple] = (
+        ("session_id", ("str",)),
+        ("started_unix_secs", ("f64",)),
+        ("schema_version", ("u16",)),
+        ("joint_names", ("svec",)),
+        ("sources", ("svec",)),
+        ("controllers", ("svec",)),
+        ("active_source", ("str",)),
+        ("active_controller", ("str",)),
+        ("paused", ("bool",)),
+        ("control_hz", ("f64",)),
+        ("physics_hz", ("f64",)),
+        ("recording_path", ("opt_str",)),
+        ("viewer_url", ("opt_str",)),
+    )
+
+    session_id: str
+    started_unix_secs: float
+    schema_version: int = SCHEMA_VERSION
+    joint_names: list[str] = field(default_factory=lambda: list(EXBODY2_JOINTS))
+    sources: list[str]
+    controllers: list[str]
+    active_source: str
+    active_controller: str
+    paused: bool
+    control_hz: float
+    physics_hz: float
+    recording_path: str | None = None
+    viewer_url: str | None = None
+
+
+MESSAGE_TYPES: tuple[type, ...] = (MotionFrame, VelocityCommand, Control, TwinState, SessionInfo)
+ALL_KINDS: tuple[str, ...] = tuple(t.KIND for t in MESSAGE_TYPES)
+TYPE_BY_KIND: dict[str, type] = {t.KIND: t for t in MESSAGE_TYPES}
+
+
+# --------------------------------------------------------------------------------------------
+# Validation (mirrors each Rust `Message::validate`)
+# --------------------------------------------------------------------------------------------
+
+
+def check_values(field: str, values: list[float], expected_len: int | None = None) -> None:
+    """Exact length (when given), then every value finite and ``|v| <= MAX_ABS_VALUE``."""
+    if expected_len is not None and len(values) != expected_len:
+        raise SchemaError.wrong_length(field, expected_len, len(values))
+    for index, value in enumerate(values):
+        if not math.isfinite(value) or abs(value) > MAX_ABS_VALUE:
+            raise SchemaError.bad_value(field, index, value)
+
+
+def check_quat(field: str, q: list[float]) -> None:
+    """A unit quaternion (w, x, y, z): finite and of norm within 1 +- 1e-3."""
+    check_values(field, q, 4)
+    norm = math.sqrt(sum(v * v for v in q))
+    if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+        raise SchemaError.invalid(field, f"quaternion norm {norm:.6f} is not 1")
+
+
+def _validate_motion_frame(m: MotionFrame) -> None:
+    if not m.source:
+        raise SchemaError.invalid("source", "empty")
+    # Time stamps are only required finite: a long-running source's clock has no bound.
+    if not math.isfinite(m.stamp_secs):
+        raise SchemaError.bad_value("stamp_secs", 0, m.stamp_secs)
+    check_values("root_pos_m", m.root_pos_m)
+    check_quat("root_quat_wxyz", m.root_quat_wxyz)
+    check_values("joint_pos_rad", m.joint_pos_rad, ACTION_DIM)
+    if m.root_lin_vel_mps is not None:
+        check_values("root_lin_vel_mps", m.root_lin_vel_mps)
+    if m.root_ang_vel_radps is not None:
+        check_values("root_ang_vel_radps", m.root_ang_vel_radps)
+    if m.keypoints_m is not None:
+        check_values("keypoints_m", m.keypoints_m, 3 * NUM_KEY_BODIES)
+
+
+def _validate_velocity_command(v: VelocityCommand) -> None:
+    # Note: like the Rust side, an empty `source` is accepted here.
+    comps = [v.vx_mps, v.vy_mps, v.wz_radps]
+    check_values("velocity", comps)
+    for i, c in enumerate(comps):
+        if abs(c) > MAX_ABS_VELOCITY_CMD:
+            raise SchemaError.bad_value("velocity", i, c)
+
+
+def _validate_control(c: Control) -> None:
+    if c.command.op == "select_source" and not c.command.name:
+        raise SchemaError.invalid("command.name", "empty source")
+
+
+def _validate_twin_state(t: TwinState) -> None:
+    check_values("base_pos_m", t.base_pos_m)
+    check_quat("base_quat_wxyz", t.base_quat_wxyz)
+    check_values("base_lin_vel_mps", t.base_lin_vel_mps)
+    check_values("base_ang_vel_radps", t.base_ang_vel_radps)
+    check_values("joint_pos_rad", t.joint_pos_rad, ACTION_DIM)
+    check_values("joint_vel_radps", t.joint_vel_radps, ACTION_DIM)
+    check_values("joint_torque_nm", t.joint_torque_nm, ACTION_DIM)
+    check_values("joint_target_rad", t.joint_target_rad, ACTION_DIM)
+    check_values("ref_joint_pos_rad", t.ref_joint_pos_rad, ACTION_DIM)
+
+
+def _validate_session_info(s: SessionInfo) -> None:
+    if len(s.joint_names) != ACTION_DIM:
+        raise SchemaError.wrong_length("joint_names", ACTION_DIM, len(s.joint_names))
+    check_values("rates", [s.control_hz, s.physics_hz])
+
+
+_VALIDATORS = {
+    MotionFrame: _validate_motion_frame,
+    VelocityCommand: _validate_velocity_command,
+    Control: _validate_control,
+    TwinState: _validate_twin_state,
+    SessionInfo: _validate_session_info,
+}
+
+
+def validate(msg: Any) -> None:
+    """Semantic checks of a decoded (or about to be sent) message; raises SchemaError."""
+    validator = _VALIDATORS.get(type(msg))
+    if validator is None:
+        raise TypeError(f"not an exbody message: {type(msg).__name__}")
+    validator(msg)
+
+
+# --------------------------------------------------------------------------------------------
+# Encoding
+# --------------------------------------------------------------------------------------------
+
+
+def _enc_float(name: str, v: Any) -> float:
+    if isinstance(v, bool) or isinstance(v, (str, bytes)):
+        raise TypeError(f"`{name}`: expected a float, got {type(v).__name__}")
+    try:
+        return float(v)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"`{name}`: expected a float, got {type(v).__name__}") from e
+
+
+def _enc_uint(name: str, v: Any, maximum: int) -> int:
+    if isinstance(v, bool) or isinstance(v, float):
+        raise TypeError(f"`{name}`: expected an unsigned int, got {type(v).__name__}")
+    try:
+        i = v.__index__()
+    except AttributeError as e:
+        raise TypeError(f"`{name}`: expected an unsigned int, got {type(v).__name__}") from e
+    if not 0 <= i <= maximum:
+        raise ValueError(f"`{name}`: {i} is out of range 0..={maximum}")
+    return int(i)
+
+
+def _enc_str(name: str, v: Any) -> str:
+    if not isinstance(v, str):
+        raise TypeError(f"`{name}`: expected a str, got {type(v).__name__}")
+    return v
+
+
+def _enc_bool(name: str, v: Any) -> bool:
+    # numpy.bool_ is not a bool subclass; accept it via its exact truth value.
+    if isinstance(v, bool):
+        return v
+    if type(v).__name__ in ("bool_", "bool") and hasattr(v, "item"):
+        return bool(v.item())
+    raise TypeError(f"`{name}`: expected a bool, got {type(v).__name__}")
+
+
+def _enc_float_list(name: str, v: Any) -> list[float]:
+    if isinstance(v, (str, bytes, dict)):
+        raise TypeError(f"`{name}`: expected a sequence of floats, got {type(v).__name__}")
+    return [_enc_float(f"{name}[{i}]", x) for i, x in enumerate(v)]
+
+
+def _enc_command(name: str, v: Any) -> dict[str, Any]:
+    if isinstance(v, dict):
+        v = ControlCommand(v.get("op"), v.get("name"))
+    if not isinstance(v, ControlCommand):
+        raise TypeError(f"`{name}`: expected a ControlCommand, got {type(v).__name__}")
+    if v.op not in CONTROL_OPS:
+        raise ValueError(f"`{name}.op`: unknown op {v.op!r} (expected one of {CONTROL_OPS})")
+    if v.op in CONTROL_OPS_WITH_NAME:
+        return {"op": v.op, "name": _enc_str(f"{name}.name", v.name)}
+    if v.name is not None:
+        raise ValueError(f"`{name}`: op `{v.op}` takes no name")
+    return {"op": v.op}
+
+
+def _enc_field(name: str, spec: tuple, v: Any) -> Any:
+    t = spec[0]
+    if t.startswith("opt_"):
+        if v is None:
+            return None
+        t = t[4:]
+    if t == "str":
+        return _enc_str(name, v)
+    if t == "u64":
+        return _enc_uint(name, v, U64_MAX)
+    if t == "u16":
+        return _enc_uint(name, v, U16_MAX)
+    if t == "f64":
+        return _enc_float(name, v)
+    if t == "bool":
+        return _enc_bool(name, v)
+    if t in ("farr", "fvec"):
+        # A fixed array of the wrong length is written as is: the decoder refuses it.
+        return _enc_float_list(name, v)
+    if t == "barr":
+        return [_enc_bool(f"{name}[{i}]", x) for i, x in enumerate(v)]
+    if t == "svec":
+        return [_enc_str(f"{name}[{i}]", x) for i, x in enumerate(v)]
+    if t == "command":
+        return _enc_command(name, v)
+    raise AssertionError(f"unknown field spec {spec}")
+
+
+def to_body(msg: Any) -> dict[str, Any]:
+    """The CBOR body map of a message (plain Python values, floats as float)."""
+    cls = type(msg)
+    if cls not in _VALIDATORS:
+        raise TypeError(f"not an exbody message: {cls.__name__}")
+    return {name: _enc_field(name, spec, getattr(msg, name)) for name, spec in cls.FIELDS}
+
+
+def encode(msg: Any, *, check: bool = False) -> bytes:
+    """Encodes ``msg`` as ``[SCHEMA_VERSION, kind, body]``.
+
+    Like the Rust ``encode``, values are not validated unless ``check=True`` (then an invalid
+    message raises SchemaError instead of being sent). Type errors (a string where a float
+    belongs, a negative seq) raise TypeError/ValueError.
+    """
+    if check:
+        validate(msg)
+    envelope = [SCHEMA_VERSION, type(msg).KIND, to_body(msg)]
+    # Non-canonical cbor2 writes every finite float as float64 (major 7, 0xfb): exact.
+    return cbor2.dumps(envelope)
+
+
+# --------------------------------------------------------------------------------------------
+# Decoding
+# --------------------------------------------------------------------------------------------
+
+
+def _untag(v: Any) -> Any:
+    # ciborium (Rust) looks through semantic tags it does not interpret; do the same for
+    # the tags cbor2 leaves as CBORTag.
+    while isinstance(v, cbor2.CBORTag):
+        v = v.value
+    return v
+
+
+def _type_desc(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return f"boolean `{str(v).lower()}`"
+    if isinstance(v, int):
+        return f"integer `{v}`"
+    if isinstance(v, float):
+        return f"floating point `{_fmt_float(v)}`"
+    if isinstance(v, str):
+        return f"string {v!r}"
+    if isinstance(v, (bytes, bytearray)):
+        return "byte array"
+    if isinstance(v, (list, tuple)):
+        return "sequence"
+    if isinstance(v, dict):
+        return "map"
+    return type(v).__name__
+
+
+class _Malformed(Exception):
+    """Internal: a type mismatch, turned into SchemaError.malformed by the caller."""
+
+
+def _invalid_type(path: str, v: Any, expected: str) -> _Malformed:
+    return _Malformed(f"`{path}`: invalid type: {_type_desc(v)}, expected {expected}")
+
+
+def _dec_str(path: str, v: Any) -> str:
+    v = _untag(v)
+    if not isinstance(v, str):
+        raise _invalid_type(path, v, "a string")
+    return v
+
+
+def _dec_uint(path: str, v: Any, maximum: int, what: str) -> int:
+    v = _untag(v)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise _invalid_type(path, v, what)
+    if not 0 <= v <= maximum:
+        raise _Malformed(f"`{path}`: invalid value: integer `{v}`, expected {what}")
+    return v
+
+
+def _dec_float(path: str, v: Any) -> float:
+    v = _untag(v)
+    # Rust reads f64 from a CBOR float of any width, never from an integer.
+    if not isinstance(v, float):
+        raise _invalid_type(path, v, "f64")
+    return v
+
+
+def _dec_bool(path: str, v: Any) -> bool:
+    v = _untag(v)
+    if not isinstance(v, bool):
+        raise _invalid_type(path, v, "a boolean")
+    return v
+
+
+def _dec_array(path: str, v: Any) -> list:
+    v = _untag(v)
+    if not isinstance(v, (list, tuple)):
+        raise _invalid_type(path, v, "an array")
+    return list(v)
+
+
+def _dec_command(path: str, v: Any) -> ControlCommand:
+    v = _untag(v)
+    if not isinstance(v, dict):
+        raise _invalid_type(path, v, "internally tagged enum ControlCommand")
+    _check_keys(path, v)
+    if "op" not in v:
+        raise _Malformed(f"`{path}`: missing field `op`")
+    op = _dec_str(f"{path}.op", v["op"])
+    if op not in CONTROL_OPS:
+        expected = ", ".join(f"`{o}`" for o in CONTROL_OPS)
+        raise _Malformed(f"`{path}.op`: unknown variant `{op}`, expected one of {expected}")
+    if op in CONTROL_OPS_WITH_NAME:
+        if "name" not in v:
+            raise _Malformed(f"`{path}`: missing field `name`")
+        return ControlCommand(op, _dec_str(f"{path}.name", v["name"]))
+    # Unit variants ignore any other entries, as serde does.
+    return ControlCommand(op)
+
+
+def _dec_field(name: str, spec: tuple, v: Any) -> Any:
+    t = spec[0]
+    if t.startswith("opt_"):
+        if v is None:  # CBOR null only (undefined is not None)
+            return None
+        t = t[4:]
+    if t == "str":
+        return _dec_str(name, v)
+    if t == "u64":
+        return _dec_uint(name, v, U64_MAX, "u64")
+    if t == "u16":
+        return _dec_uint(name, v, U16_MAX, "u16")
+    if t == "f64":
+        return _dec_float(name, v)
+    if t == "bool":
+        return _dec_bool(name, v)
+    if t == "farr":
+        items = _dec_array(name, v)
+        if len(items) != spec[1]:
+            raise _Malformed(
+                f"`{name}`: invalid length {len(items)}, expected an array of length {spec[1]}"
+            )
+        return [_dec_float(f"{name}[{i}]", x) for i, x in enumerate(items)]
+    if t == "fvec":
+        return [_dec_float(f"{name}[{i}]", x) for i, x in enumerate(_dec_array(name, v))]
+    if t == "barr":
+        items = _dec_array(name, v)
+        if len(items) != spec[1]:
+            raise _Malformed(
+                f"`{name}`: invalid length {len(items)}, expected an array of length {spec[1]}"
+            )
+        return [_dec_bool(f"{name}[{i}]", x) for i, x in enumerate(items)]
+    if t == "svec":
+        return [_dec_str(f"{name}[{i}]", x) for i, x in enumerate(_dec_array(name, v))]
+    if t == "command":
+        return _dec_command(name, v)
+    raise AssertionError(f"unknown field spec {spec}")
+
+
+def _check_keys(path: str, body: dict) -> None:
+    for k in body:
+        if not isinstance(_untag(k), str):
+            raise _Malformed(f"`{path}`: invalid type: {_type_desc(k)}, expected a field name")
+
+
+def from_body(cls: type, body: Any) -> Any:
+    """Builds a message of type ``cls`` from its decoded body (types checked, not validated).
+
+    Unknown fields are ignored (serde's default on the Rust side); a missing field that is
+    not an ``Option`` is an error, a missing ``Option`` field is ``None`` (as in serde).
+    """
+    body = _untag(body)
+    try:
+        if not isinstance(body, dict):
+            raise _invalid_type("body", body, f"struct {cls.__name__}")
+        _check_keys("body", body)
+        kwargs = {}
+        for name, spec in cls.FIELDS:
+            if name not in body:
+                if spec[0].startswith("opt_"):
+                    kwargs[name] = None
+                    continue
+                raise _Malformed(f"missing field `{name}`")
+            kwargs[name] = _dec_field(name, spec, body[name])
+    except _Malformed as e:
+        raise SchemaError.malformed(cls.KIND, str(e)) from None
+    return cls(**kwargs)
+
+
+def _loads_envelope(payload: bytes, kind_for_errors: str) -> tuple[int, str, Any]:
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+    try:
+        obj = cbor2.loads(bytes(payload))
+    except Exception as e:  # noqa: BLE001 - any decoder failure is a malformed payload
+        reason = str(e) or type(e).__name__
+        raise SchemaError.malformed(kind_for_errors, reason) from None
+    obj = _untag(obj)
+    if not isinstance(obj, (list, tuple)) or len(obj) != 3:
+        desc = f"array of length {len(obj)}" if isinstance(obj, (list, tuple)) else _type_desc(obj)
+        raise SchemaError.malformed(
+            kind_for_errors, f"envelope: expected [version, kind, body], got {desc}"
+        )
+    version, kind, body = (_untag(x) for x in obj)
+    if isinstance(version, bool) or not isinstance(version, int) or not 0 <= version <= U64_MAX:
+        raise SchemaError.malformed(
+            kind_for_errors, f"envelope version: invalid type: {_type_desc(version)}, expected u64"
+        )
+    if not isinstance(kind, str):
+        raise SchemaError.malformed(
+            kind_for_errors, f"envelope kind: invalid type: {_type_desc(kind)}, expected a string"
+        )
+    if version != SCHEMA_VERSION:
+        raise SchemaError.version(version)
+    return version, kind, body
+
+
+def peek_kind(payload: bytes) -> str:
+    """Reads the envelope only and returns the kind (checks version and known kind)."""
+    _, kind, _ = _loads_envelope(payload, "envelope")
+    if kind not in TYPE_BY_KIND:
+        raise SchemaError.unknown_kind(kind)
+    return kind
+
+
+def decode(payload: bytes, expected_type: type | None = None) -> Any:
+    """Decodes and validates one payload.
+
+    With ``expected_type`` (e.g. ``MotionFrame``) a payload of another known kind raises a
+    ``wrong_kind`` SchemaError; without it the kind selects the type.
+    """
+    if expected_type is not None and expected_type not in _VALIDATORS:
+        raise TypeError(f"not an exbody message type: {expected_type!r}")
+    err_kind = expected_type.KIND if expected_type is not None else "envelope"
+    _, kind, body = _loads_envelope(payload, err_kind)
+    if expected_type is not None:
+        if kind != expected_type.KIND:
+            if kind in TYPE_BY_KIND:
+                raise SchemaError.wrong_kind(expected_type.KIND, kind)
+            raise SchemaError.unknown_kind(kind)
+        cls = expected_type
+    else:
+        cls = TYPE_BY_KIND.get(kind)
+        if cls is None:
+            raise SchemaError.unknown_kind(kind)
+    msg = from_body(cls, body)
+    validate(msg)
+    return msg
+
+
+# --------------------------------------------------------------------------------------------
+# Keys
+# --------------------------------------------------------------------------------------------
+
+DEFAULT_PREFIX = "exbody"
+
+
+class Keys:
+    """Zenoh key expressions of one server, all under one prefix (default ``exbody``).
+
+    Mirrors ``server/schema/src/keys.rs``.
+    """
+
+    def __init__(self, prefix: str = DEFAULT_PREFIX) -> None:
+        self.prefix = prefix.rstrip("/")
+
+    def __repr__(self) -> str:
+        return f"Keys({self.prefix!r})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Keys) and other.prefix == self.prefix
+
+    def __hash__(self) -> int:
+        return hash(self.prefix)
+
+    def motion(self, source: str) -> str:
+        return f"{self.prefix}/motion/{source}"
+
+    def motion_all(self) -> str:
+        return f"{self.prefix}/motion/*"
+
+    def cmd_vel(self, source: str) -> str:
+        return f"{self.prefix}/cmd_vel/{source}"
+
+    def cmd_vel_all(self) -> str:
+        return f"{self.prefix}/cmd_vel/*"
+
+    def control(self) -> str:
+        return f"{self.prefix}/control"
+
+    def twin_state(self) -> str:
+        return f"{self.prefix}/twin/state"
+
+    def session_info(self) -> str:
+        return f"{self.prefix}/session/info"
+
+    def source_of(self, key: str) -> str | None:
+        """The source name from ``<prefix>/<motion|cmd_vel|...>/<source>``, else None."""
+        if not key.startswith(self.prefix):
+            return None
+        rest = key[len(self.prefix):]
+        if not rest.startswith("/"):
+            return None
+        rest = rest[1:]
+        if "/" not in rest:
+            return None
+        _, source = rest.split("/", 1)
+        if not source or "/" in source:
+            return None
+        return source
+
+
+# --------------------------------------------------------------------------------------------
+# Samples (same values as server/schema/src/samples.rs)
+# --------------------------------------------------------------------------------------------
+
+
+def _ramp(n: int, scale: float) -> list[float]:
+    return [scale * (i + 0.5) / n - 0.5 * scale for i in range(n)]
+
+
+def sample_motion_frame() -> MotionFrame:
+    return MotionFrame(
+        source="builtin",
+        seq=42,
+        stamp_secs=0.84,
+        label="idle/gesture",
+        root_pos_m=[0.1, -0.2, 0.79],
+        root_quat_wxyz=[1.0, 0.0, 0.0, 0.0],
+        joint_pos_rad=_ramp(ACTION_DIM, 0.6),
+        root_lin_vel_mps=[0.3, 0.0, 0.0],
+        root_ang_vel_radps=[0.0, 0.0, 0.1],
+        keypoints_m=_ramp(3 * NUM_KEY_BODIES, 1.2),
+    )
+
+
+def sample_velocity_command() -> VelocityCommand:
+    return VelocityCommand(source="joystick", seq=7, vx_mps=0.5, vy_mps=-0.1, wz_radps=0.25)
+
+
+def sample_controls() -> list[Control]:
+    commands = [
+        ControlCommand.pause(),
+        ControlCommand.resume(),
+        ControlCommand.reset(),
+        ControlCommand.select_source("builtin"),
+        ControlCommand.select_policy("reference_pd"),
+        ControlCommand.shutdown(),
+    ]
+    return [Control(sender="viewer-1", seq=i, command=c) for i, c in enumerate(commands)]
+
+
+def sample_twin_state() -> TwinState:
+    return TwinState(
+        tick=1234,
+        sim_time_secs=24.68,
+        base_pos_m=[0.01, 0.02, 0.78],
+        base_quat_wxyz=[0.0, 0.0, 0.0, 1.0],
+        base_lin_vel_mps=[0.1, 0.0, -0.01],
+        base_ang_vel_radps=[0.0, 0.02, 0.0],
+        joint_pos_rad=_ramp(ACTION_DIM, 0.5),
+        joint_vel_radps=_ramp(ACTION_DIM, 2.0),
+        joint_torque_nm=_ramp(ACTION_DIM, 40.0),
+        joint_target_rad=_ramp(ACTION_DIM, 0.4),
+        ref_joint_pos_rad=_ramp(ACTION_DIM, 0.45),
+        foot_contact=[True, False],
+        source="builtin",
+        controller="reference_pd",
+        label=None,
+        paused=False,
+        fallen=False,
+        rejected_msgs=3,
+    )
+
+
+def sample_session_info() -> SessionInfo:
+    return SessionInfo(
+        session_id="20261212-154600-abcd",
+        started_unix_secs=1_797_090_360.5,
+        schema_version=SCHEMA_VERSION,
+        joint_names=list(EXBODY2_JOINTS),
+        sources=["builtin", "cam0"],
+        controllers=["reference_pd"],
+        active_source="builtin",
+        active_controller="reference_pd",
+        paused=False,
+        control_hz=50.0,
+        physics_hz=500.0,
+        recording_path="recordings/20261212-154600-abcd.rrd",
+        viewer_url=None,
+    )
+
+
+def sample_messages() -> list[Any]:
+    """One of every message (all six controls), in the Rust ``samples::all_encoded`` order."""
+    return [
+        sample_motion_frame(),
+        sample_velocity_command(),
+        *sample_controls(),
+        sample_twin_state(),
+        sample_session_info(),
+    ]
+
+
+def replace(msg: Any, **changes: Any) -> Any:
+    """``dataclasses.replace`` re-exported for convenience."""
+    return dataclasses.replace(msg, **changes)

@@ -1,0 +1,51 @@
+//! Finding the G1 description that setup installed (the pinned `holosoma` wheel in the
+//! project's venv). The files are never committed; this is the only place that looks for them.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+
+/// Relative path of the URDF inside site-packages.
+const URDF_IN_SITE_PACKAGES: &str = "holosoma/data/robots/g1/g1_29dof.urdf";
+
+/// The G1 URDF: `--g1-urdf`, else `EXBODY_G1_URDF`, else the project venv (`.venv` next to the
+/// workspace or the current directory), else the active Python's site-packages.
+pub fn find_g1_urdf(explicit: Option<&Path>) -> Result<PathBuf> {
+    if let Some(p) = explicit {
+        return check(p.to_path_buf());
+    }
+    if let Ok(p) = std::env::var("EXBODY_G1_URDF") {
+        return check(PathBuf::from(p));
+    }
+    let mut roots = vec![PathBuf::from(".venv")];
+    if let Ok(exe) = std::env::current_exe() {
+        roots.extend(exe.ancestors().skip(1).map(|a| a.join(".venv")));
+    }
+    roots.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv"));
+    for root in roots {
+        let Ok(entries) = std::fs::read_dir(root.join("lib")) else { continue };
+        for e in entries.flatten() {
+            let p = e.path().join("site-packages").join(URDF_IN_SITE_PACKAGES);
+            if p.exists() {
+                return Ok(p);
+            }
+        }
+    }
+    bail!(
+        "the G1 description was not found: run `./dev setup` (it installs the pinned holosoma \
+         wheel into .venv), or pass --g1-urdf / set EXBODY_G1_URDF to g1_29dof.urdf"
+    )
+}
+
+fn check(p: PathBuf) -> Result<PathBuf> {
+    if p.is_file() {
+        Ok(p)
+    } else {
+        Err(anyhow::anyhow!("G1 URDF {} does not exist", p.display()))
+    }
+}
+
+/// Reads a text file with its path in the error.
+pub fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
+}

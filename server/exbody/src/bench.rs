@@ -1,0 +1,125 @@
+//! `exbody bench`: twin speed (µs per physics step, real-time factor) for the shipped config and
+//! for the settings tried, next to MuJoCo on the same G1 in the same run.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use exbody_twin::config::FootCollider;
+use exbody_twin::{Twin, TwinConfig};
+
+use crate::assets;
+use crate::session::load_twin_config;
+
+#[derive(Debug, Clone, Args)]
+pub struct BenchArgs {
+    /// Simulated seconds per variant.
+    #[arg(long, default_value_t = 20.0)]
+    pub seconds: f64,
+    #[arg(long)]
+    pub twin_config: Option<PathBuf>,
+    #[arg(long)]
+    pub g1_urdf: Option<PathBuf>,
+    /// Python with mujoco installed (default: the project venv).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// Only the shipped config (no variants).
+    #[arg(long)]
+    pub quick: bool,
+}
+
+struct Row {
+    name: String,
+    us_per_step: f64,
+    rtf: f64,
+    stood: bool,
+}
+
+fn run_variant(name: &str, urdf: &str, cfg: &TwinConfig, seconds: f64) -> Result<Row> {
+    let model = Arc::new(exbody_twin::prepare_model(urdf, cfg)?);
+    let mut twin = Twin::new(model, cfg.clone())?;
+    twin.set_gains(cfg.reference_gains());
+    let targets = *twin.default_pose();
+    let ticks = (seconds * cfg.control_hz()).round() as u64;
+    // Warm up one tick (first-step allocations), then time the rest.
+    twin.step(&targets);
+    let steps0 = twin.physics_steps();
+    let t0 = Instant::now();
+    let mut stood = true;
+    for _ in 1..ticks {
+        twin.step(&targets);
+        stood &= !twin.sensors().fallen;
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let steps = (twin.physics_steps() - steps0) as f64;
+    let us = wall * 1e6 / steps;
+    Ok(Row { name: name.into(), us_per_step: us, rtf: cfg.sim.dt_secs * 1e6 / us, stood })
+}
+
+pub fn bench(args: &BenchArgs) -> Result<()> {
+    let base = load_twin_config(args.twin_config.as_deref())?;
+    let urdf_path = assets::find_g1_urdf(args.g1_urdf.as_deref())?;
+    let urdf = assets::read_text(&urdf_path)?;
+    let mut variants: Vec<(String, TwinConfig)> = vec![("shipped config".into(), base.clone())];
+    if !args.quick {
+        let mut c = base.clone();
+        c.sim.solver_iterations = 2;
+        variants.push(("solver iterations 2".into(), c));
+        let mut c = base.clone();
+        c.sim.solver_iterations = 4;
+        variants.push(("solver iterations 4".into(), c));
+        let mut c = base.clone();
+        c.contact.foot_collider = FootCollider::Urdf;
+        variants.push(("URDF feet (7 cylinders each)".into(), c));
+        let mut c = base.clone();
+        c.model.merge_fixed_links = false;
+        c.contact.foot_collider = FootCollider::Urdf;
+        variants.push(("as loaded: welded links kept, URDF feet".into(), c));
+        let mut c = base.clone();
+        c.sim.joint_limits = false;
+        variants.push(("joint limits off".into(), c));
+    }
+    let mut rows = Vec::new();
+    for (name, cfg) in &variants {
+        eprintln!("[bench] rapier: {name} ({:.0} s simulated)", args.seconds);
+        rows.push(run_variant(name, &urdf, cfg, args.seconds).with_context(|| name.clone())?);
+    }
+
+    let python = args.python.clone().unwrap_or_else(|| PathBuf::from(".venv/bin/python"));
+    eprintln!("[bench] mujoco: same G1, same gains, same dt");
+    let out = Command::new(&python)
+        .arg("tests/bench/mujoco_g1.py")
+        .args(["--seconds", &args.seconds.to_string()])
+        .output()
+        .with_context(|| format!("running {} tests/bench/mujoco_g1.py", python.display()))?;
+    anyhow::ensure!(out.status.success(), "mujoco benchmark failed: {}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout.lines().rev().find(|l| l.trim_start().starts_with('{')).context("no JSON from the mujoco benchmark")?;
+    let mj: serde_json::Value = serde_json::from_str(line).context("mujoco benchmark output")?;
+    let mj_us = mj["us_per_step"].as_f64().context("`us_per_step` missing in the mujoco output")?;
+
+    println!("| setup | µs / physics step | real-time factor (dt {} ms) | stands | rapier / MuJoCo |", base.sim.dt_secs * 1e3);
+    println!("|---|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| rapier {}: {} | {:.1} | {:.1}× | {} | {:.2} |",
+            env!("CARGO_PKG_VERSION"),
+            r.name,
+            r.us_per_step,
+            r.rtf,
+            if r.stood { "yes" } else { "no" },
+            r.us_per_step / mj_us
+        );
+    }
+    println!(
+        "| MuJoCo {} (same MJCF, PD as position actuators) | {:.1} | {:.1}× | {} | 1.00 |",
+        mj["mujoco_version"].as_str().unwrap_or("?"),
+        mj_us,
+        base.sim.dt_secs * 1e6 / mj_us,
+        if mj["stood"].as_bool().unwrap_or(false) { "yes" } else { "no" }
+    );
+    Ok(())
+}

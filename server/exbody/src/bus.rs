@@ -1,0 +1,159 @@
+//! Zenoh wiring: subscribers feed [`Inputs`]; a sink thread publishes twin state and session
+//! metadata (and answers metadata queries).
+
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use crossbeam_channel::Receiver;
+use exbody_schema::keys::Keys;
+use exbody_schema::{EXBODY2_JOINTS, SCHEMA_VERSION, SessionInfo, TwinState, encode};
+use zenoh::Wait;
+
+use crate::rt::{BUILTIN_SOURCE, Inputs, TickRecord};
+
+pub fn open_session(config: zenoh::Config) -> Result<zenoh::Session> {
+    zenoh::open(config).wait().map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
+}
+
+/// The session's fixed metadata.
+#[derive(Debug, Clone)]
+pub struct SessionMeta {
+    pub session_id: String,
+    pub started_unix_secs: f64,
+    pub controllers: Vec<String>,
+    pub control_hz: f64,
+    pub physics_hz: f64,
+    pub recording_path: Option<String>,
+    pub viewer_url: Option<String>,
+}
+
+impl SessionMeta {
+    pub fn info(&self, inputs: &Inputs, rec: Option<&TickRecord>) -> SessionInfo {
+        let mut sources = vec![BUILTIN_SOURCE.to_owned()];
+        sources.extend(inputs.source_names().into_iter().filter(|s| s != BUILTIN_SOURCE));
+        SessionInfo {
+            session_id: self.session_id.clone(),
+            started_unix_secs: self.started_unix_secs,
+            schema_version: SCHEMA_VERSION,
+            joint_names: EXBODY2_JOINTS.iter().map(|s| (*s).to_owned()).collect(),
+            sources,
+            controllers: self.controllers.clone(),
+            active_source: rec.map_or_else(|| BUILTIN_SOURCE.to_owned(), |r| r.source.to_string()),
+            active_controller: rec.map_or_else(
+                || self.controllers.first().cloned().unwrap_or_default(),
+                |r| r.controller.to_string(),
+            ),
+            paused: rec.is_some_and(|r| r.paused),
+            control_hz: self.control_hz,
+            physics_hz: self.physics_hz,
+            recording_path: self.recording_path.clone(),
+            viewer_url: self.viewer_url.clone(),
+        }
+    }
+}
+
+/// Live subscriptions; dropping this undeclares them.
+pub struct Subscriptions {
+    _subs: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+/// Subscribes to motion, velocity and control keys; payloads go straight into `inputs`.
+pub fn subscribe(session: &zenoh::Session, keys: &Keys, inputs: &Arc<Inputs>) -> Result<Subscriptions> {
+    type Offer = fn(&Inputs, &str, &[u8]);
+    let routes: [(String, Offer); 3] = [
+        (keys.motion_all(), Inputs::offer_motion),
+        (keys.cmd_vel_all(), Inputs::offer_velocity),
+        (keys.control(), Inputs::offer_control),
+    ];
+    let mut subs = Vec::new();
+    for (key, offer) in routes {
+        let inputs = Arc::clone(inputs);
+        let sub = session
+            .declare_subscriber(key.as_str())
+            .callback(move |sample| {
+                let payload = sample.payload().to_bytes();
+                offer(&inputs, sample.key_expr().as_str(), &payload);
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
+        subs.push(sub);
+    }
+    Ok(Subscriptions { _subs: subs })
+}
+
+fn twin_state(rec: &TickRecord) -> TwinState {
+    let s = &rec.sensors;
+    TwinState {
+        tick: rec.tick,
+        sim_time_secs: rec.sim_time_secs,
+        base_pos_m: s.base_pos_m,
+        base_quat_wxyz: s.base_quat_wxyz,
+        base_lin_vel_mps: s.base_lin_vel_mps,
+        base_ang_vel_radps: s.base_ang_vel_radps,
+        joint_pos_rad: s.joint_pos_rad.to_vec(),
+        joint_vel_radps: s.joint_vel_radps.to_vec(),
+        joint_torque_nm: s.joint_torque_nm.to_vec(),
+        joint_target_rad: rec.targets_rad.to_vec(),
+        ref_joint_pos_rad: rec
+            .reference
+            .as_ref()
+            .map_or_else(|| rec.targets_rad.to_vec(), |r| r.joint_pos_rad.clone()),
+        foot_contact: s.foot_contact,
+        source: rec.source.to_string(),
+        controller: rec.controller.to_string(),
+        label: rec.reference.as_ref().and_then(|r| r.label.clone()),
+        paused: rec.paused,
+        fallen: s.fallen,
+        rejected_msgs: rec.rejected_msgs,
+    }
+}
+
+/// Publishes every record's twin state and the session metadata; runs until the queue closes.
+pub fn spawn_publisher(
+    session: zenoh::Session,
+    keys: Keys,
+    meta: SessionMeta,
+    inputs: Arc<Inputs>,
+    rx: Receiver<Arc<TickRecord>>,
+) -> Result<JoinHandle<()>> {
+    let latest_info: Arc<Mutex<Vec<u8>>> = Arc::new(Mutex::new(encode(&meta.info(&inputs, None))));
+    let info_for_query = Arc::clone(&latest_info);
+    let info_key = keys.session_info();
+    let queryable = session
+        .declare_queryable(info_key.as_str())
+        .callback(move |query| {
+            let payload = info_for_query.lock().unwrap_or_else(|p| p.into_inner()).clone();
+            if let Err(e) = query.reply(query.key_expr().clone(), payload).wait() {
+                tracing::debug!("session info query reply failed: {e}");
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring {info_key}: {e}"))?;
+    let state_pub = session
+        .declare_publisher(keys.twin_state())
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys.twin_state()))?;
+    let handle = std::thread::Builder::new().name("zenoh-publisher".into()).spawn(move || {
+        let _queryable = queryable;
+        let mut last_info = Instant::now() - Duration::from_secs(10);
+        let mut known_sources = 0usize;
+        for rec in rx.iter() {
+            if let Err(e) = state_pub.put(encode(&twin_state(&rec))).wait() {
+                tracing::debug!("twin state publish failed: {e}");
+            }
+            let n_sources = inputs.source_names().len();
+            if rec.info_changed || n_sources != known_sources || last_info.elapsed() >= Duration::from_secs(1) {
+                known_sources = n_sources;
+                let bytes = encode(&meta.info(&inputs, Some(&rec)));
+                *latest_info.lock().unwrap_or_else(|p| p.into_inner()) = bytes.clone();
+                if let Err(e) = session.put(info_key.as_str(), bytes).wait() {
+                    tracing::debug!("session info publish failed: {e}");
+                }
+                last_info = Instant::now();
+            }
+        }
+    })?;
+    Ok(handle)
+}

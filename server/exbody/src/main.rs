@@ -1,0 +1,43 @@
+//! `exbody`: the teleoperation and visualization server for the Unitree G1.
+
+use exbody::{bench, cli, session};
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "exbody", version, about = "ExBody2-style teleoperation server for the Unitree G1: motion in over zenoh, rapier twin, rerun viewer")]
+struct Cli {
+    #[command(flatten)]
+    zenoh: cli::ZenohArgs,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run a live session: sources → retargeting → controller → twin → viewers and recording.
+    Serve(session::ServeArgs),
+    /// Benchmark the twin against MuJoCo on the same G1 (prints a markdown table).
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,re_=warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Serve(args) => session::serve(&cli.zenoh, args),
+        Command::Bench(args) => bench::bench(args),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

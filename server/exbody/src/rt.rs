@@ -1,0 +1,446 @@
+//! The real-time loop: latest reference in → controller → twin steps → tick record out.
+//!
+//! It never awaits and never blocks on a consumer: inputs arrive in latest-value slots
+//! ([`Inputs`]), controls through a bounded channel applied between ticks, and every record goes
+//! to bounded per-sink queues that drop their oldest entry when full (and count it). The clock
+//! is injected: the same loop runs live (wall clock) or headless (simulated clock).
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, Sender, TrySendError};
+use exbody_motion::BuiltinProgram;
+use exbody_schema::{
+    ACTION_DIM, Control, ControlCommand, MotionFrame, SchemaError, VelocityCommand, decode,
+};
+use exbody_twin::{ControlInput, Controller, Sensors, Twin};
+
+/// Name of the in-process built-in source.
+pub const BUILTIN_SOURCE: &str = "builtin";
+/// A source silent for this long is reported stale; the loop holds its last frame.
+pub const STALE_AFTER_SECS: f64 = 0.5;
+
+/// Where the bus leaves inputs for the loop. Writers hold each lock for a copy only.
+pub struct Inputs {
+    frames: Mutex<BTreeMap<String, (Arc<MotionFrame>, Instant)>>,
+    velocity_cmd: Mutex<[f64; 3]>,
+    control_tx: Sender<Control>,
+    control_rx: Receiver<Control>,
+    rejected: AtomicU64,
+    last_reject_log: Mutex<Option<Instant>>,
+    suppressed_logs: AtomicU64,
+}
+
+impl Default for Inputs {
+    fn default() -> Self {
+        let (control_tx, control_rx) = crossbeam_channel::bounded(256);
+        Self {
+            frames: Mutex::new(BTreeMap::new()),
+            velocity_cmd: Mutex::new([0.0; 3]),
+            control_tx,
+            control_rx,
+            rejected: AtomicU64::new(0),
+            last_reject_log: Mutex::new(None),
+            suppressed_logs: AtomicU64::new(0),
+        }
+    }
+}
+
+impl Inputs {
+    pub fn rejected(&self) -> u64 {
+        self.rejected.load(Ordering::Relaxed)
+    }
+
+    /// Counts a refused payload and logs it (at most once a second, with the count of the
+    /// ones not logged): a flood of bad input cannot flood the log.
+    pub fn reject(&self, key: &str, err: &SchemaError) {
+        let n = self.rejected.fetch_add(1, Ordering::Relaxed) + 1;
+        let now = Instant::now();
+        let mut last = self.last_reject_log.lock().unwrap_or_else(|p| p.into_inner());
+        if last.is_none_or(|t| now.duration_since(t) >= Duration::from_secs(1)) {
+            let suppressed = self.suppressed_logs.swap(0, Ordering::Relaxed);
+            tracing::error!(key, rejected_total = n, suppressed, "refused payload: {err}");
+            *last = Some(now);
+        } else {
+            self.suppressed_logs.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// A motion payload from the bus.
+    pub fn offer_motion(&self, key: &str, payload: &[u8]) {
+        match decode::<MotionFrame>(payload) {
+            Ok(frame) => self.put_frame(frame),
+            Err(e) => self.reject(key, &e),
+        }
+    }
+
+    pub fn put_frame(&self, frame: MotionFrame) {
+        let mut frames = self.frames.lock().unwrap_or_else(|p| p.into_inner());
+        frames.insert(frame.source.clone(), (Arc::new(frame), Instant::now()));
+    }
+
+    pub fn offer_velocity(&self, key: &str, payload: &[u8]) {
+        match decode::<VelocityCommand>(payload) {
+            Ok(v) => *self.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner()) = [v.vx_mps, v.vy_mps, v.wz_radps],
+            Err(e) => self.reject(key, &e),
+        }
+    }
+
+    pub fn offer_control(&self, key: &str, payload: &[u8]) {
+        match decode::<Control>(payload) {
+            Ok(c) => self.push_control(c),
+            Err(e) => self.reject(key, &e),
+        }
+    }
+
+    pub fn push_control(&self, c: Control) {
+        if let Err(TrySendError::Full(c)) = self.control_tx.try_send(c) {
+            tracing::warn!(sender = c.sender, "control queue full: request dropped");
+        }
+    }
+
+    /// Names of every source heard from so far.
+    pub fn source_names(&self) -> Vec<String> {
+        self.frames.lock().unwrap_or_else(|p| p.into_inner()).keys().cloned().collect()
+    }
+
+    fn latest(&self, source: &str) -> Option<(Arc<MotionFrame>, Instant)> {
+        self.frames.lock().unwrap_or_else(|p| p.into_inner()).get(source).cloned()
+    }
+}
+
+/// The clock the loop runs on.
+pub trait Clock: Send {
+    /// Waits until `deadline_secs` after the loop's start (a simulated clock returns at once).
+    fn wait_until(&mut self, deadline_secs: f64);
+    /// Seconds since the loop's start.
+    fn now_secs(&self) -> f64;
+}
+
+/// Wall-clock pacing.
+pub struct RealClock {
+    start: Instant,
+}
+
+impl RealClock {
+    pub fn new() -> Self {
+        Self { start: Instant::now() }
+    }
+}
+
+impl Clock for RealClock {
+    fn wait_until(&mut self, deadline_secs: f64) {
+        let now = self.now_secs();
+        if deadline_secs > now {
+            std::thread::sleep(Duration::from_secs_f64(deadline_secs - now));
+        }
+    }
+    fn now_secs(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+}
+
+/// As fast as possible: headless runs, tests, replays.
+#[derive(Default)]
+pub struct SimClock {
+    now: f64,
+}
+
+impl Clock for SimClock {
+    fn wait_until(&mut self, deadline_secs: f64) {
+        self.now = self.now.max(deadline_secs);
+    }
+    fn now_secs(&self) -> f64 {
+        self.now
+    }
+}
+
+/// Everything that happened in one tick, for the sinks.
+#[derive(Debug, Clone)]
+pub struct TickRecord {
+    pub tick: u64,
+    pub sim_time_secs: f64,
+    pub sensors: Sensors,
+    pub targets_rad: [f64; ACTION_DIM],
+    pub reference: Option<Arc<MotionFrame>>,
+    pub reference_stale: bool,
+    pub source: Arc<str>,
+    pub controller: Arc<str>,
+    pub paused: bool,
+    pub rejected_msgs: u64,
+    /// Wall time spent computing this tick (µs).
+    pub compute_us: f64,
+    /// Controls applied before this tick.
+    pub controls: Vec<Control>,
+    /// Set when the session metadata changed (source, controller, pause).
+    pub info_changed: bool,
+}
+
+/// A sink's bounded queue: the loop pushes, a sink thread pops; when full the oldest record
+/// is dropped and counted.
+#[derive(Clone)]
+pub struct SinkQueue {
+    pub name: &'static str,
+    tx: Sender<Arc<TickRecord>>,
+    rx: Receiver<Arc<TickRecord>>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl SinkQueue {
+    pub fn new(name: &'static str, capacity: usize) -> Self {
+        let (tx, rx) = crossbeam_channel::bounded(capacity.max(1));
+        Self { name, tx, rx, dropped: Arc::new(AtomicU64::new(0)) }
+    }
+
+    pub fn receiver(&self) -> Receiver<Arc<TickRecord>> {
+        self.rx.clone()
+    }
+
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+
+    fn push(&self, rec: &Arc<TickRecord>) {
+        let mut item = Arc::clone(rec);
+        loop {
+            match self.tx.try_send(item) {
+                Ok(()) => return,
+                Err(TrySendError::Full(back)) => {
+                    if self.rx.try_recv().is_ok() {
+                        self.dropped.fetch_add(1, Ordering::Relaxed);
+                    }
+                    item = back;
+                }
+                Err(TrySendError::Disconnected(_)) => return,
+            }
+        }
+    }
+}
+
+/// Why the loop stopped, and how it went.
+#[derive(Debug, Clone)]
+pub struct LoopSummary {
+    pub ticks: u64,
+    pub sim_time_secs: f64,
+    pub falls: u64,
+    pub rejected_msgs: u64,
+    pub late_ticks: u64,
+}
+
+/// The loop's state.
+pub struct RtLoop {
+    twin: Twin,
+    controllers: Vec<Box<dyn Controller>>,
+    active_controller: usize,
+    builtin: BuiltinProgram,
+    active_source: Arc<str>,
+    controller_name: Arc<str>,
+    inputs: Arc<Inputs>,
+    sinks: Vec<SinkQueue>,
+    control_hz: f64,
+    tick: u64,
+    paused: bool,
+    last_reference: Option<Arc<MotionFrame>>,
+    stale_logged: bool,
+    falls: u64,
+    fallen_ticks: u32,
+    late_ticks: u64,
+    shutdown_requested: bool,
+}
+
+impl RtLoop {
+    pub fn new(
+        twin: Twin,
+        controllers: Vec<Box<dyn Controller>>,
+        builtin: BuiltinProgram,
+        source: &str,
+        inputs: Arc<Inputs>,
+        sinks: Vec<SinkQueue>,
+    ) -> anyhow::Result<Self> {
+        anyhow::ensure!(!controllers.is_empty(), "the loop needs at least one controller");
+        let control_hz = twin.config().control_hz();
+        let controller_name: Arc<str> = controllers[0].name().into();
+        let mut lp = Self {
+            twin,
+            controllers,
+            active_controller: 0,
+            builtin,
+            active_source: source.into(),
+            controller_name,
+            inputs,
+            sinks,
+            control_hz,
+            tick: 0,
+            paused: false,
+            last_reference: None,
+            stale_logged: false,
+            falls: 0,
+            fallen_ticks: 0,
+            late_ticks: 0,
+            shutdown_requested: false,
+        };
+        let gains = lp.controllers[0].gains();
+        lp.twin.set_gains(gains);
+        Ok(lp)
+    }
+
+    pub fn control_hz(&self) -> f64 {
+        self.control_hz
+    }
+
+    pub fn controller_names(&self) -> Vec<String> {
+        self.controllers.iter().map(|c| c.name().to_owned()).collect()
+    }
+
+    pub fn active_source(&self) -> &str {
+        &self.active_source
+    }
+
+    pub fn twin(&self) -> &Twin {
+        &self.twin
+    }
+
+    /// Runs until `stop` is set, a `Shutdown` control arrives, or `max_ticks` ticks ran.
+    pub fn run(&mut self, clock: &mut dyn Clock, stop: &AtomicBool, max_ticks: Option<u64>) -> LoopSummary {
+        let period = 1.0 / self.control_hz;
+        let start_tick = self.tick;
+        while !stop.load(Ordering::Relaxed) && !self.shutdown_requested {
+            if max_ticks.is_some_and(|m| self.tick - start_tick >= m) {
+                break;
+            }
+            let deadline = (self.tick - start_tick) as f64 * period;
+            if clock.now_secs() > deadline + period {
+                self.late_ticks += 1;
+            }
+            clock.wait_until(deadline);
+            self.step_once();
+        }
+        LoopSummary {
+            ticks: self.tick,
+            sim_time_secs: self.tick as f64 * period,
+            falls: self.falls,
+            rejected_msgs: self.inputs.rejected(),
+            late_ticks: self.late_ticks,
+        }
+    }
+
+    fn apply_control(&mut self, c: &Control) -> bool {
+        match &c.command {
+            ControlCommand::Pause => self.paused = true,
+            ControlCommand::Resume => self.paused = false,
+            ControlCommand::Reset => self.reset_twin(),
+            ControlCommand::SelectSource { name } => {
+                self.active_source = name.as_str().into();
+                self.last_reference = None;
+                self.stale_logged = false;
+            }
+            ControlCommand::SelectPolicy { name } => {
+                let idx = if name.is_empty() { Some(0) } else { self.controllers.iter().position(|k| k.name() == name) };
+                match idx {
+                    Some(i) => self.activate_controller(i),
+                    None => {
+                        tracing::warn!(sender = c.sender, "unknown controller `{name}`: request ignored");
+                        return false;
+                    }
+                }
+            }
+            ControlCommand::Shutdown => self.shutdown_requested = true,
+        }
+        true
+    }
+
+    fn activate_controller(&mut self, i: usize) {
+        self.active_controller = i;
+        self.controllers[i].reset();
+        self.controller_name = self.controllers[i].name().into();
+        let gains = self.controllers[i].gains();
+        self.twin.set_gains(gains);
+    }
+
+    fn reset_twin(&mut self) {
+        if let Err(e) = self.twin.reset() {
+            // The twin was built from the same model and config before; a failure here is a bug.
+            tracing::error!("twin reset failed, keeping the current state: {e}");
+        }
+        let i = self.active_controller;
+        self.activate_controller(i);
+    }
+
+    /// One tick: controls, reference, controller, physics, record.
+    pub fn step_once(&mut self) {
+        let t0 = Instant::now();
+        let mut controls = Vec::new();
+        let mut info_changed = self.tick == 0;
+        while let Ok(c) = self.inputs.control_rx.try_recv() {
+            info_changed |= self.apply_control(&c);
+            controls.push(c);
+        }
+        let sim_time = self.tick as f64 / self.control_hz;
+
+        // The reference: the built-in program on the loop's own clock, or a bus source's latest.
+        let mut stale = false;
+        if &*self.active_source == BUILTIN_SOURCE {
+            self.last_reference = Some(Arc::new(self.builtin.frame(BUILTIN_SOURCE, self.tick, sim_time)));
+        } else {
+            match self.inputs.latest(&self.active_source) {
+                Some((frame, at)) => {
+                    stale = at.elapsed().as_secs_f64() > STALE_AFTER_SECS;
+                    self.last_reference = Some(frame);
+                }
+                None => stale = true,
+            }
+            if stale && !self.stale_logged {
+                tracing::warn!(source = &*self.active_source, "source is silent: holding its last frame");
+                self.stale_logged = true;
+            } else if !stale {
+                self.stale_logged = false;
+            }
+        }
+
+        let sensors_before = self.twin.sensors();
+        let velocity_cmd = *self.inputs.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner());
+        let input = ControlInput { sensors: &sensors_before, reference: self.last_reference.as_deref(), velocity_cmd };
+        let targets = self.controllers[self.active_controller].act(&input);
+        if !self.paused {
+            self.twin.step(&targets);
+        }
+        let sensors = self.twin.sensors();
+
+        // A fall: count it, and after a second on the ground put the twin back up.
+        if sensors.fallen {
+            if self.fallen_ticks == 0 {
+                self.falls += 1;
+                tracing::warn!(tick = self.tick, "the twin fell");
+            }
+            self.fallen_ticks += 1;
+            if f64::from(self.fallen_ticks) >= self.control_hz {
+                self.reset_twin();
+                self.fallen_ticks = 0;
+            }
+        } else {
+            self.fallen_ticks = 0;
+        }
+
+        let record = Arc::new(TickRecord {
+            tick: self.tick,
+            sim_time_secs: sim_time,
+            sensors,
+            targets_rad: targets,
+            reference: self.last_reference.clone(),
+            reference_stale: stale,
+            source: Arc::clone(&self.active_source),
+            controller: Arc::clone(&self.controller_name),
+            paused: self.paused,
+            rejected_msgs: self.inputs.rejected(),
+            compute_us: t0.elapsed().as_secs_f64() * 1e6,
+            controls,
+            info_changed,
+        });
+        for s in &self.sinks {
+            s.push(&record);
+        }
+        self.tick += 1;
+    }
+}

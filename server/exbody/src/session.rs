@@ -1,0 +1,173 @@
+//! `exbody serve`: wires the twin, the loop, the bus and the viewer for one session.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use exbody_motion::BuiltinProgram;
+use exbody_schema::keys::Keys;
+use exbody_twin::{Controller, ReferencePd, Twin, TwinConfig};
+
+use crate::assets;
+use crate::bus::{self, SessionMeta};
+use crate::cli::ZenohArgs;
+use crate::rt::{BUILTIN_SOURCE, Inputs, RealClock, RtLoop, SimClock, SinkQueue};
+use crate::viewer::{self, ViewerOptions};
+
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// Twin config (TOML). Default: the shipped server/config/g1_twin.toml.
+    #[arg(long)]
+    pub twin_config: Option<PathBuf>,
+    /// The G1 URDF (default: found in the project's venv, installed by setup).
+    #[arg(long)]
+    pub g1_urdf: Option<PathBuf>,
+    /// Initial motion source: `builtin` (in-process) or the name of a bus source.
+    #[arg(long, default_value = BUILTIN_SOURCE)]
+    pub source: String,
+    /// Port of the browser viewer (HTTP).
+    #[arg(long, default_value_t = 9090)]
+    pub web_port: u16,
+    /// Port of the rerun gRPC stream the viewer reads.
+    #[arg(long, default_value_t = 9876)]
+    pub grpc_port: u16,
+    /// No browser viewer: only the .rrd recording.
+    #[arg(long)]
+    pub no_viewer: bool,
+    /// Folder for session recordings.
+    #[arg(long, default_value = "recordings")]
+    pub recordings_dir: PathBuf,
+    /// Stop after this much simulated time (default: run until Ctrl-C).
+    #[arg(long)]
+    pub duration_secs: Option<f64>,
+    /// Run as fast as possible instead of in real time (headless work).
+    #[arg(long)]
+    pub fast: bool,
+}
+
+fn session_id() -> String {
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    let secs = now.as_secs() as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (proleptic Gregorian).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}-{:04x}",
+        rem / 3600,
+        (rem / 60) % 60,
+        rem % 60,
+        now.subsec_nanos() >> 16 & 0xffff
+    )
+}
+
+pub fn load_twin_config(path: Option<&std::path::Path>) -> Result<TwinConfig> {
+    let text = match path {
+        Some(p) => assets::read_text(p)?,
+        None => exbody_twin::DEFAULT_CONFIG_TOML.to_owned(),
+    };
+    TwinConfig::from_toml(&text).map_err(Into::into)
+}
+
+pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
+    let config = load_twin_config(args.twin_config.as_deref())?;
+    let urdf_path = assets::find_g1_urdf(args.g1_urdf.as_deref())?;
+    let urdf_text = assets::read_text(&urdf_path)?;
+    let model = Arc::new(exbody_twin::prepare_model(&urdf_text, &config)?);
+    let mesh_dir = urdf_path.parent().map(PathBuf::from).unwrap_or_default();
+    tracing::info!(urdf = %urdf_path.display(), bodies = model.bodies.len(), mass_kg = model.mass_kg, "G1 model ready");
+
+    let control_hz = config.control_hz();
+    let physics_hz = 1.0 / config.sim.dt_secs;
+    let twin = Twin::new(Arc::clone(&model), config.clone())?;
+    let controllers: Vec<Box<dyn Controller>> =
+        vec![Box::new(ReferencePd::new(config.reference_gains(), config.default_pose()))];
+    let builtin = BuiltinProgram::embedded(config.default_pose(), config.sim.spawn_height_m)?;
+
+    let keys = Keys::new(z.prefix.clone());
+    let zsession = bus::open_session(z.to_config()?)?;
+    let inputs = Arc::new(Inputs::default());
+    let _subs = bus::subscribe(&zsession, &keys, &inputs)?;
+
+    let id = session_id();
+    let rrd_path = args.recordings_dir.join(format!("{id}.rrd"));
+    let viewer_opts = (!args.no_viewer).then(|| ViewerOptions { web_port: args.web_port, grpc_port: args.grpc_port });
+    let viewer = viewer::open(&id, &rrd_path, viewer_opts.as_ref())?;
+    viewer::log_static_scene(&viewer.rec, &model, &mesh_dir)?;
+
+    let meta = SessionMeta {
+        session_id: id.clone(),
+        started_unix_secs: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs_f64())
+            .unwrap_or_default(),
+        controllers: controllers.iter().map(|c| c.name().to_owned()).collect(),
+        control_hz,
+        physics_hz,
+        recording_path: Some(rrd_path.display().to_string()),
+        viewer_url: viewer.url.clone(),
+    };
+    let rerun_q = SinkQueue::new("rerun", 256);
+    let zenoh_q = SinkQueue::new("zenoh", 64);
+    let logger = viewer::spawn_logger(viewer.rec.clone(), Arc::clone(&model), rerun_q.receiver())?;
+    let publisher = bus::spawn_publisher(zsession.clone(), keys.clone(), meta, Arc::clone(&inputs), zenoh_q.receiver())?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed)).context("installing the Ctrl-C handler")?;
+    }
+    let mut rt = RtLoop::new(twin, controllers, builtin, &args.source, Arc::clone(&inputs), vec![rerun_q.clone(), zenoh_q.clone()])?;
+    println!("exbody session {id}");
+    println!("  zenoh prefix  : {}/ (motion in: {}, state out: {})", keys.prefix, keys.motion_all(), keys.twin_state());
+    println!("  recording     : {}", rrd_path.display());
+    if let Some(url) = &viewer.url {
+        println!("  browser viewer: {url}");
+    }
+    println!("  Ctrl-C to stop");
+
+    let max_ticks = args.duration_secs.map(|s| (s * control_hz).round() as u64);
+    let summary = if args.fast {
+        rt.run(&mut SimClock::default(), &stop, max_ticks)
+    } else {
+        rt.run(&mut RealClock::new(), &stop, max_ticks)
+    };
+    let dropped = (rerun_q.dropped(), zenoh_q.dropped());
+    drop(rt);
+    drop((rerun_q, zenoh_q));
+    if publisher.join().is_err() {
+        tracing::error!("the zenoh publisher thread panicked");
+    }
+    if logger.join().is_err() {
+        tracing::error!("the rerun logger thread panicked");
+    }
+    drop(viewer);
+    if let Err(e) = zsession.close().wait_close() {
+        tracing::debug!("closing zenoh: {e}");
+    }
+    println!(
+        "session {id} ended: {} ticks ({:.1} s), {} falls, {} rejected messages, {} late ticks, dropped records rerun/zenoh {}/{}",
+        summary.ticks, summary.sim_time_secs, summary.falls, summary.rejected_msgs, summary.late_ticks, dropped.0, dropped.1
+    );
+    println!("recording written: {}", rrd_path.display());
+    Ok(())
+}
+
+trait WaitClose {
+    fn wait_close(self) -> zenoh::Result<()>;
+}
+
+impl<T: zenoh::Wait<To = zenoh::Result<()>>> WaitClose for T {
+    fn wait_close(self) -> zenoh::Result<()> {
+        self.wait()
+    }
+}

@@ -1,0 +1,193 @@
+//! Integration tests of the server crate (one test binary): the loop under bad input, and the
+//! zenoh round trip of every message type across two processes (Rust ↔ Python).
+
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use exbody::rt::{Inputs, RtLoop, SimClock, SinkQueue};
+use exbody_motion::BuiltinProgram;
+use exbody_schema::{
+    Control, ControlCommand, MotionFrame, SessionInfo, TwinState, VelocityCommand, decode, encode, samples,
+};
+use exbody_twin::{Controller, ReferencePd, Twin, TwinConfig};
+use zenoh::Wait;
+
+fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn python() -> PathBuf {
+    std::env::var("EXBODY_PYTHON").map(PathBuf::from).unwrap_or_else(|_| repo_root().join(".venv/bin/python"))
+}
+
+fn make_loop(inputs: Arc<Inputs>, sinks: Vec<SinkQueue>) -> RtLoop {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let urdf = exbody::assets::find_g1_urdf(None).expect("G1 URDF (run ./dev setup)");
+    let text = std::fs::read_to_string(urdf).expect("read urdf");
+    let model = Arc::new(exbody_twin::prepare_model(&text, &cfg).expect("model"));
+    let twin = Twin::new(model, cfg.clone()).expect("twin");
+    let controllers: Vec<Box<dyn Controller>> =
+        vec![Box::new(ReferencePd::new(cfg.reference_gains(), cfg.default_pose()))];
+    let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+    RtLoop::new(twin, controllers, builtin, "builtin", inputs, sinks).expect("loop")
+}
+
+#[test]
+fn loop_counts_bad_payloads_and_keeps_running() {
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("test", 1000);
+    let rx = sink.receiver();
+    let mut lp = make_loop(Arc::clone(&inputs), vec![sink]);
+
+    let good = samples::motion_frame();
+    let mut nan = good.clone();
+    nan.joint_pos_rad[3] = f64::NAN;
+    let mut short = good.clone();
+    short.joint_pos_rad.pop();
+    let key = "exbody/motion/test";
+    inputs.offer_motion(key, b"\xff\x00garbage");
+    inputs.offer_motion(key, &encode(&nan));
+    inputs.offer_motion(key, &encode(&short));
+    inputs.offer_motion(key, &encode(&good)[..20]);
+    inputs.offer_control("exbody/control", b"not cbor");
+    inputs.offer_velocity("exbody/cmd_vel/x", &encode(&VelocityCommand { vx_mps: f64::NAN, ..samples::velocity_command() }));
+    assert_eq!(inputs.rejected(), 6);
+
+    let stop = AtomicBool::new(false);
+    lp.run(&mut SimClock::default(), &stop, Some(25));
+    // A good frame from a bus source, then switch to it.
+    inputs.offer_motion("exbody/motion/builtin", &encode(&good));
+    inputs.push_control(Control { sender: "t".into(), seq: 0, command: ControlCommand::SelectSource { name: "builtin".into() } });
+    let mut other = good.clone();
+    other.source = "cam".into();
+    inputs.offer_motion("exbody/motion/cam", &encode(&other));
+    inputs.push_control(Control { sender: "t".into(), seq: 1, command: ControlCommand::SelectSource { name: "cam".into() } });
+    inputs.push_control(Control { sender: "t".into(), seq: 2, command: ControlCommand::SelectPolicy { name: "no_such".into() } });
+    let summary = lp.run(&mut SimClock::default(), &stop, Some(25));
+    assert_eq!(summary.ticks, 50);
+    assert_eq!(summary.rejected_msgs, 6);
+
+    let records: Vec<_> = rx.try_iter().collect();
+    assert_eq!(records.len(), 50, "one record per tick");
+    let last = records.last().expect("records");
+    assert_eq!(&*last.source, "cam");
+    assert_eq!(last.reference.as_deref(), Some(&other));
+    assert_eq!(&*last.controller, "reference_pd", "unknown policy request ignored");
+    assert!(records[25].controls.len() == 3 && records[25].info_changed);
+    assert!(records.iter().all(|r| r.sensors.joint_pos_rad.iter().all(|q| q.is_finite())));
+    assert_eq!(records[10].rejected_msgs, 6);
+}
+
+#[test]
+fn full_sink_drops_oldest_and_counts() {
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("slow", 4);
+    let rx = sink.receiver();
+    let mut lp = make_loop(inputs, vec![sink.clone()]);
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(10));
+    let ticks: Vec<u64> = rx.try_iter().map(|r| r.tick).collect();
+    assert_eq!(ticks, vec![6, 7, 8, 9], "the newest records survive");
+    assert_eq!(sink.dropped(), 6);
+}
+
+#[test]
+fn paused_twin_holds_still() {
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("t", 100);
+    let rx = sink.receiver();
+    let mut lp = make_loop(Arc::clone(&inputs), vec![sink]);
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(5));
+    inputs.push_control(Control { sender: "t".into(), seq: 0, command: ControlCommand::Pause });
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(5));
+    let recs: Vec<_> = rx.try_iter().collect();
+    assert!(recs[5].paused);
+    assert_eq!(recs[5].sensors.joint_pos_rad, recs[9].sensors.joint_pos_rad);
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("free port")
+}
+
+/// Every message type: Rust encodes → Python (another process) decodes strictly and re-encodes
+/// → Rust decodes and compares. A NaN payload comes back as a Python-side error.
+#[test]
+fn zenoh_round_trip_of_every_message_type_with_python() {
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut config = zenoh::Config::default();
+    config.insert_json5("mode", "\"peer\"").expect("mode");
+    config.insert_json5("scouting/multicast/enabled", "false").expect("scouting");
+    config.insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]")).expect("listen");
+    let session = zenoh::open(config).wait().expect("zenoh session");
+    let prefix = format!("rt{}", std::process::id());
+
+    let received: Arc<Mutex<Vec<(String, Vec<u8>)>>> = Arc::default();
+    let ready = Arc::new(AtomicBool::new(false));
+    let r2 = Arc::clone(&received);
+    let _back = session
+        .declare_subscriber(format!("{prefix}/rt/back/*"))
+        .callback(move |s| r2.lock().expect("lock").push((s.key_expr().to_string(), s.payload().to_bytes().to_vec())))
+        .wait()
+        .expect("sub back");
+    let errors: Arc<Mutex<Vec<String>>> = Arc::default();
+    let e2 = Arc::clone(&errors);
+    let _err = session
+        .declare_subscriber(format!("{prefix}/rt/err"))
+        .callback(move |s| e2.lock().expect("lock").push(String::from_utf8_lossy(&s.payload().to_bytes()).into_owned()))
+        .wait()
+        .expect("sub err");
+    let rd = Arc::clone(&ready);
+    let _ready = session
+        .declare_subscriber(format!("{prefix}/rt/ready"))
+        .callback(move |_| rd.store(true, std::sync::atomic::Ordering::SeqCst))
+        .wait()
+        .expect("sub ready");
+
+    let all = samples::all_encoded();
+    let mut child = Command::new(python())
+        .arg(repo_root().join("tests/python/echo_peer.py"))
+        .args(["--connect", &endpoint, "--prefix", &prefix, "--count", &(all.len() + 1).to_string(), "--timeout-secs", "60"])
+        .stdout(Stdio::inherit())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn the Python echo peer (run ./dev setup)");
+
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !ready.load(std::sync::atomic::Ordering::SeqCst) {
+        assert!(Instant::now() < deadline, "python peer never became ready");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    for (kind, bytes) in &all {
+        session.put(format!("{prefix}/rt/out/{kind}"), bytes.clone()).wait().expect("put");
+    }
+    let mut nan = samples::motion_frame();
+    nan.joint_pos_rad[7] = f64::NAN;
+    session.put(format!("{prefix}/rt/out/motion_frame"), encode(&nan)).wait().expect("put nan");
+
+    while received.lock().expect("lock").len() < all.len() || errors.lock().expect("lock").is_empty() {
+        assert!(Instant::now() < deadline, "timed out: {} of {} echoes", received.lock().expect("lock").len(), all.len());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let status = child.wait().expect("python peer exit");
+    assert!(status.success(), "python peer failed: {status}");
+
+    let got = received.lock().expect("lock").clone();
+    assert_eq!(got.len(), all.len());
+    let controls: Vec<Control> = got.iter().filter(|(k, _)| k.ends_with("/control")).map(|(_, b)| decode(b).expect("control")).collect();
+    assert_eq!(controls, samples::controls());
+    for (key, bytes) in &got {
+        match key.rsplit('/').next().unwrap_or_default() {
+            "motion_frame" => assert_eq!(decode::<MotionFrame>(bytes).expect("mf"), samples::motion_frame()),
+            "velocity_command" => assert_eq!(decode::<VelocityCommand>(bytes).expect("vc"), samples::velocity_command()),
+            "twin_state" => assert_eq!(decode::<TwinState>(bytes).expect("ts"), samples::twin_state()),
+            "session_info" => assert_eq!(decode::<SessionInfo>(bytes).expect("si"), samples::session_info()),
+            "control" => {}
+            other => panic!("unexpected kind {other}"),
+        }
+    }
+    let errs = errors.lock().expect("lock").clone();
+    assert!(errs.iter().any(|e| e.contains("joint_pos_rad") && e.contains('7')), "python names the NaN: {errs:?}");
+}

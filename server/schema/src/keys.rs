@@ -1,0 +1,59 @@
+//! Zenoh key expressions, all under one configurable prefix (default `exbody`).
+//!
+//! | key | direction | message |
+//! |---|---|---|
+//! | `<prefix>/motion/<source>` | source → server | [`crate::MotionFrame`] |
+//! | `<prefix>/cmd_vel/<source>` | source → server | [`crate::VelocityCommand`] |
+//! | `<prefix>/control` | viewer → server | [`crate::Control`] |
+//! | `<prefix>/twin/state` | server → viewer | [`crate::TwinState`], every tick |
+//! | `<prefix>/session/info` | server → viewer | [`crate::SessionInfo`], on change and at 1 Hz; also answered as a query |
+
+/// Default key prefix.
+pub const DEFAULT_PREFIX: &str = "exbody";
+
+/// The key expressions of one server, derived from its prefix.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    pub prefix: String,
+}
+
+impl Keys {
+    pub fn new(prefix: impl Into<String>) -> Self {
+        Self { prefix: prefix.into().trim_end_matches('/').to_owned() }
+    }
+    /// Motion frames from the named source.
+    pub fn motion(&self, source: &str) -> String {
+        format!("{}/motion/{source}", self.prefix)
+    }
+    /// Subscription to the motion frames of every source.
+    pub fn motion_all(&self) -> String {
+        format!("{}/motion/*", self.prefix)
+    }
+    pub fn cmd_vel(&self, source: &str) -> String {
+        format!("{}/cmd_vel/{source}", self.prefix)
+    }
+    pub fn cmd_vel_all(&self) -> String {
+        format!("{}/cmd_vel/*", self.prefix)
+    }
+    pub fn control(&self) -> String {
+        format!("{}/control", self.prefix)
+    }
+    pub fn twin_state(&self) -> String {
+        format!("{}/twin/state", self.prefix)
+    }
+    pub fn session_info(&self) -> String {
+        format!("{}/session/info", self.prefix)
+    }
+    /// The source name from a motion or cmd_vel key (`<prefix>/motion/<source>`).
+    pub fn source_of<'a>(&self, key: &'a str) -> Option<&'a str> {
+        let rest = key.strip_prefix(self.prefix.as_str())?.strip_prefix('/')?;
+        let (_, source) = rest.split_once('/')?;
+        (!source.is_empty() && !source.contains('/')).then_some(source)
+    }
+}
+
+impl Default for Keys {
+    fn default() -> Self {
+        Self::new(DEFAULT_PREFIX)
+    }
+}

@@ -1,0 +1,98 @@
+//! One filled-in example of every message type, for tests and docs on both sides of the wire.
+
+use crate::{
+    ACTION_DIM, Control, ControlCommand, EXBODY2_JOINTS, MotionFrame, NUM_KEY_BODIES, SessionInfo,
+    TwinState, VelocityCommand,
+};
+
+fn ramp(n: usize, scale: f64) -> Vec<f64> {
+    (0..n).map(|i| scale * (i as f64 + 0.5) / n as f64 - 0.5 * scale).collect()
+}
+
+pub fn motion_frame() -> MotionFrame {
+    MotionFrame {
+        source: "builtin".into(),
+        seq: 42,
+        stamp_secs: 0.84,
+        label: Some("idle/gesture".into()),
+        root_pos_m: [0.1, -0.2, 0.79],
+        root_quat_wxyz: [1.0, 0.0, 0.0, 0.0],
+        joint_pos_rad: ramp(ACTION_DIM, 0.6),
+        root_lin_vel_mps: Some([0.3, 0.0, 0.0]),
+        root_ang_vel_radps: Some([0.0, 0.0, 0.1]),
+        keypoints_m: Some(ramp(3 * NUM_KEY_BODIES, 1.2)),
+    }
+}
+
+pub fn velocity_command() -> VelocityCommand {
+    VelocityCommand { source: "joystick".into(), seq: 7, vx_mps: 0.5, vy_mps: -0.1, wz_radps: 0.25 }
+}
+
+pub fn controls() -> Vec<Control> {
+    [
+        ControlCommand::Pause,
+        ControlCommand::Resume,
+        ControlCommand::Reset,
+        ControlCommand::SelectSource { name: "builtin".into() },
+        ControlCommand::SelectPolicy { name: "reference_pd".into() },
+        ControlCommand::Shutdown,
+    ]
+    .into_iter()
+    .enumerate()
+    .map(|(i, command)| Control { sender: "viewer-1".into(), seq: i as u64, command })
+    .collect()
+}
+
+pub fn twin_state() -> TwinState {
+    TwinState {
+        tick: 1234,
+        sim_time_secs: 24.68,
+        base_pos_m: [0.01, 0.02, 0.78],
+        base_quat_wxyz: [0.0, 0.0, 0.0, 1.0],
+        base_lin_vel_mps: [0.1, 0.0, -0.01],
+        base_ang_vel_radps: [0.0, 0.02, 0.0],
+        joint_pos_rad: ramp(ACTION_DIM, 0.5),
+        joint_vel_radps: ramp(ACTION_DIM, 2.0),
+        joint_torque_nm: ramp(ACTION_DIM, 40.0),
+        joint_target_rad: ramp(ACTION_DIM, 0.4),
+        ref_joint_pos_rad: ramp(ACTION_DIM, 0.45),
+        foot_contact: [true, false],
+        source: "builtin".into(),
+        controller: "reference_pd".into(),
+        label: None,
+        paused: false,
+        fallen: false,
+        rejected_msgs: 3,
+    }
+}
+
+pub fn session_info() -> SessionInfo {
+    SessionInfo {
+        session_id: "20261212-154600-abcd".into(),
+        started_unix_secs: 1_797_090_360.5,
+        schema_version: crate::SCHEMA_VERSION,
+        joint_names: EXBODY2_JOINTS.iter().map(|s| (*s).to_owned()).collect(),
+        sources: vec!["builtin".into(), "cam0".into()],
+        controllers: vec!["reference_pd".into()],
+        active_source: "builtin".into(),
+        active_controller: "reference_pd".into(),
+        paused: false,
+        control_hz: 50.0,
+        physics_hz: 500.0,
+        recording_path: Some("recordings/20261212-154600-abcd.rrd".into()),
+        viewer_url: None,
+    }
+}
+
+/// `(kind, encoded payload)` for every sample message, in a fixed order.
+pub fn all_encoded() -> Vec<(&'static str, Vec<u8>)> {
+    use crate::{Message, encode};
+    let mut out = vec![
+        (MotionFrame::KIND, encode(&motion_frame())),
+        (VelocityCommand::KIND, encode(&velocity_command())),
+    ];
+    out.extend(controls().iter().map(|c| (Control::KIND, encode(c))));
+    out.push((TwinState::KIND, encode(&twin_state())));
+    out.push((SessionInfo::KIND, encode(&session_info())));
+    out
+}

@@ -1,0 +1,85 @@
+//! Messages from the server to viewers and recorders.
+
+use serde::{Deserialize, Serialize};
+
+use crate::{ACTION_DIM, Message, SchemaError, check_quat, check_values};
+
+/// The twin's state after one control tick (50 Hz).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TwinState {
+    pub tick: u64,
+    pub sim_time_secs: f64,
+    pub base_pos_m: [f64; 3],
+    pub base_quat_wxyz: [f64; 4],
+    /// Base linear velocity in the world frame (privileged).
+    pub base_lin_vel_mps: [f64; 3],
+    /// Base angular velocity in the base frame (IMU).
+    pub base_ang_vel_radps: [f64; 3],
+    pub joint_pos_rad: Vec<f64>,
+    pub joint_vel_radps: Vec<f64>,
+    /// Mean applied torque over the tick.
+    pub joint_torque_nm: Vec<f64>,
+    /// PD targets the controller asked for.
+    pub joint_target_rad: Vec<f64>,
+    /// The reference frame's joint positions (what the source asked for).
+    pub ref_joint_pos_rad: Vec<f64>,
+    /// Left, right foot in contact with the ground.
+    pub foot_contact: [bool; 2],
+    pub source: String,
+    pub controller: String,
+    pub label: Option<String>,
+    pub paused: bool,
+    pub fallen: bool,
+    /// Payloads refused by the schema so far in this session.
+    pub rejected_msgs: u64,
+}
+
+impl Message for TwinState {
+    const KIND: &'static str = "twin_state";
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        check_values("base_pos_m", &self.base_pos_m, None)?;
+        check_quat("base_quat_wxyz", &self.base_quat_wxyz)?;
+        check_values("base_lin_vel_mps", &self.base_lin_vel_mps, None)?;
+        check_values("base_ang_vel_radps", &self.base_ang_vel_radps, None)?;
+        check_values("joint_pos_rad", &self.joint_pos_rad, Some(ACTION_DIM))?;
+        check_values("joint_vel_radps", &self.joint_vel_radps, Some(ACTION_DIM))?;
+        check_values("joint_torque_nm", &self.joint_torque_nm, Some(ACTION_DIM))?;
+        check_values("joint_target_rad", &self.joint_target_rad, Some(ACTION_DIM))?;
+        check_values("ref_joint_pos_rad", &self.ref_joint_pos_rad, Some(ACTION_DIM))?;
+        Ok(())
+    }
+}
+
+/// Session metadata: published when it changes and at 1 Hz, answered on query.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SessionInfo {
+    pub session_id: String,
+    pub started_unix_secs: f64,
+    pub schema_version: u16,
+    pub joint_names: Vec<String>,
+    pub sources: Vec<String>,
+    pub controllers: Vec<String>,
+    pub active_source: String,
+    pub active_controller: String,
+    pub paused: bool,
+    pub control_hz: f64,
+    pub physics_hz: f64,
+    pub recording_path: Option<String>,
+    pub viewer_url: Option<String>,
+}
+
+impl Message for SessionInfo {
+    const KIND: &'static str = "session_info";
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        if self.joint_names.len() != ACTION_DIM {
+            return Err(SchemaError::WrongLength {
+                field: "joint_names",
+                expected: ACTION_DIM,
+                got: self.joint_names.len(),
+            });
+        }
+        check_values("rates", &[self.control_hz, self.physics_hz], None)
+    }
+}

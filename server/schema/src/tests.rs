@@ -1,0 +1,136 @@
+use super::*;
+
+fn reencode_body(payload: &[u8], edit: impl FnOnce(&mut ciborium::Value)) -> Vec<u8> {
+    let (v, kind, mut body): (u64, String, ciborium::Value) =
+        ciborium::from_reader(payload).expect("sample decodes");
+    edit(&mut body);
+    let mut out = Vec::new();
+    ciborium::into_writer(&(v, kind, body), &mut out).expect("encode");
+    out
+}
+
+fn set_field(body: &mut ciborium::Value, name: &str, value: ciborium::Value) {
+    let map = body.as_map_mut().expect("body is a map");
+    let slot = map
+        .iter_mut()
+        .find(|(k, _)| k.as_text() == Some(name))
+        .unwrap_or_else(|| panic!("field {name}"));
+    slot.1 = value;
+}
+
+#[test]
+fn every_sample_round_trips() {
+    let m = samples::motion_frame();
+    assert_eq!(decode::<MotionFrame>(&encode(&m)), Ok(m));
+    let v = samples::velocity_command();
+    assert_eq!(decode::<VelocityCommand>(&encode(&v)), Ok(v));
+    for c in samples::controls() {
+        assert_eq!(decode::<Control>(&encode(&c)), Ok(c));
+    }
+    let t = samples::twin_state();
+    assert_eq!(decode::<TwinState>(&encode(&t)), Ok(t));
+    let s = samples::session_info();
+    assert_eq!(decode::<SessionInfo>(&encode(&s)), Ok(s));
+    for (kind, bytes) in samples::all_encoded() {
+        assert_eq!(peek_kind(&bytes).as_deref(), Ok(kind));
+    }
+}
+
+#[test]
+fn nan_joint_is_rejected_with_its_index() {
+    let mut m = samples::motion_frame();
+    m.joint_pos_rad[5] = f64::NAN;
+    match decode::<MotionFrame>(&encode(&m)) {
+        Err(SchemaError::BadValue { field: "joint_pos_rad", index: 5, .. }) => {}
+        other => panic!("expected BadValue, got {other:?}"),
+    }
+    let mut m = samples::motion_frame();
+    m.root_pos_m[2] = f64::INFINITY;
+    assert!(matches!(decode::<MotionFrame>(&encode(&m)), Err(SchemaError::BadValue { .. })));
+}
+
+#[test]
+fn wrong_joint_count_is_rejected() {
+    let mut m = samples::motion_frame();
+    m.joint_pos_rad.truncate(22);
+    assert_eq!(
+        decode::<MotionFrame>(&encode(&m)),
+        Err(SchemaError::WrongLength { field: "joint_pos_rad", expected: 23, got: 22 })
+    );
+    let mut m = samples::motion_frame();
+    m.keypoints_m = Some(vec![0.0; 35]);
+    assert!(matches!(decode::<MotionFrame>(&encode(&m)), Err(SchemaError::WrongLength { .. })));
+    let mut t = samples::twin_state();
+    t.joint_vel_radps.push(0.0);
+    assert!(matches!(decode::<TwinState>(&encode(&t)), Err(SchemaError::WrongLength { .. })));
+}
+
+#[test]
+fn bad_quaternion_is_rejected() {
+    let mut m = samples::motion_frame();
+    m.root_quat_wxyz = [0.0; 4];
+    assert!(matches!(decode::<MotionFrame>(&encode(&m)), Err(SchemaError::Invalid { .. })));
+}
+
+#[test]
+fn malformed_payloads_are_errors_not_panics() {
+    let good = encode(&samples::motion_frame());
+    // Truncation at every length.
+    for n in 0..good.len() {
+        assert!(decode::<MotionFrame>(&good[..n]).is_err(), "truncated at {n}");
+    }
+    // Garbage.
+    assert!(matches!(decode::<MotionFrame>(b"hello"), Err(SchemaError::Malformed { .. })));
+    // A field of the wrong type.
+    let bad = reencode_body(&good, |b| set_field(b, "seq", ciborium::Value::Text("x".into())));
+    assert!(matches!(decode::<MotionFrame>(&bad), Err(SchemaError::Malformed { .. })));
+    // A string where the joint array belongs.
+    let bad =
+        reencode_body(&good, |b| set_field(b, "joint_pos_rad", ciborium::Value::Text("q".into())));
+    assert!(matches!(decode::<MotionFrame>(&bad), Err(SchemaError::Malformed { .. })));
+}
+
+#[test]
+fn version_and_kind_are_checked() {
+    let m = samples::motion_frame();
+    let mut out = Vec::new();
+    ciborium::into_writer(&(2u16, MotionFrame::KIND, &m), &mut out).expect("encode");
+    assert_eq!(decode::<MotionFrame>(&out), Err(SchemaError::Version { got: 2 }));
+    let mut out = Vec::new();
+    ciborium::into_writer(&(SCHEMA_VERSION, "teleport", &m), &mut out).expect("encode");
+    assert_eq!(decode::<MotionFrame>(&out), Err(SchemaError::UnknownKind("teleport".into())));
+    assert!(matches!(
+        decode::<TwinState>(&encode(&m)),
+        Err(SchemaError::WrongKind { expected: "twin_state", .. })
+    ));
+}
+
+#[test]
+fn control_wire_form_is_tagged_by_op() {
+    let c = Control {
+        sender: "v".into(),
+        seq: 1,
+        command: ControlCommand::SelectPolicy { name: "p".into() },
+    };
+    let (_, _, body): (u64, String, ciborium::Value) =
+        ciborium::from_reader(encode(&c).as_slice()).expect("decode");
+    let command = body
+        .as_map()
+        .and_then(|m| m.iter().find(|(k, _)| k.as_text() == Some("command")))
+        .map(|(_, v)| v.clone())
+        .expect("command field");
+    let op = command
+        .as_map()
+        .and_then(|m| m.iter().find(|(k, _)| k.as_text() == Some("op")))
+        .and_then(|(_, v)| v.as_text().map(str::to_owned));
+    assert_eq!(op.as_deref(), Some("select_policy"));
+}
+
+#[test]
+fn keys_parse_their_source() {
+    let k = keys::Keys::new("exbody/");
+    assert_eq!(k.motion("cam0"), "exbody/motion/cam0");
+    assert_eq!(k.source_of("exbody/motion/cam0"), Some("cam0"));
+    assert_eq!(k.source_of("exbody/motion/a/b"), None);
+    assert_eq!(k.source_of("other/motion/cam0"), None);
+}

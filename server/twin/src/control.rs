@@ -1,0 +1,62 @@
+//! Controllers: what turns a reference and the sensors into PD targets, once per tick.
+//! The learned policies implement the same trait (policy runtime, later).
+
+use exbody_schema::{ACTION_DIM, MotionFrame};
+
+use crate::config::Gains;
+use crate::twin::Sensors;
+
+/// What a controller sees each tick.
+pub struct ControlInput<'a> {
+    pub sensors: &'a Sensors,
+    /// The latest reference frame (already validated), if any source has spoken.
+    pub reference: Option<&'a MotionFrame>,
+    /// Base velocity command (vx, vy, wz) in the heading frame.
+    pub velocity_cmd: [f64; 3],
+}
+
+/// A controller: called at the control rate, never blocks, cannot fail (a controller that
+/// cannot act returns the default pose).
+pub trait Controller: Send {
+    fn name(&self) -> &str;
+    /// PD gains the twin should use while this controller is active.
+    fn gains(&self) -> Gains;
+    /// PD targets (rad, ExBody2 order).
+    fn act(&mut self, input: &ControlInput<'_>) -> [f64; ACTION_DIM];
+    /// Called when the controller becomes active (clear histories).
+    fn reset(&mut self) {}
+}
+
+/// PD straight to the reference joints (default pose without a reference), with the stiffened
+/// reference gains: the stand-in until a balancing policy runs.
+pub struct ReferencePd {
+    gains: Gains,
+    default_pose: [f64; ACTION_DIM],
+}
+
+impl ReferencePd {
+    pub const NAME: &'static str = "reference_pd";
+
+    pub fn new(gains: Gains, default_pose: [f64; ACTION_DIM]) -> Self {
+        Self { gains, default_pose }
+    }
+}
+
+impl Controller for ReferencePd {
+    fn name(&self) -> &str {
+        Self::NAME
+    }
+
+    fn gains(&self) -> Gains {
+        self.gains.clone()
+    }
+
+    fn act(&mut self, input: &ControlInput<'_>) -> [f64; ACTION_DIM] {
+        match input.reference {
+            Some(r) if r.joint_pos_rad.len() == ACTION_DIM => {
+                std::array::from_fn(|i| r.joint_pos_rad[i])
+            }
+            _ => self.default_pose,
+        }
+    }
+}

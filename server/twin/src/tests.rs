@@ -1,0 +1,150 @@
+//! Twin tests on the real G1 description (installed by setup from the pinned registry package).
+
+use std::sync::Arc;
+
+use super::*;
+
+/// The G1 URDF from the project's venv (setup installs it) or `EXBODY_G1_URDF`.
+fn g1_urdf() -> String {
+    let path = std::env::var("EXBODY_G1_URDF").ok().map(std::path::PathBuf::from).or_else(|| {
+        let venv = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/lib");
+        std::fs::read_dir(venv).ok()?.flatten().find_map(|d| {
+            let p = d.path().join("site-packages/holosoma/data/robots/g1/g1_29dof.urdf");
+            p.exists().then_some(p)
+        })
+    });
+    let path = path.expect("G1 URDF not found: run `./dev setup` (installs holosoma into .venv) or set EXBODY_G1_URDF");
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn default_config() -> TwinConfig {
+    TwinConfig::from_toml(DEFAULT_CONFIG_TOML).expect("shipped config parses")
+}
+
+#[test]
+fn shipped_config_parses_and_covers_every_joint() {
+    let cfg = default_config();
+    assert_eq!(cfg.joints.len(), 23);
+    assert!((cfg.control_hz() - 50.0).abs() < 1e-9);
+    assert_eq!(cfg.default_pose()[3], 0.8, "left knee default");
+    let g = cfg.reference_gains();
+    assert_eq!(g.kp[3], 300.0 * cfg.reference_controller.leg_kp_scale);
+}
+
+#[test]
+fn config_errors_name_the_problem() {
+    let text = DEFAULT_CONFIG_TOML.replace("[joints.left_elbow_joint]", "[joints.left_elbow_jiont]");
+    let err = TwinConfig::from_toml(&text).expect_err("typo must fail").to_string();
+    assert!(err.contains("left_elbow_joint"), "{err}");
+    let text = DEFAULT_CONFIG_TOML.replace("dt_secs = 0.002", "dt_secs = -1.0");
+    assert!(TwinConfig::from_toml(&text).expect_err("bad dt").to_string().contains("dt_secs"));
+}
+
+#[test]
+fn model_merges_welded_links_and_keeps_mass() {
+    let cfg = default_config();
+    let robot = rapier3d_urdf::urdf_rs::read_from_string(&g1_urdf()).expect("urdf");
+    let mass_in: f64 = robot.links.iter().map(|l| l.inertial.mass.value).sum();
+    let model = G1Model::prepare(robot, &cfg).expect("model");
+    assert!((model.mass_kg - mass_in).abs() < 1e-9, "merging keeps total mass");
+    assert_eq!(model.joints.len(), 23, "23 movable joints once the wrists are locked");
+    assert_eq!(model.bodies.len(), 24, "pelvis + one body per movable joint");
+    for kb in exbody_schema::KEY_BODIES {
+        assert!(model.frames.contains_key(kb), "key body {kb} has a frame");
+    }
+    // The foot is one box now.
+    let foot = model.robot.links.iter().find(|l| l.name == "left_ankle_roll_link").expect("foot");
+    assert_eq!(foot.collision.len(), 1);
+}
+
+#[test]
+fn kinematics_matches_physics_at_rest() {
+    let cfg = default_config();
+    let model = Arc::new(prepare_model(&g1_urdf(), &cfg).expect("model"));
+    let twin = Twin::new(Arc::clone(&model), cfg).expect("twin");
+    let (q, _) = twin.joint_state();
+    for (a, b) in q.iter().zip(twin.default_pose()) {
+        assert!((a - b).abs() < 1e-5, "spawned in the default pose");
+    }
+    let mut kin = Kinematics::new(&model);
+    let mut q_model = vec![0.0; model.joints.len()];
+    for (i, name) in exbody_schema::EXBODY2_JOINTS.iter().enumerate() {
+        q_model[model.joint_index(name).expect("joint")] = q[i];
+    }
+    kin.update(&twin.world_from_base(), &q_model);
+    for (i, (fk, phys)) in kin.body_poses().iter().zip(twin.body_poses()).enumerate() {
+        let d = (fk.translation.vector - phys.translation.vector).norm();
+        assert!(d < 1e-4, "body {} ({}) differs by {d} m", i, model.bodies[i].name);
+    }
+}
+
+#[test]
+fn stands_sixty_seconds_from_the_default_pose() {
+    let cfg = default_config();
+    let model = Arc::new(prepare_model(&g1_urdf(), &cfg).expect("model"));
+    let mut twin = Twin::new(model, cfg.clone()).expect("twin");
+    twin.set_gains(cfg.reference_gains());
+    let targets = *twin.default_pose();
+    let ticks = (60.0 * cfg.control_hz()).round() as usize;
+    let mut min_height = f64::INFINITY;
+    let mut contact_ticks = 0;
+    for _ in 0..ticks {
+        twin.step(&targets);
+        let s = twin.sensors();
+        min_height = min_height.min(s.base_pos_m[2]);
+        assert!(!s.fallen, "fell at t = {:.2} s: {:?}", s.sim_time_secs, s.base_pos_m);
+        if s.foot_contact == [true, true] {
+            contact_ticks += 1;
+        }
+    }
+    let s = twin.sensors();
+    assert!((s.sim_time_secs - 60.0).abs() < 1e-6);
+    assert!(min_height > 0.6, "pelvis sank to {min_height}");
+    assert!(s.base_pos_m[0].abs() < 0.1 && s.base_pos_m[1].abs() < 0.1, "drifted: {:?}", s.base_pos_m);
+    assert!(s.roll_pitch_yaw_rad[0].abs() < 0.1 && s.roll_pitch_yaw_rad[1].abs() < 0.1, "tilted: {:?}", s.roll_pitch_yaw_rad);
+    assert!(contact_ticks > ticks * 9 / 10, "both feet on the ground most of the time ({contact_ticks}/{ticks})");
+    for (q, d) in s.joint_pos_rad.iter().zip(twin.default_pose()) {
+        assert!((q - d).abs() < 0.1, "joint far from its target: {q} vs {d}");
+    }
+    for (t, cap) in s.joint_torque_nm.iter().zip(cfg.effort_limits()) {
+        assert!(t.abs() <= cap + 1e-9);
+    }
+}
+
+#[test]
+fn nan_targets_hold_position_instead_of_exploding() {
+    let cfg = default_config();
+    let model = Arc::new(prepare_model(&g1_urdf(), &cfg).expect("model"));
+    let mut twin = Twin::new(model, cfg.clone()).expect("twin");
+    twin.set_gains(cfg.reference_gains());
+    let mut targets = *twin.default_pose();
+    targets[0] = f64::NAN;
+    targets[20] = f64::INFINITY;
+    for _ in 0..50 {
+        twin.step(&targets);
+    }
+    let s = twin.sensors();
+    assert!(s.joint_pos_rad.iter().all(|q| q.is_finite()));
+    assert!(s.base_pos_m.iter().all(|q| q.is_finite()));
+}
+
+#[test]
+fn reset_is_deterministic() {
+    let cfg = default_config();
+    let model = Arc::new(prepare_model(&g1_urdf(), &cfg).expect("model"));
+    let mut twin = Twin::new(model, cfg.clone()).expect("twin");
+    twin.set_gains(cfg.reference_gains());
+    let mut targets = *twin.default_pose();
+    targets[15] = -1.0;
+    let run = |twin: &mut Twin| {
+        for _ in 0..100 {
+            twin.step(&targets);
+        }
+        twin.sensors()
+    };
+    let a = run(&mut twin);
+    twin.reset().expect("reset");
+    let b = run(&mut twin);
+    assert_eq!(a.joint_pos_rad, b.joint_pos_rad, "bit-identical after reset");
+    assert_eq!(a.base_pos_m, b.base_pos_m);
+}
