@@ -148,3 +148,4 @@ fn reset_is_deterministic() {
     assert_eq!(a.joint_pos_rad, b.joint_pos_rad, "bit-identical after reset");
     assert_eq!(a.base_pos_m, b.base_pos_m);
 }
+

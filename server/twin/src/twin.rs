@@ -161,7 +161,7 @@ impl Twin {
             }
             actuators.push(Actuator {
                 link_id: link.id,
-                dof: l.assembly_id,
+                dof: l.assembly_id(),
                 parent: jh.link1,
                 child: jh.link2,
                 axis_in_child: l.joint().data.local_frame2.rotation * Vector::X,
@@ -244,7 +244,7 @@ impl Twin {
         }
         mb.apply_displacements(&disp);
         mb.generalized_velocity_mut().fill(0.0);
-        mb.forward_kinematics(&self.world.bodies, false);
+        mb.forward_kinematics(&self.world.bodies, true);
         mb.update_rigid_bodies(&mut self.world.bodies, false);
     }
 
