@@ -27,7 +27,7 @@ pub struct ViewerOptions {
 pub struct Viewer {
     pub rec: rerun::RecordingStream,
     /// Present while the browser viewer is served.
-    _web: Option<rerun::web_viewer::WebViewerServer>,
+    _web: Option<Box<dyn std::any::Any + Send>>,
     pub url: Option<String>,
     pub rrd_path: PathBuf,
 }
@@ -57,7 +57,7 @@ pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>) -
     let grpc_url = format!("rerun+http://127.0.0.1:{}/proxy", v.grpc_port);
     let web = rerun::web_viewer::WebViewerConfig {
         bind_ip: "127.0.0.1".to_owned(),
-        web_port: rerun::web_viewer::WebViewerServerPort(v.web_port),
+        web_port: v.web_port.into(),
         connect_to: vec![grpc_url.clone()],
         open_browser: false,
         ..Default::default()
@@ -65,7 +65,7 @@ pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>) -
     .host_web_viewer()
     .map_err(|e| anyhow::anyhow!("serving the rerun web viewer on port {}: {e}", v.web_port))?;
     let url = format!("http://127.0.0.1:{}/?url={}", v.web_port, urlencode(&grpc_url));
-    Ok(Viewer { rec, _web: Some(web), url: Some(url), rrd_path: rrd_path.to_path_buf() })
+    Ok(Viewer { rec, _web: Some(Box::new(web)), url: Some(url), rrd_path: rrd_path.to_path_buf() })
 }
 
 fn urlencode(s: &str) -> String {
@@ -92,10 +92,11 @@ fn body_path(model: &G1Model, body: usize) -> String {
 
 /// Logs the static scene: ground, the G1's meshes (from the installed description).
 pub fn log_static_scene(rec: &rerun::RecordingStream, model: &G1Model, mesh_dir: &Path) -> Result<()> {
+    send_blueprint(rec)?;
     rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
     rec.log_static(
         "world/ground",
-        &rerun::Boxes3D::from_centers_and_half_sizes([(0.0, 0.0, -0.01)], [(2.5, 2.5, 0.01)])
+        &rerun::Boxes3D::from_centers_and_half_sizes([(0.0, 0.0, -0.01)], [(1.2, 1.2, 0.01)])
             .with_colors([rerun::Color::from_rgb(70, 72, 80)]),
     )?;
     let mut loaded = 0usize;
@@ -126,6 +127,56 @@ pub fn log_static_scene(rec: &rerun::RecordingStream, model: &G1Model, mesh_dir:
         loaded += 1;
     }
     tracing::info!(meshes = loaded, "G1 meshes logged");
+    Ok(())
+}
+
+/// `plots/<group>/<joint>`: legs, waist and arms get a plot tab each.
+fn joint_plot_path(name: &str) -> String {
+    let short = name.trim_end_matches("_joint");
+    let group = if short.starts_with("waist") {
+        "waist"
+    } else if short.contains("shoulder") || short.contains("elbow") {
+        "arms"
+    } else {
+        "legs"
+    };
+    format!("plots/{group}/{short}")
+}
+
+/// The default layout: the 3D twin large, joint plots in tabs, loop health and status.
+pub fn send_blueprint(rec: &rerun::RecordingStream) -> Result<()> {
+    use rerun::blueprint::{
+        Blueprint, BlueprintActivation, BlueprintPanel, Horizontal, SelectionPanel, Spatial3DView, Tabs,
+        TextDocumentView, TimeSeriesView, Vertical, components::PanelState,
+    };
+    let plots = |name: &str, origin: &str| TimeSeriesView::new(name).with_origin(origin).into();
+    let bp = Blueprint::new(
+        Horizontal::new([
+            Spatial3DView::new("G1 twin (orange) and reference (green)").with_origin("/world").into(),
+            Vertical::new([
+                Tabs::new([
+                    plots("legs: target vs actual (rad)", "/plots/legs"),
+                    plots("waist: target vs actual (rad)", "/plots/waist"),
+                    plots("arms: target vs actual (rad)", "/plots/arms"),
+                ])
+                .into(),
+                Tabs::new([
+                    plots("base height (m)", "/plots/base"),
+                    plots("foot contacts", "/plots/contacts"),
+                    plots("loop compute (µs)", "/plots/loop"),
+                ])
+                .into(),
+                TextDocumentView::new("session").with_origin("/status").into(),
+            ])
+            .with_row_shares([0.45, 0.35, 0.2])
+            .into(),
+        ])
+        .with_column_shares([0.62, 0.38]),
+    )
+    .with_auto_views(false)
+    .with_blueprint_panel(BlueprintPanel::from_state(PanelState::Collapsed))
+    .with_selection_panel(SelectionPanel::from_state(PanelState::Collapsed));
+    bp.send(rec, BlueprintActivation { make_active: true, make_default: true })?;
     Ok(())
 }
 
@@ -214,9 +265,9 @@ fn log_tick(rec: &rerun::RecordingStream, model: &G1Model, kin: &mut Kinematics<
     }
 
     for (i, name) in EXBODY2_JOINTS.iter().enumerate() {
-        let short = name.trim_end_matches("_joint");
-        rec.log(format!("plots/joints/{short}/target").as_str(), &rerun::Scalars::single(r.targets_rad[i]))?;
-        rec.log(format!("plots/joints/{short}/actual").as_str(), &rerun::Scalars::single(s.joint_pos_rad[i]))?;
+        let path = joint_plot_path(name);
+        rec.log(format!("{path}/target").as_str(), &rerun::Scalars::single(r.targets_rad[i]))?;
+        rec.log(format!("{path}/actual").as_str(), &rerun::Scalars::single(s.joint_pos_rad[i]))?;
     }
     rec.log("plots/base/height_m", &rerun::Scalars::single(s.base_pos_m[2]))?;
     rec.log("plots/loop/compute_us", &rerun::Scalars::single(r.compute_us))?;

@@ -191,3 +191,45 @@ fn zenoh_round_trip_of_every_message_type_with_python() {
     let errs = errors.lock().expect("lock").clone();
     assert!(errs.iter().any(|e| e.contains("joint_pos_rad") && e.contains('7')), "python names the NaN: {errs:?}");
 }
+
+/// The in-process built-in program and the Python publisher's program are the same motion.
+#[test]
+fn builtin_program_matches_its_python_twin() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let program = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+    let n = (program.duration_secs() / 0.02) as usize + 10;
+    let out = Command::new(python())
+        .arg(repo_root().join("motion_sources/builtin_source.py"))
+        .args(["--dump", &n.to_string(), "--dt", "0.02"])
+        .output()
+        .expect("run builtin_source.py --dump");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut compared = 0;
+    let mut max_err: f64 = 0.0;
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).expect("json line");
+        let t = v["t"].as_f64().expect("t");
+        let s = program.sample(t);
+        assert_eq!(v["clip"].as_str(), Some(s.clip.as_str()), "clip at t = {t}");
+        assert_eq!(v["label"].as_str(), Some(s.label.as_str()));
+        let joints: Vec<f64> = v["joints"].as_array().expect("joints").iter().map(|x| x.as_f64().expect("f64")).collect();
+        assert_eq!(joints.len(), 23);
+        for (a, b) in joints.iter().zip(s.joint_pos_rad) {
+            max_err = max_err.max((a - b).abs());
+        }
+        max_err = max_err.max((v["root_z"].as_f64().expect("root_z") - s.root_z_m).abs());
+        compared += 1;
+    }
+    assert_eq!(compared, n);
+    assert!(max_err < 1e-9, "Rust and Python programs differ by {max_err}");
+}
+
+/// The shipped, commented zenoh config parses (docs and parser cannot drift).
+#[test]
+fn shipped_zenoh_config_parses() {
+    let path = repo_root().join("server/config/zenoh.json5");
+    let config = zenoh::Config::from_file(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let text = format!("{config:?}");
+    assert!(text.contains("127.0.0.1:7447"), "loopback listen endpoint present");
+}
