@@ -105,8 +105,7 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
     println!("|---|---|---|---|---|");
     for r in &rows {
         println!(
-            "| rapier {}: {} | {:.1} | {:.1}× | {} | {:.2} |",
-            env!("CARGO_PKG_VERSION"),
+            "| rapier: {} | {:.1} | {:.1}× | {} | {:.2} |",
             r.name,
             r.us_per_step,
             r.rtf,
