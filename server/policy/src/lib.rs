@@ -1,0 +1,1 @@
+//! Policy runtime: ONNX policies with manifests behind the twin's `Controller` trait. No I/O.
