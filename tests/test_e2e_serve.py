@@ -45,26 +45,28 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, tmp: Path):
+    def __init__(self, tmp: Path, extra_args: list[str] | None = None):
         self.zport, self.web, self.grpc = free_port(), free_port(), free_port()
         self.rec_dir = tmp / "recordings"
         self.prefix = f"e2e{os.getpid()}"
         self.keys = M.Keys(self.prefix)
         self.lines: list[str] = []
         self.url: str | None = None
+        self.ready = False
         binary = exbody_bin()
         assert binary.exists(), f"{binary} missing: build with ./dev setup"
         self.proc = subprocess.Popen(
             [str(binary), "serve", "--listen", f"tcp/127.0.0.1:{self.zport}", "--prefix", self.prefix,
-             "--web-port", str(self.web), "--grpc-port", str(self.grpc), "--recordings-dir", str(self.rec_dir)],
+             "--web-port", str(self.web), "--grpc-port", str(self.grpc), "--recordings-dir", str(self.rec_dir),
+             *(extra_args or [])],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
         )
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()
         deadline = time.time() + 120
-        while self.url is None:
+        while not self.ready:
             assert self.proc.poll() is None, "server exited:\n" + "\n".join(self.lines)
-            assert time.time() < deadline, "no viewer URL printed:\n" + "\n".join(self.lines)
+            assert time.time() < deadline, "the server did not start:\n" + "\n".join(self.lines)
             time.sleep(0.1)
 
     def _read(self):
@@ -73,6 +75,8 @@ class Server:
             self.lines.append(line.rstrip())
             if "browser viewer:" in line:
                 self.url = line.split("browser viewer:", 1)[1].strip()
+            if "Ctrl-C to stop" in line:
+                self.ready = True
 
     def log(self) -> str:
         return "\n".join(self.lines[-60:])
@@ -166,7 +170,7 @@ def test_session_info_answers_queries(server, bus):
     assert info.joint_names == list(M.EXBODY2_JOINTS)
     assert info.control_hz == 50.0 and info.physics_hz == 500.0
     assert info.viewer_url == server.url
-    assert info.recording_path and info.recording_path.endswith(".rrd")
+    assert info.recording_path and info.recording_path.endswith(".exrec")
 
 
 def test_bad_payloads_are_counted_and_the_loop_keeps_running(server, bus):
@@ -241,6 +245,7 @@ def test_ctrl_c_leaves_a_valid_recording(server):
     rc = server.proc.wait(timeout=60)
     server.reader.join(timeout=5)
     assert rc == 0, server.log()
+    assert len(list(server.rec_dir.glob("*.exrec"))) == 1, "the session recording is written too"
     rrds = list(server.rec_dir.glob("*.rrd"))
     assert len(rrds) == 1, rrds
     assert rrds[0].stat().st_size > 1_000_000, "meshes and ticks were written"

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use crossbeam_channel::Receiver;
 use exbody_schema::keys::Keys;
-use exbody_schema::{EXBODY2_JOINTS, SCHEMA_VERSION, SessionInfo, TwinState, encode};
+use exbody_schema::{EXBODY2_JOINTS, SCHEMA_VERSION, SessionInfo, encode};
 use zenoh::Wait;
 
 use crate::rt::{BUILTIN_SOURCE, Inputs, TickRecord};
@@ -83,33 +83,6 @@ pub fn subscribe(session: &zenoh::Session, keys: &Keys, inputs: &Arc<Inputs>) ->
     Ok(Subscriptions { _subs: subs })
 }
 
-fn twin_state(rec: &TickRecord) -> TwinState {
-    let s = &rec.sensors;
-    TwinState {
-        tick: rec.tick,
-        sim_time_secs: rec.sim_time_secs,
-        base_pos_m: s.base_pos_m,
-        base_quat_wxyz: s.base_quat_wxyz,
-        base_lin_vel_mps: s.base_lin_vel_mps,
-        base_ang_vel_radps: s.base_ang_vel_radps,
-        joint_pos_rad: s.joint_pos_rad.to_vec(),
-        joint_vel_radps: s.joint_vel_radps.to_vec(),
-        joint_torque_nm: s.joint_torque_nm.to_vec(),
-        joint_target_rad: rec.targets_rad.to_vec(),
-        ref_joint_pos_rad: rec
-            .reference
-            .as_ref()
-            .map_or_else(|| rec.targets_rad.to_vec(), |r| r.joint_pos_rad.clone()),
-        foot_contact: s.foot_contact,
-        source: rec.source.to_string(),
-        controller: rec.controller.to_string(),
-        label: rec.reference.as_ref().and_then(|r| r.label.clone()),
-        paused: rec.paused,
-        fallen: s.fallen,
-        rejected_msgs: rec.rejected_msgs,
-    }
-}
-
 /// Publishes every record's twin state and the session metadata; runs until the queue closes.
 pub fn spawn_publisher(
     session: zenoh::Session,
@@ -140,7 +113,7 @@ pub fn spawn_publisher(
         let mut last_info = Instant::now() - Duration::from_secs(10);
         let mut known_sources = 0usize;
         for rec in rx.iter() {
-            if let Err(e) = state_pub.put(encode(&twin_state(&rec))).wait() {
+            if let Err(e) = state_pub.put(encode(&rec.twin_state())).wait() {
                 tracing::debug!("twin state publish failed: {e}");
             }
             let n_sources = inputs.source_names().len();

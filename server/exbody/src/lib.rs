@@ -5,6 +5,8 @@ pub mod assets;
 pub mod bench;
 pub mod bus;
 pub mod cli;
+pub mod recording;
+pub mod replay;
 pub mod rt;
 pub mod session;
 pub mod viewer;

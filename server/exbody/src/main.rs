@@ -1,6 +1,6 @@
 //! `exbody`: the teleoperation and visualization server for the Unitree G1.
 
-use exbody::{bench, cli, session};
+use exbody::{bench, cli, replay, session};
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -16,6 +16,11 @@ struct Cli {
 enum Command {
     /// Run a live session: sources → retargeting → controller → twin → viewers and recording.
     Serve(session::ServeArgs),
+    /// Replay a recorded session through the same loop (bit-exact check, or counterfactual).
+    Replay(replay::ReplayArgs),
+    /// Manage recordings: list, inspect, trim, export to .rrd.
+    #[command(subcommand)]
+    Recordings(replay::RecordingsCommand),
     /// Benchmark the twin against MuJoCo on the same G1 (prints a markdown table).
     Bench(bench::BenchArgs),
 }
@@ -32,6 +37,8 @@ fn main() -> std::process::ExitCode {
     let result = match &cli.command {
         Command::Serve(args) => session::serve(&cli.zenoh, args),
         Command::Bench(args) => bench::bench(args),
+        Command::Replay(args) => replay::replay(&cli.zenoh, args),
+        Command::Recordings(cmd) => replay::recordings(cmd),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

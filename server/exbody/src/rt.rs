@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 use exbody_motion::BuiltinProgram;
 use exbody_schema::{
-    ACTION_DIM, Control, ControlCommand, MotionFrame, SchemaError, VelocityCommand, decode,
+    ACTION_DIM, Control, ControlCommand, MotionFrame, SchemaError, TwinState, VelocityCommand, decode,
 };
 use exbody_twin::{ControlInput, Controller, Sensors, Twin};
 
@@ -111,6 +111,75 @@ impl Inputs {
     }
 }
 
+/// What the loop reads each tick. Live sessions read the bus and the built-in program
+/// ([`LiveInputs`]); replays read a recording (`crate::recording::ReplayInputs`): the same loop
+/// either way.
+pub trait InputSource: Send {
+    /// Control requests to apply before tick `tick`.
+    fn controls(&mut self, tick: u64) -> Vec<Control>;
+    /// The reference for the active source at this tick, and whether it is stale.
+    fn reference(&mut self, tick: u64, sim_time_secs: f64, source: &str) -> (Option<Arc<MotionFrame>>, bool);
+    /// Base velocity command (vx, vy, wz).
+    fn velocity_cmd(&mut self, tick: u64) -> [f64; 3];
+    /// Refused payloads so far.
+    fn rejected(&self) -> u64;
+    /// A replay ends when its recording does.
+    fn finished(&self, _tick: u64) -> bool {
+        false
+    }
+}
+
+/// Live inputs: the bus slots and the in-process built-in program.
+pub struct LiveInputs {
+    inputs: Arc<Inputs>,
+    builtin: BuiltinProgram,
+    stale_logged: bool,
+}
+
+impl LiveInputs {
+    pub fn new(inputs: Arc<Inputs>, builtin: BuiltinProgram) -> Self {
+        Self { inputs, builtin, stale_logged: false }
+    }
+}
+
+impl InputSource for LiveInputs {
+    fn controls(&mut self, _tick: u64) -> Vec<Control> {
+        let mut out = Vec::new();
+        while let Ok(c) = self.inputs.control_rx.try_recv() {
+            out.push(c);
+        }
+        if !out.is_empty() {
+            self.stale_logged = false;
+        }
+        out
+    }
+
+    fn reference(&mut self, tick: u64, sim_time_secs: f64, source: &str) -> (Option<Arc<MotionFrame>>, bool) {
+        if source == BUILTIN_SOURCE {
+            return (Some(Arc::new(self.builtin.frame(BUILTIN_SOURCE, tick, sim_time_secs))), false);
+        }
+        let (frame, stale) = match self.inputs.latest(source) {
+            Some((frame, at)) => (Some(frame), at.elapsed().as_secs_f64() > STALE_AFTER_SECS),
+            None => (None, true),
+        };
+        if stale && !self.stale_logged {
+            tracing::warn!(source, "source is silent: holding its last frame");
+            self.stale_logged = true;
+        } else if !stale {
+            self.stale_logged = false;
+        }
+        (frame, stale)
+    }
+
+    fn velocity_cmd(&mut self, _tick: u64) -> [f64; 3] {
+        *self.inputs.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn rejected(&self) -> u64 {
+        self.inputs.rejected()
+    }
+}
+
 /// The clock the loop runs on.
 pub trait Clock: Send {
     /// Waits until `deadline_secs` after the loop's start (a simulated clock returns at once).
@@ -165,7 +234,10 @@ pub struct TickRecord {
     pub sensors: Sensors,
     pub targets_rad: [f64; ACTION_DIM],
     pub reference: Option<Arc<MotionFrame>>,
+    /// The reference differs from the previous tick's (a new frame, or none).
+    pub reference_changed: bool,
     pub reference_stale: bool,
+    pub velocity_cmd: [f64; 3],
     pub source: Arc<str>,
     pub controller: Arc<str>,
     pub paused: bool,
@@ -176,6 +248,36 @@ pub struct TickRecord {
     pub controls: Vec<Control>,
     /// Set when the session metadata changed (source, controller, pause).
     pub info_changed: bool,
+}
+
+impl TickRecord {
+    /// The record as the wire's twin state (published, recorded, compared on replay).
+    pub fn twin_state(&self) -> TwinState {
+        let s = &self.sensors;
+        TwinState {
+            tick: self.tick,
+            sim_time_secs: self.sim_time_secs,
+            base_pos_m: s.base_pos_m,
+            base_quat_wxyz: s.base_quat_wxyz,
+            base_lin_vel_mps: s.base_lin_vel_mps,
+            base_ang_vel_radps: s.base_ang_vel_radps,
+            joint_pos_rad: s.joint_pos_rad.to_vec(),
+            joint_vel_radps: s.joint_vel_radps.to_vec(),
+            joint_torque_nm: s.joint_torque_nm.to_vec(),
+            joint_target_rad: self.targets_rad.to_vec(),
+            ref_joint_pos_rad: self
+                .reference
+                .as_ref()
+                .map_or_else(|| self.targets_rad.to_vec(), |r| r.joint_pos_rad.clone()),
+            foot_contact: s.foot_contact,
+            source: self.source.to_string(),
+            controller: self.controller.to_string(),
+            label: self.reference.as_ref().and_then(|r| r.label.clone()),
+            paused: self.paused,
+            fallen: s.fallen,
+            rejected_msgs: self.rejected_msgs,
+        }
+    }
 }
 
 /// A sink's bounded queue: the loop pushes, a sink thread pops; when full the oldest record
@@ -200,6 +302,11 @@ impl SinkQueue {
 
     pub fn dropped(&self) -> u64 {
         self.dropped.load(Ordering::Relaxed)
+    }
+
+    /// The drop counter alone (holding a queue clone would keep its channel open).
+    pub fn drop_counter(&self) -> Arc<AtomicU64> {
+        Arc::clone(&self.dropped)
     }
 
     fn push(&self, rec: &Arc<TickRecord>) {
@@ -234,16 +341,14 @@ pub struct RtLoop {
     twin: Twin,
     controllers: Vec<Box<dyn Controller>>,
     active_controller: usize,
-    builtin: BuiltinProgram,
     active_source: Arc<str>,
     controller_name: Arc<str>,
-    inputs: Arc<Inputs>,
+    inputs: Box<dyn InputSource>,
     sinks: Vec<SinkQueue>,
     control_hz: f64,
     tick: u64,
     paused: bool,
     last_reference: Option<Arc<MotionFrame>>,
-    stale_logged: bool,
     falls: u64,
     fallen_ticks: u32,
     late_ticks: u64,
@@ -254,9 +359,8 @@ impl RtLoop {
     pub fn new(
         twin: Twin,
         controllers: Vec<Box<dyn Controller>>,
-        builtin: BuiltinProgram,
         source: &str,
-        inputs: Arc<Inputs>,
+        inputs: Box<dyn InputSource>,
         sinks: Vec<SinkQueue>,
     ) -> anyhow::Result<Self> {
         anyhow::ensure!(!controllers.is_empty(), "the loop needs at least one controller");
@@ -266,7 +370,6 @@ impl RtLoop {
             twin,
             controllers,
             active_controller: 0,
-            builtin,
             active_source: source.into(),
             controller_name,
             inputs,
@@ -275,7 +378,6 @@ impl RtLoop {
             tick: 0,
             paused: false,
             last_reference: None,
-            stale_logged: false,
             falls: 0,
             fallen_ticks: 0,
             late_ticks: 0,
@@ -307,7 +409,7 @@ impl RtLoop {
         let period = 1.0 / self.control_hz;
         let start_tick = self.tick;
         while !stop.load(Ordering::Relaxed) && !self.shutdown_requested {
-            if max_ticks.is_some_and(|m| self.tick - start_tick >= m) {
+            if max_ticks.is_some_and(|m| self.tick - start_tick >= m) || self.inputs.finished(self.tick) {
                 break;
             }
             let deadline = (self.tick - start_tick) as f64 * period;
@@ -334,7 +436,6 @@ impl RtLoop {
             ControlCommand::SelectSource { name } => {
                 self.active_source = name.as_str().into();
                 self.last_reference = None;
-                self.stale_logged = false;
             }
             ControlCommand::SelectPolicy { name } => {
                 let idx = if name.is_empty() { Some(0) } else { self.controllers.iter().position(|k| k.name() == name) };
@@ -371,36 +472,27 @@ impl RtLoop {
     /// One tick: controls, reference, controller, physics, record.
     pub fn step_once(&mut self) {
         let t0 = Instant::now();
-        let mut controls = Vec::new();
+        let controls = self.inputs.controls(self.tick);
         let mut info_changed = self.tick == 0;
-        while let Ok(c) = self.inputs.control_rx.try_recv() {
-            info_changed |= self.apply_control(&c);
-            controls.push(c);
+        for c in &controls {
+            info_changed |= self.apply_control(c);
         }
         let sim_time = self.tick as f64 / self.control_hz;
 
-        // The reference: the built-in program on the loop's own clock, or a bus source's latest.
-        let mut stale = false;
-        if &*self.active_source == BUILTIN_SOURCE {
-            self.last_reference = Some(Arc::new(self.builtin.frame(BUILTIN_SOURCE, self.tick, sim_time)));
-        } else {
-            match self.inputs.latest(&self.active_source) {
-                Some((frame, at)) => {
-                    stale = at.elapsed().as_secs_f64() > STALE_AFTER_SECS;
-                    self.last_reference = Some(frame);
-                }
-                None => stale = true,
-            }
-            if stale && !self.stale_logged {
-                tracing::warn!(source = &*self.active_source, "source is silent: holding its last frame");
-                self.stale_logged = true;
-            } else if !stale {
-                self.stale_logged = false;
-            }
+        // The reference: the active source's latest frame, held when it goes silent.
+        let (frame, stale) = self.inputs.reference(self.tick, sim_time, &self.active_source);
+        let previous = self.last_reference.clone();
+        if frame.is_some() {
+            self.last_reference = frame;
         }
+        let reference_changed = match (&previous, &self.last_reference) {
+            (Some(a), Some(b)) => !Arc::ptr_eq(a, b),
+            (None, None) => false,
+            _ => true,
+        };
 
         let sensors_before = self.twin.sensors();
-        let velocity_cmd = *self.inputs.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner());
+        let velocity_cmd = self.inputs.velocity_cmd(self.tick);
         let input = ControlInput { sensors: &sensors_before, reference: self.last_reference.as_deref(), velocity_cmd };
         let targets = self.controllers[self.active_controller].act(&input);
         if !self.paused {
@@ -429,7 +521,9 @@ impl RtLoop {
             sensors,
             targets_rad: targets,
             reference: self.last_reference.clone(),
+            reference_changed,
             reference_stale: stale,
+            velocity_cmd,
             source: Arc::clone(&self.active_source),
             controller: Arc::clone(&self.controller_name),
             paused: self.paused,

@@ -13,7 +13,8 @@ use exbody_twin::{Controller, ReferencePd, Twin, TwinConfig};
 use crate::assets;
 use crate::bus::{self, SessionMeta};
 use crate::cli::ZenohArgs;
-use crate::rt::{BUILTIN_SOURCE, Inputs, RealClock, RtLoop, SimClock, SinkQueue};
+use crate::recording;
+use crate::rt::{BUILTIN_SOURCE, Inputs, LiveInputs, RealClock, RtLoop, SimClock, SinkQueue};
 use crate::viewer::{self, ViewerOptions};
 
 #[derive(Debug, Clone, Args)]
@@ -71,26 +72,55 @@ fn session_id() -> String {
 }
 
 pub fn load_twin_config(path: Option<&std::path::Path>) -> Result<TwinConfig> {
+    load_twin_config_text(path).map(|(_, c)| c)
+}
+
+/// The config and its exact text (recordings store the text).
+pub fn load_twin_config_text(path: Option<&std::path::Path>) -> Result<(String, TwinConfig)> {
     let text = match path {
         Some(p) => assets::read_text(p)?,
         None => exbody_twin::DEFAULT_CONFIG_TOML.to_owned(),
     };
-    TwinConfig::from_toml(&text).map_err(Into::into)
+    let config = TwinConfig::from_toml(&text)?;
+    Ok((text, config))
+}
+
+/// The G1 model, its mesh folder and the URDF's hash.
+pub fn load_model(config: &TwinConfig, urdf: Option<&std::path::Path>) -> Result<(Arc<exbody_twin::G1Model>, PathBuf, String)> {
+    let urdf_path = assets::find_g1_urdf(urdf)?;
+    let urdf_text = assets::read_text(&urdf_path)?;
+    let model = Arc::new(exbody_twin::prepare_model(&urdf_text, config)?);
+    let mesh_dir = urdf_path.parent().map(PathBuf::from).unwrap_or_default();
+    tracing::info!(urdf = %urdf_path.display(), bodies = model.bodies.len(), mass_kg = model.mass_kg, "G1 model ready");
+    Ok((model, mesh_dir, recording::fnv1a64(urdf_text.as_bytes())))
+}
+
+/// The controllers a session offers, the first being the default.
+pub fn controllers(config: &TwinConfig) -> Vec<Box<dyn Controller>> {
+    vec![Box::new(ReferencePd::new(config.reference_gains(), config.default_pose()))]
+}
+
+pub fn host_description() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_owned()))
+        .unwrap_or_else(|| "unknown cpu".into());
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    format!("{} {} / {cpu} / {cores} cores / exbody {}", std::env::consts::OS, std::env::consts::ARCH, env!("CARGO_PKG_VERSION"))
+}
+
+pub fn unix_now_secs() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or_default()
 }
 
 pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
-    let config = load_twin_config(args.twin_config.as_deref())?;
-    let urdf_path = assets::find_g1_urdf(args.g1_urdf.as_deref())?;
-    let urdf_text = assets::read_text(&urdf_path)?;
-    let model = Arc::new(exbody_twin::prepare_model(&urdf_text, &config)?);
-    let mesh_dir = urdf_path.parent().map(PathBuf::from).unwrap_or_default();
-    tracing::info!(urdf = %urdf_path.display(), bodies = model.bodies.len(), mass_kg = model.mass_kg, "G1 model ready");
+    let (config_text, config) = load_twin_config_text(args.twin_config.as_deref())?;
+    let (model, mesh_dir, urdf_hash) = load_model(&config, args.g1_urdf.as_deref())?;
 
     let control_hz = config.control_hz();
     let physics_hz = 1.0 / config.sim.dt_secs;
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
-    let controllers: Vec<Box<dyn Controller>> =
-        vec![Box::new(ReferencePd::new(config.reference_gains(), config.default_pose()))];
+    let controllers = controllers(&config);
     let builtin = BuiltinProgram::embedded(config.default_pose(), config.sim.spawn_height_m)?;
 
     let keys = Keys::new(z.prefix.clone());
@@ -100,24 +130,43 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
 
     let id = session_id();
     let rrd_path = args.recordings_dir.join(format!("{id}.rrd"));
+    let rec_path = args.recordings_dir.join(format!("{id}.exrec"));
     let viewer_opts = (!args.no_viewer).then(|| ViewerOptions { web_port: args.web_port, grpc_port: args.grpc_port });
     let viewer = viewer::open(&id, &rrd_path, viewer_opts.as_ref())?;
     viewer::log_static_scene(&viewer.rec, &model, &mesh_dir)?;
 
     let meta = SessionMeta {
         session_id: id.clone(),
-        started_unix_secs: std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs_f64())
-            .unwrap_or_default(),
+        started_unix_secs: unix_now_secs(),
         controllers: controllers.iter().map(|c| c.name().to_owned()).collect(),
         control_hz,
         physics_hz,
-        recording_path: Some(rrd_path.display().to_string()),
+        recording_path: Some(rec_path.display().to_string()),
         viewer_url: viewer.url.clone(),
+    };
+    let header = recording::RecordingHeader {
+        format_version: recording::FORMAT_VERSION,
+        schema_version: exbody_schema::SCHEMA_VERSION,
+        exbody_version: env!("CARGO_PKG_VERSION").to_owned(),
+        session_id: id.clone(),
+        started_unix_secs: meta.started_unix_secs,
+        twin_config_toml: config_text,
+        urdf_hash,
+        controllers: controllers.iter().map(|c| recording::ControllerInfo { name: c.name().to_owned(), hash: c.content_hash() }).collect(),
+        initial_source: args.source.clone(),
+        control_hz,
+        physics_hz,
+        host: host_description(),
+        trimmed_from: None,
     };
     let rerun_q = SinkQueue::new("rerun", 256);
     let zenoh_q = SinkQueue::new("zenoh", 64);
+    // The recorder must not lose data: a minute of headroom before it would drop.
+    let record_q = SinkQueue::new("recorder", 3000);
+    let record_dropped = record_q.drop_counter();
+    let recorder = recording::spawn_recorder(&rec_path, &header, record_q.receiver(), move || {
+        record_dropped.load(std::sync::atomic::Ordering::Relaxed)
+    })?;
     let logger = viewer::spawn_logger(viewer.rec.clone(), Arc::clone(&model), rerun_q.receiver())?;
     let publisher = bus::spawn_publisher(zsession.clone(), keys.clone(), meta, Arc::clone(&inputs), zenoh_q.receiver())?;
 
@@ -126,10 +175,11 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         let stop = Arc::clone(&stop);
         ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed)).context("installing the Ctrl-C handler")?;
     }
-    let mut rt = RtLoop::new(twin, controllers, builtin, &args.source, Arc::clone(&inputs), vec![rerun_q.clone(), zenoh_q.clone()])?;
+    let live = LiveInputs::new(Arc::clone(&inputs), builtin);
+    let mut rt = RtLoop::new(twin, controllers, &args.source, Box::new(live), vec![rerun_q.clone(), zenoh_q.clone(), record_q.clone()])?;
     println!("exbody session {id}");
     println!("  zenoh prefix  : {}/ (motion in: {}, state out: {})", keys.prefix, keys.motion_all(), keys.twin_state());
-    println!("  recording     : {}", rrd_path.display());
+    println!("  recording     : {} (+ {})", rec_path.display(), rrd_path.display());
     if let Some(url) = &viewer.url {
         println!("  browser viewer: {url}");
     }
@@ -141,9 +191,14 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     } else {
         rt.run(&mut RealClock::new(), &stop, max_ticks)
     };
-    let dropped = (rerun_q.dropped(), zenoh_q.dropped());
+    let dropped = (rerun_q.dropped(), zenoh_q.dropped(), record_q.dropped());
     drop(rt);
-    drop((rerun_q, zenoh_q));
+    drop((rerun_q, zenoh_q, record_q));
+    match recorder.join() {
+        Ok(Ok(n)) => tracing::info!(ticks = n, "recording closed"),
+        Ok(Err(e)) => tracing::error!("the recorder failed: {e:#}"),
+        Err(_) => tracing::error!("the recorder thread panicked"),
+    }
     if publisher.join().is_err() {
         tracing::error!("the zenoh publisher thread panicked");
     }
@@ -155,10 +210,10 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         tracing::debug!("closing zenoh: {e}");
     }
     println!(
-        "session {id} ended: {} ticks ({:.1} s), {} falls, {} rejected messages, {} late ticks, dropped records rerun/zenoh {}/{}",
-        summary.ticks, summary.sim_time_secs, summary.falls, summary.rejected_msgs, summary.late_ticks, dropped.0, dropped.1
+        "session {id} ended: {} ticks ({:.1} s), {} falls, {} rejected messages, {} late ticks, dropped records rerun/zenoh/recorder {}/{}/{}",
+        summary.ticks, summary.sim_time_secs, summary.falls, summary.rejected_msgs, summary.late_ticks, dropped.0, dropped.1, dropped.2
     );
-    println!("recording written: {}", rrd_path.display());
+    println!("recording written: {} and {}", rec_path.display(), rrd_path.display());
     Ok(())
 }
 

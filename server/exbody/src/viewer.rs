@@ -7,7 +7,7 @@ use std::thread::JoinHandle;
 
 use anyhow::{Context, Result};
 use crossbeam_channel::Receiver;
-use exbody_schema::{EXBODY2_JOINTS, KEY_BODIES};
+use exbody_schema::{EXBODY2_JOINTS, KEY_BODIES, TwinState};
 use exbody_twin::{G1Model, Kinematics};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
@@ -198,10 +198,9 @@ fn iso(pos: [f64; 3], quat_wxyz: [f64; 4]) -> Isometry3<f64> {
     )
 }
 
-fn log_tick(rec: &rerun::RecordingStream, model: &G1Model, kin: &mut Kinematics<'_>, r: &TickRecord) -> Result<()> {
-    rec.set_time_sequence("tick", r.tick as i64);
-    rec.set_duration_secs("sim_time", r.sim_time_secs);
-    let s = &r.sensors;
+fn log_tick(rec: &rerun::RecordingStream, model: &G1Model, kin: &mut Kinematics<'_>, s: &TwinState, compute_us: Option<f64>) -> Result<()> {
+    rec.set_time_sequence("tick", s.tick as i64);
+    rec.set_duration_secs("sim_time", s.sim_time_secs);
     let base = iso(s.base_pos_m, s.base_quat_wxyz);
     kin.update(&base, &model_q(model, &s.joint_pos_rad));
     for (b, pose) in kin.body_poses().iter().enumerate() {
@@ -228,67 +227,70 @@ fn log_tick(rec: &rerun::RecordingStream, model: &G1Model, kin: &mut Kinematics<
             .with_colors([rerun::Color::from_rgb(80, 160, 255)]),
     )?;
 
-    // The reference as a skeleton over the twin (at the twin's x, y).
-    if let Some(refr) = &r.reference {
-        let root = iso([s.base_pos_m[0], s.base_pos_m[1], refr.root_pos_m[2]], refr.root_quat_wxyz);
-        kin.update(&root, &model_q(model, &refr.joint_pos_rad));
-        let poses = kin.body_poses();
-        let strips: Vec<Vec<[f32; 3]>> = model
-            .joints
-            .iter()
-            .map(|j| {
-                let a: Vector3<f64> = poses[j.parent_body].translation.vector;
-                let b: Vector3<f64> = poses[j.child_body].translation.vector;
-                vec![[a.x as f32, a.y as f32, a.z as f32], [b.x as f32, b.y as f32, b.z as f32]]
-            })
-            .collect();
-        rec.log(
-            "world/reference/skeleton",
-            &rerun::LineStrips3D::new(strips)
-                .with_radii([0.008])
-                .with_colors([rerun::Color::from_unmultiplied_rgba(
-                    REFERENCE_RGBA[0],
-                    REFERENCE_RGBA[1],
-                    REFERENCE_RGBA[2],
-                    REFERENCE_RGBA[3],
-                )]),
-        )?;
-        let keys: Vec<[f32; 3]> = KEY_BODIES
-            .iter()
-            .filter_map(|k| kin.frame(k))
-            .map(|t| [t.translation.x as f32, t.translation.y as f32, t.translation.z as f32])
-            .collect();
-        rec.log(
-            "world/reference/key_bodies",
-            &rerun::Points3D::new(keys).with_radii([0.02]).with_colors([rerun::Color::from_rgb(40, 200, 90)]),
-        )?;
-    }
+    // The reference joints as a skeleton on the twin's own base: joint tracking at a glance.
+    kin.update(&base, &model_q(model, &s.ref_joint_pos_rad));
+    let poses = kin.body_poses();
+    let strips: Vec<Vec<[f32; 3]>> = model
+        .joints
+        .iter()
+        .map(|j| {
+            let a: Vector3<f64> = poses[j.parent_body].translation.vector;
+            let b: Vector3<f64> = poses[j.child_body].translation.vector;
+            vec![[a.x as f32, a.y as f32, a.z as f32], [b.x as f32, b.y as f32, b.z as f32]]
+        })
+        .collect();
+    rec.log(
+        "world/reference/skeleton",
+        &rerun::LineStrips3D::new(strips).with_radii([0.008]).with_colors([rerun::Color::from_unmultiplied_rgba(
+            REFERENCE_RGBA[0],
+            REFERENCE_RGBA[1],
+            REFERENCE_RGBA[2],
+            REFERENCE_RGBA[3],
+        )]),
+    )?;
+    let keys: Vec<[f32; 3]> = KEY_BODIES
+        .iter()
+        .filter_map(|k| kin.frame(k))
+        .map(|t| [t.translation.x as f32, t.translation.y as f32, t.translation.z as f32])
+        .collect();
+    rec.log(
+        "world/reference/key_bodies",
+        &rerun::Points3D::new(keys).with_radii([0.02]).with_colors([rerun::Color::from_rgb(40, 200, 90)]),
+    )?;
 
     for (i, name) in EXBODY2_JOINTS.iter().enumerate() {
         let path = joint_plot_path(name);
-        rec.log(format!("{path}/target").as_str(), &rerun::Scalars::single(r.targets_rad[i]))?;
+        rec.log(format!("{path}/target").as_str(), &rerun::Scalars::single(s.joint_target_rad[i]))?;
         rec.log(format!("{path}/actual").as_str(), &rerun::Scalars::single(s.joint_pos_rad[i]))?;
     }
     rec.log("plots/base/height_m", &rerun::Scalars::single(s.base_pos_m[2]))?;
-    rec.log("plots/loop/compute_us", &rerun::Scalars::single(r.compute_us))?;
-    rec.log("plots/loop/rejected_msgs", &rerun::Scalars::single(r.rejected_msgs as f64))?;
-    rec.log(
-        "plots/contacts/left",
-        &rerun::Scalars::single(if s.foot_contact[0] { 1.0 } else { 0.0 }),
-    )?;
-    rec.log(
-        "plots/contacts/right",
-        &rerun::Scalars::single(if s.foot_contact[1] { 1.0 } else { 0.0 }),
-    )?;
-    if r.info_changed || r.tick % 50 == 0 {
-        let label = r.reference.as_ref().and_then(|f| f.label.clone()).unwrap_or_default();
+    if let Some(us) = compute_us {
+        rec.log("plots/loop/compute_us", &rerun::Scalars::single(us))?;
+    }
+    rec.log("plots/loop/rejected_msgs", &rerun::Scalars::single(s.rejected_msgs as f64))?;
+    rec.log("plots/contacts/left", &rerun::Scalars::single(if s.foot_contact[0] { 1.0 } else { 0.0 }))?;
+    rec.log("plots/contacts/right", &rerun::Scalars::single(if s.foot_contact[1] { 1.0 } else { 0.0 }))?;
+    if s.tick % 25 == 0 {
         rec.log(
             "status",
             &rerun::TextDocument::new(format!(
-                "source: {}\ncontroller: {}\nlabel: {label}\npaused: {}\nrejected messages: {}",
-                r.source, r.controller, r.paused, r.rejected_msgs
+                "source: {}\ncontroller: {}\nlabel: {}\npaused: {}\nrejected messages: {}",
+                s.source,
+                s.controller,
+                s.label.as_deref().unwrap_or(""),
+                s.paused,
+                s.rejected_msgs
             )),
         )?;
+    }
+    Ok(())
+}
+
+/// Logs recorded states (export of a recording).
+pub fn log_states<'a>(rec: &rerun::RecordingStream, model: &G1Model, states: impl Iterator<Item = &'a TwinState>) -> Result<()> {
+    let mut kin = Kinematics::new(model);
+    for s in states {
+        log_tick(rec, model, &mut kin, s, None)?;
     }
     Ok(())
 }
@@ -303,7 +305,7 @@ pub fn spawn_logger(
         let mut kin = Kinematics::new(&model);
         let mut failed = false;
         for r in rx.iter() {
-            if let Err(e) = log_tick(&rec, &model, &mut kin, &r) {
+            if let Err(e) = log_tick(&rec, &model, &mut kin, &r.twin_state(), Some(r.compute_us)) {
                 if !failed {
                     tracing::error!("rerun logging failed (further errors not shown): {e}");
                     failed = true;

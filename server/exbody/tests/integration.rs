@@ -7,7 +7,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use exbody::rt::{Inputs, RtLoop, SimClock, SinkQueue};
+use exbody::rt::{Inputs, LiveInputs, RtLoop, SimClock, SinkQueue};
 use exbody_motion::BuiltinProgram;
 use exbody_schema::{
     Control, ControlCommand, MotionFrame, SessionInfo, TwinState, VelocityCommand, decode, encode, samples,
@@ -32,7 +32,7 @@ fn make_loop(inputs: Arc<Inputs>, sinks: Vec<SinkQueue>) -> RtLoop {
     let controllers: Vec<Box<dyn Controller>> =
         vec![Box::new(ReferencePd::new(cfg.reference_gains(), cfg.default_pose()))];
     let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
-    RtLoop::new(twin, controllers, builtin, "builtin", inputs, sinks).expect("loop")
+    RtLoop::new(twin, controllers, "builtin", Box::new(LiveInputs::new(inputs, builtin)), sinks).expect("loop")
 }
 
 #[test]

@@ -1,6 +1,7 @@
 //! Motion references: the built-in procedural program, and importers of human mocap and of
-//! robot-space (G1) motion; retargeting comes later. No I/O: sources hand in text or bytes
-//! plus a source name that every error message starts with.
+//! robot-space (G1) motion; retargeting of human motion onto the G1 ([`retarget`]) and the
+//! motion library format with its cache key ([`library`]). No I/O: sources hand in text or
+//! bytes plus a source name that every error message starts with.
 //!
 //! Every human importer returns a [`HumanMotion`] in one world convention: **metres, Z up,
 //! X forward, Y left** (right-handed). The rest pose (identity local rotations) also stands
@@ -22,6 +23,8 @@ mod error;
 pub mod human;
 pub mod import;
 pub mod labels;
+pub mod library;
+pub mod retarget;
 pub mod robot;
 pub mod rot;
 
@@ -38,4 +41,9 @@ pub use import::deepmimic::{DeepMimicCharacter, parse_deepmimic_character, parse
 pub use import::g1::{LAFAN1_G1_FPS, parse_g1_csv, parse_g1_npz};
 pub use import::smpl::{SmplFrame, SmplImport, SmplOptions, parse_amass_npz, parse_hybrik_npz, parse_smpl_npz};
 pub use labels::{ClipMeta, Label, label_from_metadata, parse_cmu_clips_csv};
+pub use library::{CacheKey, LIBRARY_FORMAT_VERSION, LibraryError, cache_key};
+pub use retarget::{
+    ClipInfo, ClipMetrics, RETARGET_VERSION, RefFrame, RetargetConfig, RetargetError, RetargetedClip, Retargeter,
+    RobotModel, Scaling, retarget_clip,
+};
 pub use robot::{EXBODY2_FROM_G1, G1_JOINTS, G1_NUM_JOINTS, RobotMotion};

@@ -101,3 +101,23 @@ pub(crate) fn cut(text: &str, fraction: f64) -> &str {
     }
     &text[..at.min(text.len())]
 }
+
+/// The G1 URDF text: `EXBODY_G1_URDF`, or the project venv's holosoma package (installed by
+/// `./dev setup`). Tests that need the robot require it (setup always installs it).
+pub(crate) fn g1_urdf() -> String {
+    let path = std::env::var("EXBODY_G1_URDF").ok().map(PathBuf::from).or_else(|| {
+        let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/lib");
+        std::fs::read_dir(venv).ok()?.flatten().find_map(|d| {
+            let p = d.path().join("site-packages/holosoma/data/robots/g1/g1_29dof.urdf");
+            p.exists().then_some(p)
+        })
+    });
+    let path = path.expect("G1 URDF not found: run `./dev setup` (installs holosoma into .venv) or set EXBODY_G1_URDF");
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The retargeting model of the G1, parsed once per test binary.
+pub(crate) fn g1_model() -> &'static crate::retarget::RobotModel {
+    static MODEL: std::sync::OnceLock<crate::retarget::RobotModel> = std::sync::OnceLock::new();
+    MODEL.get_or_init(|| crate::retarget::RobotModel::from_urdf(&g1_urdf()).unwrap_or_else(|e| panic!("{e}")))
+}

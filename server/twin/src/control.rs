@@ -25,6 +25,18 @@ pub trait Controller: Send {
     fn act(&mut self, input: &ControlInput<'_>) -> [f64; ACTION_DIM];
     /// Called when the controller becomes active (clear histories).
     fn reset(&mut self) {}
+    /// A hash of what defines the controller (policy weights, gains), for recordings.
+    fn content_hash(&self) -> String {
+        let g = self.gains();
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for v in g.kp.iter().chain(g.kd.iter()) {
+            for b in v.to_le_bytes() {
+                h ^= u64::from(b);
+                h = h.wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+        format!("gains:{h:016x}")
+    }
 }
 
 /// PD straight to the reference joints (default pose without a reference), with the stiffened

@@ -1,0 +1,320 @@
+//! Session recordings (`.exrec`): self-describing, append-only, crash-tolerant.
+//!
+//! Layout: the magic `EXREC\0v1`, then blocks `[kind u8][len u32 LE][crc32 u32 LE][CBOR body]`:
+//! one header block (schema version, full twin config, model hash, controllers, start time,
+//! host), then tick blocks (about one second of [`TickEntry`] each: every control applied,
+//! every reference frame used, the velocity command and the twin state), then a footer when
+//! the session ends cleanly. Each block is flushed to the OS when written, so a crash
+//! (even `kill -9`) loses at most the last second; the reader stops at the first truncated or
+//! corrupt block and says so.
+
+use std::fs::File;
+use std::io::{BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use anyhow::{Context, Result, bail};
+use crossbeam_channel::Receiver;
+use exbody_schema::{Control, MotionFrame, TwinState};
+use serde::{Deserialize, Serialize};
+
+use crate::rt::{InputSource, TickRecord};
+
+pub const MAGIC: &[u8; 8] = b"EXREC\0v1";
+pub const FORMAT_VERSION: u32 = 1;
+/// Tick entries per block: one second at 50 Hz.
+pub const TICKS_PER_BLOCK: usize = 50;
+
+const BLOCK_HEADER: u8 = 1;
+const BLOCK_TICKS: u8 = 2;
+const BLOCK_FOOTER: u8 = 3;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordingHeader {
+    pub format_version: u32,
+    pub schema_version: u16,
+    pub exbody_version: String,
+    pub session_id: String,
+    pub started_unix_secs: f64,
+    /// The twin config TOML exactly as used.
+    pub twin_config_toml: String,
+    /// FNV-1a 64 of the URDF text the model was built from.
+    pub urdf_hash: String,
+    /// Controllers available, in order (the first is the default), with content hashes.
+    pub controllers: Vec<ControllerInfo>,
+    pub initial_source: String,
+    pub control_hz: f64,
+    pub physics_hz: f64,
+    /// What the recording machine was (replays are bit-exact on the same build and machine).
+    pub host: String,
+    /// Set when this file was cut from a longer recording.
+    pub trimmed_from: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControllerInfo {
+    pub name: String,
+    pub hash: String,
+}
+
+/// Everything that entered the loop in one tick, and what came out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TickEntry {
+    pub tick: u64,
+    pub controls: Vec<Control>,
+    /// The reference when it changed this tick (`reference_changed`), else `None`.
+    pub reference: Option<MotionFrame>,
+    pub reference_changed: bool,
+    pub reference_stale: bool,
+    pub velocity_cmd: [f64; 3],
+    pub state: TwinState,
+    pub compute_us: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordingFooter {
+    pub ticks: u64,
+    pub ended_unix_secs: f64,
+    /// Records the recorder's queue had to drop (0 means the recording is complete).
+    pub dropped_records: u64,
+}
+
+/// A recording read back.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub path: PathBuf,
+    pub header: RecordingHeader,
+    pub ticks: Vec<TickEntry>,
+    pub footer: Option<RecordingFooter>,
+    /// Why reading stopped early (a crash-truncated tail), if it did.
+    pub truncated: Option<String>,
+}
+
+impl Recording {
+    pub fn duration_secs(&self) -> f64 {
+        self.ticks.len() as f64 / self.header.control_hz
+    }
+}
+
+/// FNV-1a 64-bit, for content hashes in headers (not cryptographic).
+pub fn fnv1a64(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= u64::from(*b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+fn cbor<T: Serialize>(value: &T) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    ciborium::into_writer(value, &mut out).context("encoding a recording block")?;
+    Ok(out)
+}
+
+fn write_block(w: &mut impl Write, kind: u8, body: &[u8]) -> Result<()> {
+    let len = u32::try_from(body.len()).context("recording block over 4 GiB")?;
+    w.write_all(&[kind])?;
+    w.write_all(&len.to_le_bytes())?;
+    w.write_all(&crc32fast::hash(body).to_le_bytes())?;
+    w.write_all(body)?;
+    w.flush()?;
+    Ok(())
+}
+
+impl TickEntry {
+    pub fn from_record(r: &TickRecord) -> Self {
+        Self {
+            tick: r.tick,
+            controls: r.controls.clone(),
+            reference: if r.reference_changed { r.reference.as_deref().cloned() } else { None },
+            reference_changed: r.reference_changed,
+            reference_stale: r.reference_stale,
+            velocity_cmd: r.velocity_cmd,
+            state: r.twin_state(),
+            compute_us: r.compute_us,
+        }
+    }
+}
+
+/// Starts the recorder sink: writes the header now, then blocks as records arrive, and the
+/// footer when the queue closes. Returns the thread; its result says whether all went well.
+pub fn spawn_recorder(
+    path: &Path,
+    header: &RecordingHeader,
+    rx: Receiver<Arc<TickRecord>>,
+    dropped: impl Fn() -> u64 + Send + 'static,
+) -> Result<JoinHandle<Result<u64>>> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut w = BufWriter::new(file);
+    w.write_all(MAGIC)?;
+    write_block(&mut w, BLOCK_HEADER, &cbor(header)?)?;
+    let path = path.to_path_buf();
+    Ok(std::thread::Builder::new().name("recorder".into()).spawn(move || {
+        let mut buf: Vec<TickEntry> = Vec::with_capacity(TICKS_PER_BLOCK);
+        let mut ticks = 0u64;
+        let flush = |buf: &mut Vec<TickEntry>, w: &mut BufWriter<File>| -> Result<()> {
+            if !buf.is_empty() {
+                write_block(w, BLOCK_TICKS, &cbor(&*buf)?)?;
+                buf.clear();
+            }
+            Ok(())
+        };
+        for r in rx.iter() {
+            buf.push(TickEntry::from_record(&r));
+            ticks += 1;
+            if buf.len() >= TICKS_PER_BLOCK {
+                flush(&mut buf, &mut w).with_context(|| format!("writing {}", path.display()))?;
+            }
+        }
+        flush(&mut buf, &mut w).with_context(|| format!("writing {}", path.display()))?;
+        let footer = RecordingFooter {
+            ticks,
+            ended_unix_secs: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs_f64())
+                .unwrap_or_default(),
+            dropped_records: dropped(),
+        };
+        write_block(&mut w, BLOCK_FOOTER, &cbor(&footer)?)?;
+        w.into_inner().map_err(|e| anyhow::anyhow!("closing {}: {e}", path.display()))?.sync_all()?;
+        Ok(ticks)
+    })?)
+}
+
+/// Writes a whole recording at once (trim, tests).
+pub fn write_recording(path: &Path, rec: &Recording) -> Result<()> {
+    let mut w = BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
+    w.write_all(MAGIC)?;
+    write_block(&mut w, BLOCK_HEADER, &cbor(&rec.header)?)?;
+    for chunk in rec.ticks.chunks(TICKS_PER_BLOCK) {
+        write_block(&mut w, BLOCK_TICKS, &cbor(&chunk)?)?;
+    }
+    if let Some(f) = &rec.footer {
+        write_block(&mut w, BLOCK_FOOTER, &cbor(f)?)?;
+    }
+    Ok(())
+}
+
+/// Reads a recording; a truncated or corrupt tail ends the read with `truncated` set.
+pub fn read_recording(path: &Path) -> Result<Recording> {
+    let mut bytes = Vec::new();
+    File::open(path)
+        .and_then(|mut f| f.read_to_end(&mut bytes))
+        .with_context(|| format!("reading {}", path.display()))?;
+    parse_recording(path, &bytes)
+}
+
+pub fn parse_recording(path: &Path, bytes: &[u8]) -> Result<Recording> {
+    let name = path.display();
+    if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
+        bail!("{name}: not an exbody recording (bad magic)");
+    }
+    let mut pos = MAGIC.len();
+    let mut header: Option<RecordingHeader> = None;
+    let mut ticks: Vec<TickEntry> = Vec::new();
+    let mut footer = None;
+    let mut truncated = None;
+    let mut block_index = 0usize;
+    while pos < bytes.len() {
+        if bytes.len() - pos < 9 {
+            truncated = Some(format!("block {block_index} at byte {pos}: incomplete block header"));
+            break;
+        }
+        let kind = bytes[pos];
+        let len = u32::from_le_bytes([bytes[pos + 1], bytes[pos + 2], bytes[pos + 3], bytes[pos + 4]]) as usize;
+        let crc = u32::from_le_bytes([bytes[pos + 5], bytes[pos + 6], bytes[pos + 7], bytes[pos + 8]]);
+        let start = pos + 9;
+        if bytes.len() - start < len {
+            truncated = Some(format!("block {block_index} at byte {pos}: {} of {len} bytes present", bytes.len() - start));
+            break;
+        }
+        let body = &bytes[start..start + len];
+        if crc32fast::hash(body) != crc {
+            truncated = Some(format!("block {block_index} at byte {pos}: checksum mismatch"));
+            break;
+        }
+        let decoded: Result<()> = (|| {
+            match kind {
+                BLOCK_HEADER => header = Some(ciborium::from_reader(body).context("header")?),
+                BLOCK_TICKS => {
+                    let mut entries: Vec<TickEntry> = ciborium::from_reader(body).context("ticks")?;
+                    ticks.append(&mut entries);
+                }
+                BLOCK_FOOTER => footer = Some(ciborium::from_reader(body).context("footer")?),
+                other => bail!("unknown block kind {other}"),
+            }
+            Ok(())
+        })();
+        if let Err(e) = decoded {
+            truncated = Some(format!("block {block_index} at byte {pos}: {e:#}"));
+            break;
+        }
+        if header.is_none() {
+            bail!("{name}: the first block is not a header");
+        }
+        pos = start + len;
+        block_index += 1;
+    }
+    let header = header.with_context(|| format!("{name}: no header (file truncated at {} bytes)", bytes.len()))?;
+    if header.format_version != FORMAT_VERSION {
+        bail!("{name}: recording format {} is not supported (this build reads {FORMAT_VERSION})", header.format_version);
+    }
+    Ok(Recording { path: path.to_path_buf(), header, ticks, footer, truncated })
+}
+
+/// Replays a recording's inputs into the loop: a source with the recording's clock.
+pub struct ReplayInputs {
+    ticks: Vec<TickEntry>,
+    first_tick: u64,
+    current: usize,
+}
+
+impl ReplayInputs {
+    pub fn new(rec: &Recording) -> Self {
+        Self { first_tick: rec.ticks.first().map_or(0, |t| t.tick), ticks: rec.ticks.clone(), current: 0 }
+    }
+
+    /// Removes recorded control requests matching `pred` (a counterfactual overrides them).
+    pub fn drop_commands(&mut self, pred: impl Fn(&exbody_schema::ControlCommand) -> bool) {
+        for t in &mut self.ticks {
+            t.controls.retain(|c| !pred(&c.command));
+        }
+    }
+
+    fn entry(&self, tick: u64) -> Option<&TickEntry> {
+        let i = usize::try_from(tick.checked_sub(self.first_tick)?).ok()?;
+        self.ticks.get(i)
+    }
+}
+
+impl InputSource for ReplayInputs {
+    fn controls(&mut self, tick: u64) -> Vec<Control> {
+        self.current = usize::try_from(tick.saturating_sub(self.first_tick)).unwrap_or(usize::MAX);
+        self.entry(tick).map(|e| e.controls.clone()).unwrap_or_default()
+    }
+
+    fn reference(&mut self, tick: u64, _sim_time_secs: f64, _source: &str) -> (Option<Arc<MotionFrame>>, bool) {
+        match self.entry(tick) {
+            Some(e) if e.reference_changed => (e.reference.clone().map(Arc::new), e.reference_stale),
+            Some(e) => (None, e.reference_stale),
+            None => (None, true),
+        }
+    }
+
+    fn velocity_cmd(&mut self, tick: u64) -> [f64; 3] {
+        self.entry(tick).map_or([0.0; 3], |e| e.velocity_cmd)
+    }
+
+    fn rejected(&self) -> u64 {
+        self.ticks.get(self.current).map_or(0, |e| e.state.rejected_msgs)
+    }
+
+    fn finished(&self, tick: u64) -> bool {
+        self.entry(tick).is_none()
+    }
+}

@@ -1,0 +1,407 @@
+//! `exbody replay` and `exbody recordings`: recorded inputs drive the same real-time loop
+//! (a replay source on a simulated or real clock), the states are compared with the recorded
+//! ones, and counterfactual replays (another controller or twin config) get a diff report.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use exbody_schema::{ACTION_DIM, ControlCommand, TwinState};
+use exbody_twin::{Twin, TwinConfig};
+
+use crate::cli::ZenohArgs;
+use crate::recording::{self, Recording, ReplayInputs};
+use crate::rt::{RealClock, RtLoop, SimClock, SinkQueue};
+use crate::session::{self, controllers, load_model};
+use crate::viewer::{self, ViewerOptions};
+
+#[derive(Debug, Clone, Args)]
+pub struct ReplayArgs {
+    /// The `.exrec` recording.
+    pub recording: PathBuf,
+    /// As fast as possible (default: real time).
+    #[arg(long)]
+    pub fast: bool,
+    /// Serve the browser viewer while replaying (real time makes sense with it).
+    #[arg(long)]
+    pub viewer: bool,
+    #[arg(long, default_value_t = 9090)]
+    pub web_port: u16,
+    #[arg(long, default_value_t = 9876)]
+    pub grpc_port: u16,
+    /// Counterfactual: run this controller instead of the recorded ones.
+    #[arg(long)]
+    pub controller: Option<String>,
+    /// Counterfactual: use this twin config instead of the recorded one.
+    #[arg(long)]
+    pub twin_config: Option<PathBuf>,
+    /// Write the comparison report (markdown) here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    #[arg(long)]
+    pub g1_urdf: Option<PathBuf>,
+}
+
+/// How a replay compared with its recording.
+#[derive(Debug, Clone)]
+pub struct ReplayOutcome {
+    pub ticks: usize,
+    /// First tick whose state differs (exact comparison), if any.
+    pub first_divergence: Option<(u64, String)>,
+    pub recorded: RunStats,
+    pub replayed: RunStats,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct RunStats {
+    pub falls: u64,
+    /// Mean |reference − actual| joint error (rad): all, upper body, lower body.
+    pub mpjpe_rad: [f64; 3],
+    pub mean_base_height_m: f64,
+}
+
+fn stats(states: &[TwinState]) -> RunStats {
+    let mut sums = [0.0; 3];
+    let mut counts = [0usize; 3];
+    let mut falls = 0;
+    let mut was_fallen = false;
+    let mut height = 0.0;
+    for s in states {
+        for j in 0..ACTION_DIM.min(s.joint_pos_rad.len()) {
+            let e = (s.ref_joint_pos_rad[j] - s.joint_pos_rad[j]).abs();
+            let group = if j < 12 { 2 } else { 1 };
+            sums[0] += e;
+            counts[0] += 1;
+            sums[group] += e;
+            counts[group] += 1;
+        }
+        if s.fallen && !was_fallen {
+            falls += 1;
+        }
+        was_fallen = s.fallen;
+        height += s.base_pos_m[2];
+    }
+    let mean = |i: usize| if counts[i] > 0 { sums[i] / counts[i] as f64 } else { 0.0 };
+    RunStats { falls, mpjpe_rad: [mean(0), mean(1), mean(2)], mean_base_height_m: height / states.len().max(1) as f64 }
+}
+
+/// The first field that differs between two states, bit for bit.
+fn first_difference(a: &TwinState, b: &TwinState) -> Option<String> {
+    let vecs: [(&str, &[f64], &[f64]); 8] = [
+        ("base_pos_m", &a.base_pos_m, &b.base_pos_m),
+        ("base_quat_wxyz", &a.base_quat_wxyz, &b.base_quat_wxyz),
+        ("base_lin_vel_mps", &a.base_lin_vel_mps, &b.base_lin_vel_mps),
+        ("base_ang_vel_radps", &a.base_ang_vel_radps, &b.base_ang_vel_radps),
+        ("joint_pos_rad", &a.joint_pos_rad, &b.joint_pos_rad),
+        ("joint_vel_radps", &a.joint_vel_radps, &b.joint_vel_radps),
+        ("joint_torque_nm", &a.joint_torque_nm, &b.joint_torque_nm),
+        ("joint_target_rad", &a.joint_target_rad, &b.joint_target_rad),
+    ];
+    for (name, x, y) in vecs {
+        if x.len() != y.len() {
+            return Some(format!("{name}: length {} vs {}", x.len(), y.len()));
+        }
+        if let Some(i) = x.iter().zip(y).position(|(p, q)| p.to_bits() != q.to_bits()) {
+            return Some(format!("{name}[{i}]: recorded {} vs replayed {}", x[i], y[i]));
+        }
+    }
+    if a.foot_contact != b.foot_contact || a.source != b.source || a.controller != b.controller || a.paused != b.paused || a.fallen != b.fallen {
+        return Some(format!(
+            "status: recorded {:?}/{}/{}/{}/{} vs replayed {:?}/{}/{}/{}/{}",
+            a.foot_contact, a.source, a.controller, a.paused, a.fallen, b.foot_contact, b.source, b.controller, b.paused, b.fallen
+        ));
+    }
+    None
+}
+
+/// Replays a recording headless and compares (the core of `exbody replay`, used by tests).
+pub fn replay_headless(rec: &Recording, twin_config: Option<TwinConfig>, controller: Option<&str>, urdf: Option<&Path>) -> Result<(ReplayOutcome, Vec<TwinState>)> {
+    run_replay(rec, twin_config, controller, urdf, None, true)
+}
+
+fn run_replay(
+    rec: &Recording,
+    twin_config: Option<TwinConfig>,
+    controller: Option<&str>,
+    urdf: Option<&Path>,
+    viewer: Option<&ViewerOptions>,
+    fast: bool,
+) -> Result<(ReplayOutcome, Vec<TwinState>)> {
+    if rec.ticks.is_empty() {
+        bail!("{}: the recording holds no ticks", rec.path.display());
+    }
+    let config = match twin_config {
+        Some(c) => c,
+        None => TwinConfig::from_toml(&rec.header.twin_config_toml).context("the recorded twin config")?,
+    };
+    let (model, mesh_dir, urdf_hash) = load_model(&config, urdf)?;
+    if urdf_hash != rec.header.urdf_hash {
+        tracing::warn!("the G1 description differs from the recording's ({} vs {}): states will differ", urdf_hash, rec.header.urdf_hash);
+    }
+    let twin = Twin::new(Arc::clone(&model), config.clone())?;
+    let mut ctrls = controllers(&config);
+    let mut inputs = ReplayInputs::new(rec);
+    if let Some(name) = controller {
+        let i = ctrls
+            .iter()
+            .position(|c| c.name() == name)
+            .with_context(|| format!("unknown controller `{name}` (have: {})", ctrls.iter().map(|c| c.name().to_owned()).collect::<Vec<_>>().join(", ")))?;
+        ctrls.swap(0, i);
+        inputs.drop_commands(|c| matches!(c, ControlCommand::SelectPolicy { .. }));
+    }
+    let collect = SinkQueue::new("replay", rec.ticks.len() + 1);
+    let rx = collect.receiver();
+    let mut sinks = vec![collect];
+    let mut logger = None;
+    let viewer_handle = match viewer {
+        Some(v) => {
+            let tmp = std::env::temp_dir().join(format!("exbody-replay-{}.rrd", std::process::id()));
+            let vw = viewer::open(&format!("replay-{}", rec.header.session_id), &tmp, Some(v))?;
+            viewer::log_static_scene(&vw.rec, &model, &mesh_dir)?;
+            let q = SinkQueue::new("rerun", 256);
+            logger = Some(viewer::spawn_logger(vw.rec.clone(), Arc::clone(&model), q.receiver())?);
+            sinks.push(q);
+            if let Some(url) = &vw.url {
+                println!("  browser viewer: {url}");
+            }
+            Some(vw)
+        }
+        None => None,
+    };
+    let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    if !fast {
+        let s = Arc::clone(&stop);
+        // A second handler install fails in tests that replay twice; Ctrl-C then just kills.
+        let _ = ctrlc::set_handler(move || s.store(true, Ordering::Relaxed));
+    }
+    if fast {
+        rt.run(&mut SimClock::default(), &stop, None);
+    } else {
+        rt.run(&mut RealClock::new(), &stop, None);
+    }
+    drop(rt);
+    if let Some(l) = logger {
+        let _ = l.join();
+    }
+    drop(viewer_handle);
+    let replayed: Vec<TwinState> = rx.try_iter().map(|r| r.twin_state()).collect();
+    let recorded: Vec<TwinState> = rec.ticks.iter().map(|t| t.state.clone()).collect();
+    let first_divergence = recorded
+        .iter()
+        .zip(&replayed)
+        .find_map(|(a, b)| first_difference(a, b).map(|d| (a.tick, d)))
+        .or_else(|| (recorded.len() != replayed.len()).then(|| (replayed.len() as u64, format!("{} ticks recorded, {} replayed", recorded.len(), replayed.len()))));
+    let outcome = ReplayOutcome { ticks: replayed.len(), first_divergence, recorded: stats(&recorded), replayed: stats(&replayed) };
+    Ok((outcome, replayed))
+}
+
+fn report_markdown(rec: &Recording, outcome: &ReplayOutcome, what: &str) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# Replay of `{}`\n", rec.path.display());
+    let _ = writeln!(s, "- session {} recorded on {}", rec.header.session_id, rec.header.host);
+    let _ = writeln!(s, "- replay: {what}; {} ticks ({:.1} s)", outcome.ticks, outcome.ticks as f64 / rec.header.control_hz);
+    match &outcome.first_divergence {
+        None => {
+            let _ = writeln!(s, "- states: bit-identical to the recording");
+        }
+        Some((t, d)) => {
+            let _ = writeln!(s, "- states: first difference at tick {t}: {d}");
+        }
+    }
+    let _ = writeln!(s, "\n| run | falls | MPJPE all (rad) | upper | lower | mean base height (m) |\n|---|---|---|---|---|---|");
+    for (name, st) in [("recorded", &outcome.recorded), ("replayed", &outcome.replayed)] {
+        let _ = writeln!(
+            s,
+            "| {name} | {} | {:.4} | {:.4} | {:.4} | {:.3} |",
+            st.falls, st.mpjpe_rad[0], st.mpjpe_rad[1], st.mpjpe_rad[2], st.mean_base_height_m
+        );
+    }
+    s
+}
+
+pub fn replay(_z: &ZenohArgs, args: &ReplayArgs) -> Result<()> {
+    let rec = recording::read_recording(&args.recording)?;
+    if let Some(why) = &rec.truncated {
+        println!("note: the recording ends early ({why}); replaying the {} complete ticks", rec.ticks.len());
+    }
+    let config = args.twin_config.as_deref().map(|p| session::load_twin_config(Some(p))).transpose()?;
+    let counterfactual = config.is_some() || args.controller.is_some();
+    let what = match (&args.controller, &args.twin_config) {
+        (None, None) => "same inputs, same controller, same twin".to_owned(),
+        (c, t) => format!(
+            "counterfactual: controller {}, twin config {}",
+            c.as_deref().unwrap_or("as recorded"),
+            t.as_ref().map_or("as recorded".to_owned(), |p| p.display().to_string())
+        ),
+    };
+    let viewer = args.viewer.then(|| ViewerOptions { web_port: args.web_port, grpc_port: args.grpc_port });
+    let t0 = std::time::Instant::now();
+    let (outcome, _) = run_replay(&rec, config, args.controller.as_deref(), args.g1_urdf.as_deref(), viewer.as_ref(), args.fast)?;
+    let wall = t0.elapsed().as_secs_f64();
+    let report = report_markdown(&rec, &outcome, &what);
+    print!("{report}");
+    println!("\nreplayed {:.1} s of session in {wall:.1} s ({:.1}× real time)", outcome.ticks as f64 / rec.header.control_hz, outcome.ticks as f64 / rec.header.control_hz / wall);
+    if let Some(p) = &args.report {
+        std::fs::write(p, &report).with_context(|| format!("writing {}", p.display()))?;
+    }
+    if !counterfactual {
+        if let Some((t, d)) = &outcome.first_divergence {
+            bail!("the replay diverged from the recording at tick {t}: {d}");
+        }
+    }
+    Ok(())
+}
+
+#[derive(Debug, Clone, Subcommand)]
+pub enum RecordingsCommand {
+    /// List recordings in a folder with duration, sources, labels and falls.
+    List {
+        #[arg(default_value = "recordings")]
+        dir: PathBuf,
+    },
+    /// Header and statistics of one recording.
+    Inspect { recording: PathBuf },
+    /// Keep ticks [from, to) seconds of a recording in a new file (a cut that does not start
+    /// at 0 can be viewed, not replayed exactly: the twin's state at the cut is not an input).
+    Trim {
+        recording: PathBuf,
+        #[arg(long, default_value_t = 0.0)]
+        from_secs: f64,
+        #[arg(long)]
+        to_secs: f64,
+        #[arg(long, short)]
+        output: PathBuf,
+    },
+    /// Write the recorded twin states to a rerun `.rrd` (open with `rerun FILE`).
+    Export {
+        recording: PathBuf,
+        #[arg(long, short)]
+        output: PathBuf,
+        #[arg(long)]
+        g1_urdf: Option<PathBuf>,
+    },
+}
+
+struct Summary {
+    sources: Vec<String>,
+    labels: Vec<String>,
+    controllers: Vec<String>,
+    falls: u64,
+    controls: usize,
+}
+
+fn summarize(rec: &Recording) -> Summary {
+    let mut sources = Vec::new();
+    let mut labels = Vec::new();
+    let mut controllers = Vec::new();
+    let mut falls = 0;
+    let mut was = false;
+    let mut controls = 0;
+    let push = |v: &mut Vec<String>, s: &str| {
+        if !v.iter().any(|x| x == s) {
+            v.push(s.to_owned());
+        }
+    };
+    for t in &rec.ticks {
+        push(&mut sources, &t.state.source);
+        push(&mut controllers, &t.state.controller);
+        if let Some(l) = &t.state.label {
+            push(&mut labels, l);
+        }
+        if t.state.fallen && !was {
+            falls += 1;
+        }
+        was = t.state.fallen;
+        controls += t.controls.len();
+    }
+    Summary { sources, labels, controllers, falls, controls }
+}
+
+pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
+    match cmd {
+        RecordingsCommand::List { dir } => {
+            let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+                .with_context(|| format!("listing {}", dir.display()))?
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|e| e == "exrec"))
+                .collect();
+            paths.sort();
+            println!("| recording | duration (s) | sources | labels | falls | ended |");
+            println!("|---|---|---|---|---|---|");
+            for p in paths {
+                match recording::read_recording(&p) {
+                    Ok(rec) => {
+                        let s = summarize(&rec);
+                        println!(
+                            "| {} | {:.1} | {} | {} | {} | {} |",
+                            p.display(),
+                            rec.duration_secs(),
+                            s.sources.join(", "),
+                            s.labels.join(", "),
+                            s.falls,
+                            if rec.footer.is_some() { "cleanly" } else { "abruptly" }
+                        );
+                    }
+                    Err(e) => println!("| {} | unreadable: {e:#} | | | | |", p.display()),
+                }
+            }
+        }
+        RecordingsCommand::Inspect { recording: path } => {
+            let rec = recording::read_recording(path)?;
+            let s = summarize(&rec);
+            let h = &rec.header;
+            println!("recording   : {}", path.display());
+            println!("session     : {} (started {:.0} unix s) on {}", h.session_id, h.started_unix_secs, h.host);
+            println!("format      : v{} (schema v{}), exbody {}", h.format_version, h.schema_version, h.exbody_version);
+            println!("duration    : {:.2} s, {} ticks at {} Hz (physics {} Hz)", rec.duration_secs(), rec.ticks.len(), h.control_hz, h.physics_hz);
+            println!("sources     : {}", s.sources.join(", "));
+            println!("labels      : {}", s.labels.join(", "));
+            println!("controllers : {} (available: {})", s.controllers.join(", "), h.controllers.iter().map(|c| format!("{} [{}]", c.name, c.hash)).collect::<Vec<_>>().join(", "));
+            println!("controls    : {}", s.controls);
+            println!("falls       : {}", s.falls);
+            println!("model       : urdf {}", h.urdf_hash);
+            match (&rec.footer, &rec.truncated) {
+                (Some(f), _) => println!("ended       : cleanly, {} records dropped by the recorder", f.dropped_records),
+                (None, Some(why)) => println!("ended       : abruptly ({why})"),
+                (None, None) => println!("ended       : abruptly (no footer)"),
+            }
+            if let Some(t) = &h.trimmed_from {
+                println!("trimmed from: {t}");
+            }
+        }
+        RecordingsCommand::Trim { recording: path, from_secs, to_secs, output } => {
+            let mut rec = recording::read_recording(path)?;
+            let hz = rec.header.control_hz;
+            let (a, b) = ((from_secs * hz).round() as u64, (to_secs * hz).round() as u64);
+            if b <= a {
+                bail!("--to-secs must be after --from-secs");
+            }
+            rec.ticks.retain(|t| t.tick >= a && t.tick < b);
+            if rec.ticks.is_empty() {
+                bail!("no ticks in [{from_secs}, {to_secs}) s");
+            }
+            rec.header.trimmed_from = Some(format!("{} [{from_secs}, {to_secs}) s", path.display()));
+            if let Some(f) = rec.footer.as_mut() {
+                f.ticks = rec.ticks.len() as u64;
+            }
+            recording::write_recording(output, &rec)?;
+            println!("wrote {} ({} ticks)", output.display(), rec.ticks.len());
+        }
+        RecordingsCommand::Export { recording: path, output, g1_urdf } => {
+            let rec = recording::read_recording(path)?;
+            let config = TwinConfig::from_toml(&rec.header.twin_config_toml)?;
+            let (model, mesh_dir, _) = load_model(&config, g1_urdf.as_deref())?;
+            let vw = viewer::open(&rec.header.session_id, output, None)?;
+            viewer::log_static_scene(&vw.rec, &model, &mesh_dir)?;
+            viewer::log_states(&vw.rec, &model, rec.ticks.iter().map(|t| &t.state))?;
+            vw.rec.flush_blocking()?;
+            println!("wrote {} ({} ticks)", output.display(), rec.ticks.len());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,164 @@
+"""Recording and replay end to end, with the real server binary and real processes:
+
+- a 30 s session with a live Python source and control events replays bit for bit;
+- a server killed with SIGKILL mid-session leaves a recording readable up to the last second,
+  and that recording replays;
+- recordings management (list, inspect, trim, export to .rrd verified by the rerun CLI).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "motion_sources"))
+sys.path.insert(0, str(REPO / "tests"))
+
+import exbody_msgs as M  # noqa: E402
+from test_e2e_serve import Server, exbody_bin, zenoh_session  # noqa: E402
+
+
+def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([str(exbody_bin()), *args], capture_output=True, text=True, timeout=timeout, cwd=REPO)
+
+
+def control(s, server, seq: int, command) -> None:
+    s.put(server.keys.control(), M.encode(M.Control(sender="e2e-rec", seq=seq, command=command)))
+
+
+def start_server(tmp: Path, extra: list[str] | None = None) -> Server:
+    return Server(tmp, extra_args=["--no-viewer", *(extra or [])])
+
+
+def wait_ticks(server: Server, n: int, timeout: float = 60) -> None:
+    """Waits until the server has run `n` ticks (its recording grows once a second)."""
+    deadline = time.time() + timeout
+    s = zenoh_session(server.zport)
+    got = []
+    sub = s.declare_subscriber(server.keys.twin_state(), lambda smp: got.append(M.decode(bytes(smp.payload.to_bytes()), M.TwinState).tick))
+    try:
+        while not got or got[-1] < n:
+            assert time.time() < deadline, f"server reached tick {got[-1] if got else None} of {n}"
+            time.sleep(0.05)
+    finally:
+        sub.undeclare()
+        s.close()
+
+
+def test_thirty_second_session_with_live_source_and_controls_replays_bit_for_bit(tmp_path):
+    server = start_server(tmp_path)
+    src = None
+    try:
+        s = zenoh_session(server.zport)
+        src = subprocess.Popen(
+            [sys.executable, str(REPO / "motion_sources" / "builtin_source.py"), "--connect", f"tcp/127.0.0.1:{server.zport}",
+             "--prefix", server.prefix, "--source", "live_py"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
+        t0 = time.time()
+        schedule = [
+            (3.0, M.ControlCommand.select_source("live_py")),
+            (8.0, M.ControlCommand.pause()),
+            (10.0, M.ControlCommand.resume()),
+            (14.0, M.ControlCommand.reset()),
+            (18.0, M.ControlCommand.select_policy("reference_pd")),
+            (22.0, M.ControlCommand.select_source("builtin")),
+            (25.0, M.ControlCommand.select_source("live_py")),
+        ]
+        for seq, (at, cmd) in enumerate(schedule):
+            time.sleep(max(0.0, at - (time.time() - t0)))
+            control(s, server, seq, cmd)
+        time.sleep(max(0.0, 31.0 - (time.time() - t0)))
+        s.close()
+    finally:
+        if src:
+            src.send_signal(signal.SIGINT)
+            src.wait(timeout=10)
+        server.proc.send_signal(signal.SIGINT)
+        assert server.proc.wait(timeout=60) == 0, server.log()
+    recs = list(server.rec_dir.glob("*.exrec"))
+    assert len(recs) == 1
+    info = run("recordings", "inspect", str(recs[0]))
+    assert info.returncode == 0, info.stderr
+    assert "live_py" in info.stdout and "builtin" in info.stdout, info.stdout
+    assert "ended       : cleanly, 0 records dropped" in info.stdout, info.stdout
+    n_controls = int(next(l for l in info.stdout.splitlines() if l.startswith("controls")).split(":")[1])
+    assert n_controls == 7, info.stdout
+    duration = float(next(l for l in info.stdout.splitlines() if l.startswith("duration")).split(":")[1].split()[0])
+    assert duration >= 30.0, info.stdout
+
+    out = run("replay", "--fast", str(recs[0]), "--report", str(tmp_path / "replay.md"))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "bit-identical" in out.stdout, out.stdout
+    speed = float(out.stdout.split("(")[-1].split("×")[0])
+    assert speed > 1.0, out.stdout
+
+    # A counterfactual: the same inputs on a twin with 2 solver iterations gives a diff report.
+    cfg = (REPO / "server" / "config" / "g1_twin.toml").read_text().replace("solver_iterations = 1", "solver_iterations = 2")
+    (tmp_path / "twin2.toml").write_text(cfg)
+    cf = run("replay", "--fast", str(recs[0]), "--twin-config", str(tmp_path / "twin2.toml"))
+    assert cf.returncode == 0, cf.stdout + cf.stderr
+    assert "counterfactual" in cf.stdout and "first difference" in cf.stdout, cf.stdout
+    assert "| replayed |" in cf.stdout
+
+
+def test_kill_9_leaves_a_readable_recording_that_replays(tmp_path):
+    server = start_server(tmp_path)
+    wait_ticks(server, 250)
+    killed_at = time.time()
+    server.proc.send_signal(signal.SIGKILL)
+    server.proc.wait(timeout=10)
+    recs = list(server.rec_dir.glob("*.exrec"))
+    assert len(recs) == 1
+    info = run("recordings", "inspect", str(recs[0]))
+    assert info.returncode == 0, info.stdout + info.stderr
+    assert "ended       : abruptly" in info.stdout, info.stdout
+    ticks = int(next(l for l in info.stdout.splitlines() if l.startswith("duration")).split(",")[1].split()[0])
+    # At most the last second (one block of 50 ticks) is lost.
+    assert ticks >= 250 - 50, info.stdout
+    out = run("replay", "--fast", str(recs[0]))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "bit-identical" in out.stdout, out.stdout
+    assert time.time() - killed_at < 120
+
+
+def test_list_trim_and_export(tmp_path):
+    server = start_server(tmp_path)
+    wait_ticks(server, 150)
+    server.proc.send_signal(signal.SIGINT)
+    assert server.proc.wait(timeout=60) == 0
+    rec = next(server.rec_dir.glob("*.exrec"))
+    listing = run("recordings", "list", str(server.rec_dir))
+    assert listing.returncode == 0 and rec.name in listing.stdout and "cleanly" in listing.stdout, listing.stdout
+
+    cut = tmp_path / "cut.exrec"
+    t = run("recordings", "trim", str(rec), "--to-secs", "2", "-o", str(cut))
+    assert t.returncode == 0, t.stderr
+    assert "(100 ticks)" in t.stdout
+    # A cut from 0 still replays exactly.
+    r = run("replay", "--fast", str(cut))
+    assert r.returncode == 0 and "bit-identical" in r.stdout, r.stdout + r.stderr
+
+    rrd = tmp_path / "export.rrd"
+    e = run("recordings", "export", str(rec), "-o", str(rrd))
+    assert e.returncode == 0, e.stderr
+    verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=300)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+def test_bad_recordings_get_clear_errors(tmp_path):
+    bad = tmp_path / "junk.exrec"
+    bad.write_bytes(b"not a recording")
+    out = run("recordings", "inspect", str(bad))
+    assert out.returncode != 0 and "not an exbody recording" in out.stderr, out.stderr
+    empty = tmp_path / "empty.exrec"
+    empty.write_bytes(b"EXREC\x00v1")
+    out = run("replay", "--fast", str(empty))
+    assert out.returncode != 0 and "no header" in out.stderr, out.stderr

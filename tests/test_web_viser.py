@@ -1,0 +1,350 @@
+"""The viser browser viewer (web/exbody_viser).
+
+First its parts, without processes: the welded G1 model against MuJoCo's kinematics of the
+same URDF, mesh thinning, the HUD, and the bus side (refused payloads, rates, controls).
+
+Then end to end, with real parts only: the exbody server binary (--no-viewer) on free ports,
+the viewer app as a subprocess, a Python motion source, and two headless Chromium pages. The
+end-to-end tests share one setup and run in file order; the last one restarts the server.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from web_harness import (  # noqa: E402
+    ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, button_enabled, choose, click_button,
+    free_port, hud, labelled_input, scene_crop, wait_hud, wait_until, zenoh_session,
+)
+
+from web.exbody_viser import hud as hudmod  # noqa: E402
+from web.exbody_viser.app import FOOT_MARKERS, GHOST_RGB, TWIN_RGB  # noqa: E402
+from web.exbody_viser.bus import STATE_TIMEOUT_S, Snapshot, ViewerBus  # noqa: E402
+from web.exbody_viser.model import build_model, cluster_decimate  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_model(markers=FOOT_MARKERS)
+
+
+# --------------------------------------------------------------------------------------------
+# Parts
+# --------------------------------------------------------------------------------------------
+
+
+def test_welded_model_matches_mujoco_kinematics(model):
+    """Body poses from the viewer's model (23 driven joints in EXBODY2 order, wrists welded at
+    0) equal MuJoCo's forward kinematics of the same URDF."""
+    mujoco = pytest.importorskip("mujoco")
+    from web.exbody_viser.model import holosoma_urdf
+
+    assert model.joint_names == M.EXBODY2_JOINTS
+    assert len(model.bodies) == 24 and model.bodies[0].name == "pelvis"
+    mj = mujoco.MjModel.from_xml_path(str(holosoma_urdf()))  # fixed base: pelvis = world
+    data = mujoco.MjData(mj)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        q = rng.uniform(-0.6, 0.6, len(M.EXBODY2_JOINTS))
+        data.qpos[:] = 0.0
+        for name, v in zip(M.EXBODY2_JOINTS, q):
+            data.qpos[mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, name)]] = v
+        mujoco.mj_kinematics(mj, data)
+        poses = model.world_poses([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], q)
+        for body in model.bodies[1:]:
+            bid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, body.name)
+            pos, quat = poses[body.name]
+            np.testing.assert_allclose(pos, data.xpos[bid], atol=1e-6, err_msg=body.name)
+            assert abs(abs(float(np.dot(quat, data.xquat[bid]))) - 1.0) < 1e-6, body.name
+    # The wrists and hands are part of the elbow bodies; the head and logo of the torso.
+    assert model.body("left_elbow_link").faces.shape[0] > model.body("left_shoulder_yaw_link").faces.shape[0]
+
+
+def test_mesh_thinning_keeps_the_shape(model):
+    v, f = model.body("torso_link").vertices, model.body("torso_link").faces
+    tv, tf = cluster_decimate(v, f, 0.004)
+    assert len(tf) < 0.5 * len(f) and tf.max() < len(tv)
+    np.testing.assert_allclose(tv.min(axis=0), v.min(axis=0), atol=0.004)
+    np.testing.assert_allclose(tv.max(axis=0), v.max(axis=0), atol=0.004)
+    twin, ghost = model.meshes(0.004), model.meshes(0.008)
+    n_twin, n_ghost = sum(len(x[1]) for x in twin), sum(len(x[1]) for x in ghost)
+    assert n_ghost < n_twin < model.num_faces / 3, (n_ghost, n_twin, model.num_faces)
+    assert all(m[0].dtype == np.float32 and m[1].dtype == np.uint32 for m in twin)
+    # Foot markers sit under the ankles, on the ankle-roll bodies.
+    assert "left_foot" in model.body("left_ankle_roll_link").markers
+    assert model.body("right_ankle_roll_link").markers["right_foot"][2] < -0.03
+
+
+def _snap(state=None, info=None, age=0.1, **kw) -> Snapshot:
+    return Snapshot(now=0.0, state=state, state_seq=1, state_age_s=None if state is None else age,
+                    info=info, info_age_s=0.5, tick_rate_hz=kw.get("tick", 50.0), recv_rate_hz=50.0,
+                    stats=kw.get("stats", {}))
+
+
+def test_hud_says_what_the_state_says():
+    st = M.sample_twin_state()
+    info = M.sample_session_info()
+    rows = {r.key: r for r in hudmod.rows(_snap(st, info), "viser-x-c0")}
+    assert rows["server"].value == "connected"
+    assert rows["session"].value == info.session_id
+    assert rows["source"].value == "builtin" and rows["policy"].value == "reference_pd"
+    mean, worst, _ = hudmod.tracking_error(st)
+    expect = [abs(a - b) for a, b in zip(st.ref_joint_pos_rad, st.joint_pos_rad)]
+    assert math.isclose(mean, sum(expect) / len(expect)) and math.isclose(worst, max(expect))
+    assert rows["error"].value == f"{mean:.3f} rad mean, {worst:.3f} max"
+    assert rows["worst"].value == M.EXBODY2_JOINTS[expect.index(max(expect))].removesuffix("_joint")
+    assert rows["rejected"].value == "3" and rows["rejected"].level == "warn"
+    assert rows["loop"].value.startswith("50.0 Hz")
+    waiting = {r.key: r.value for r in hudmod.rows(_snap())}
+    assert waiting["server"] == "waiting for server" and waiting["source"] == "-"
+    lost = {r.key: r.value for r in hudmod.rows(_snap(st, info, age=STATE_TIMEOUT_S + 2))}
+    assert lost["server"].startswith("server lost") and "waiting for server" in lost["server"]
+    evil = M.replace(st, source="<img src=x onerror=alert(1)>")
+    html = hudmod.to_html(hudmod.rows(_snap(evil, info)))
+    assert "<img" not in html and "&lt;img" in html
+
+
+class _FakeSession:
+    def __init__(self):
+        self.subs, self.puts = {}, []
+
+    def declare_subscriber(self, key, cb):
+        self.subs[key] = cb
+        return SimpleNamespace(undeclare=lambda: None)
+
+    def get(self, key, timeout):
+        return []
+
+    def put(self, key, payload):
+        self.puts.append((key, bytes(payload)))
+
+
+def _sample(payload: bytes):
+    return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload))
+
+
+def test_bus_keeps_the_latest_state_counts_refusals_and_sends_controls():
+    t = [100.0]
+    fake = _FakeSession()
+    bus = ViewerBus(fake, "pfx", clock=lambda: t[0])
+    try:
+        keys = M.Keys("pfx")
+        on_state = fake.subs[keys.twin_state()]
+        base = M.sample_twin_state()
+        for k in range(101):  # 2 s of states at 50 Hz
+            t[0] = 100.0 + k * 0.02
+            on_state(_sample(M.encode(M.replace(base, tick=1000 + k))))
+        for junk in (b"\x00garbage", b"", M.encode(M.sample_session_info()),
+                     M.encode(base)[:-3]):
+            on_state(_sample(junk))
+        fake.subs[keys.session_info()](_sample(b"\xff"))
+        s = bus.snapshot()
+        assert s.state.tick == 1100 and s.state_seq == 101 and s.connected
+        assert s.tick_rate_hz == pytest.approx(50.0, rel=0.02)
+        assert s.stats[keys.twin_state()].refused == 4 and s.stats[keys.session_info()].refused == 1
+        assert s.refused_total == 5 and s.last_error
+        # A new server: ticks restart.
+        t[0] += 0.02
+        on_state(_sample(M.encode(M.replace(base, tick=0))))
+        assert bus.snapshot().restarts_seen == 1 and bus.snapshot().state.tick == 0
+        t[0] += 5.0
+        assert not bus.snapshot().connected
+        bus.send_control("viser-a-c1", M.ControlCommand.select_policy(""))
+        bus.send_control("viser-a-c1", M.ControlCommand.pause())
+        sent = [M.decode(p, M.Control) for k, p in fake.puts if k == keys.control()]
+        assert [(c.sender, c.seq, c.command.op, c.command.name) for c in sent] == [
+            ("viser-a-c1", 0, "select_policy", ""), ("viser-a-c1", 1, "pause", None)]
+    finally:
+        bus.close()
+
+
+# --------------------------------------------------------------------------------------------
+# End to end
+# --------------------------------------------------------------------------------------------
+
+class Setup:
+    pass
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    from browser import open_browser
+
+    s = Setup()
+    s.tmp = tmp_path_factory.mktemp("viser")
+    s.zport = free_port()
+    s.prefix = f"webv{os.getpid()}"
+    s.keys = M.Keys(s.prefix)
+    procs: list[Proc] = []
+    drivers = []
+    session = None
+    watch = None
+    try:
+        # The viewer and both pages start before the server: they wait for it.
+        # 5 Hz scene updates: two software-rendered (SwiftShader) pages on a shared machine.
+        s.viewer = Viewer(s.zport, s.prefix, free_port(), "--rate-hz", "5", listen=free_port())
+        procs.append(s.viewer)
+        session = zenoh_session(s.zport, s.viewer.listen)
+        watch = BusWatch(session, s.keys)
+        s.session, s.watch, s.procs = session, watch, procs
+        s.pages = []
+        for _ in range(2):
+            d = open_browser(960, 700)
+            drivers.append(d)
+            d.set_page_load_timeout(60)
+            d.set_script_timeout(30)
+            d.get(s.viewer.url)
+            s.pages.append(d)
+        yield s
+    finally:
+        for d in drivers:
+            try:
+                d.quit()
+            except Exception:  # noqa: BLE001
+                pass
+        if watch is not None:
+            watch.close()
+        if session is not None:
+            session.close()
+        for p in reversed(procs):
+            p.stop()
+
+
+def _logs(live) -> str:
+    return "\n".join(p.log(30) for p in live.procs)
+
+
+def test_pages_wait_for_the_server_then_connect(live):
+    for d in live.pages:
+        wait_hud(d, "server", lambda v: v == "waiting for server", 90, "the page says it waits for the server")
+        assert labelled_input(d, "Source").get_attribute("disabled") is not None
+        assert not button_enabled(d, "Pause")
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    live.pages[0].save_screenshot(str(ARTIFACTS / "viser_waiting.png"))
+    live.server = Server(live.zport, live.prefix, live.tmp / "recordings")
+    live.procs.append(live.server)
+    live.source = Proc("builtin_source", [sys.executable, str(REPO / "motion_sources" / "builtin_source.py"),
+                                          "--connect", f"tcp/127.0.0.1:{live.zport}", "--prefix", live.prefix,
+                                          "--source", "builtin_py"])
+    live.procs.append(live.source)
+    for d in live.pages:
+        wait_hud(d, "server", lambda v: v == "connected", 30, "the viewer connected to the server")
+        wait_hud(d, "source", lambda v: v == "builtin", 10, "the built-in source")
+        wait_hud(d, "session", lambda v: v != "-", 10, "the session id")
+    live.watch.wait_state(lambda s: s.tick > 0, 10, "the server's states in the test")
+
+
+def test_two_pages_show_the_twin_and_the_reference(live):
+    senders = [hud(d, "sender") for d in live.pages]
+    assert senders[0] != senders[1] and all(s.startswith("viser-") for s in senders), senders
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    for name, d in zip("ab", live.pages):
+        png = ARTIFACTS / f"viser_page_{name}.png"
+
+        def robot_drawn():
+            d.save_screenshot(str(png))
+            crop = scene_crop(png, ARTIFACTS / f"viser_page_{name}_scene.png")
+            from browser import count_colour
+            twin, ghost = count_colour(crop, TWIN_RGB), count_colour(crop, GHOST_RGB, tol=60)
+            return (twin, ghost) if twin > 3000 and ghost > 1500 else None
+
+        twin, ghost = wait_until(robot_drawn, 60, f"the twin and ghost drawn on page {name}", period=1.0)
+        print(f"page {name}: twin {twin} px, ghost {ghost} px")
+
+
+def test_source_chosen_on_one_page_reaches_the_server_and_the_other_page(live):
+    a, b = live.pages
+    sender_a = hud(a, "sender")
+    # The Python source is on the bus: the server lists it, the dropdown offers it.
+    choose(a, "Source", "builtin_py", timeout=30)
+    ctl = live.watch.wait_control(lambda c: c.command.op == "select_source" and c.command.name == "builtin_py",
+                                  10, "select_source from page A")
+    assert ctl.sender == sender_a
+    live.watch.wait_state(lambda s: s.source == "builtin_py", 10, "the server on builtin_py")
+    wait_hud(b, "source", lambda v: v == "builtin_py", 15, "page B shows the new source")
+    wait_hud(b, "label", lambda v: v != "-", 15, "page B shows the source's action label")
+    wait_until(lambda: labelled_input(b, "Source").get_attribute("value") == "builtin_py", 10,
+               "page B's source dropdown follows the server")
+
+
+def test_pause_resume_and_policy_override_across_pages(live):
+    a, b = live.pages
+    sender_a, sender_b = hud(a, "sender"), hud(b, "sender")
+    click_button(a, "Pause")
+    live.watch.wait_state(lambda s: s.paused, 10, "the server paused")
+    wait_hud(b, "run", lambda v: v == "paused", 15, "page B shows paused")
+    wait_until(lambda: button_enabled(b, "Resume") and not button_enabled(b, "Pause"), 10,
+               "page B offers Resume, not Pause")
+    # Paused: the twin holds still.
+    held = live.watch.wait_state(lambda s: s.paused, 5, "a paused state")
+    later = live.watch.wait_state(lambda s: s.paused and s.tick > held.tick + 10, 5, "10 ticks later")
+    assert max(abs(x - y) for x, y in zip(held.joint_pos_rad, later.joint_pos_rad)) < 1e-9
+    click_button(b, "Resume")
+    live.watch.wait_control(lambda c: c.command.op == "resume" and c.sender == sender_b, 10, "resume from page B")
+    live.watch.wait_state(lambda s: not s.paused, 10, "the server running again")
+    wait_hud(a, "run", lambda v: v == "running", 15, "page A shows running")
+    # Policy override from page B: another controller when the server has one, then "auto"
+    # (empty name: the server's default, its first controller).
+    replies = list(live.session.get(live.keys.session_info(), timeout=5.0))
+    info = M.decode(bytes(replies[0].ok.payload.to_bytes()), M.SessionInfo)
+    default = info.controllers[0]
+    if len(info.controllers) > 1:
+        other = info.controllers[1]
+        choose(b, "Policy", other)
+        live.watch.wait_control(lambda c: c.command.op == "select_policy" and c.command.name == other
+                                and c.sender == sender_b, 10, f"select_policy {other} from page B")
+        live.watch.wait_state(lambda s: s.controller == other, 10, f"the server running {other}")
+        wait_hud(a, "policy", lambda v: v == other, 10, "page A shows the override")
+    choose(b, "Policy", "auto")
+    live.watch.wait_control(lambda c: c.command.op == "select_policy" and c.command.name == ""
+                            and c.sender == sender_b, 10, "select_policy auto from page B")
+    live.watch.wait_state(lambda s: s.controller == default, 10, "the server's default controller")
+    for d in (a, b):
+        wait_hud(d, "policy", lambda v: v == default, 10, "the policy the server runs")
+        wait_until(lambda: labelled_input(d, "Policy").get_attribute("value") == default, 10,
+                   "the policy dropdown shows the server's choice")
+
+
+def test_refused_payloads_are_counted_and_shown(live):
+    a, b = live.pages
+    before = int(hud(b, "refused").split()[0])
+    for junk in (b"\x00\x01junk", M.encode(M.sample_session_info()), b""):
+        live.session.put(live.keys.twin_state(), junk)
+    live.session.put(live.keys.session_info(), b"not cbor at all \xff")
+    for d in (a, b):
+        wait_hud(d, "refused", lambda v: int(v.split()[0]) >= before + 4, 15, "4 more refused payloads")
+        wait_hud(d, "server", lambda v: v == "connected", 5, "still connected")
+    assert "(last:" in hud(b, "refused")
+    assert live.viewer.proc.poll() is None
+
+
+def test_viewer_waits_for_a_restarted_server(live):
+    a, b = live.pages
+    old_session = hud(a, "session")
+    live.server.stop()
+    for d in (a, b):
+        wait_hud(d, "server", lambda v: "waiting for server" in v, 15, "the viewer notices the server is gone")
+        assert labelled_input(d, "Source").get_attribute("disabled") is not None
+    live.server2 = Server(live.zport, live.prefix, live.tmp / "recordings2")
+    live.procs.append(live.server2)
+    for d in (a, b):
+        wait_hud(d, "server", lambda v: v == "connected", 30, "the viewer reconnected")
+        wait_hud(d, "session", lambda v: v not in (old_session, "-"), 15, "the new session's id")
+    # The new session starts on the built-in source; both pages and the server agree.
+    live.watch.wait_state(lambda s: s.source == "builtin" and s.tick > 0, 20, "the new server's states")
+    for d in (a, b):
+        wait_hud(d, "source", lambda v: v == "builtin", 10, "the new session's source")
+    click_button(a, "Pause")
+    live.watch.wait_state(lambda s: s.paused, 10, "the new server paused from page A")
+    wait_hud(b, "run", lambda v: v == "paused", 10, "page B shows paused")
+    assert live.viewer.proc.poll() is None, _logs(live)
+

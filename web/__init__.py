@@ -1,0 +1,1 @@
+"""Browser-facing apps of exbody (the viser viewer in `exbody_viser`)."""

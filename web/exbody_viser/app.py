@@ -1,0 +1,357 @@
+"""The viser app: one shared 3D scene driven by the server's state, one GUI per browser tab.
+
+Scene (shared by every browser, since the session is): the G1 twin (opaque, orange) from
+``TwinState.joint_pos_rad`` and the base pose, the reference as a translucent ghost G1 from
+``ref_joint_pos_rad`` (at the twin's base pose plus ``ghost_offset``: the state carries no
+reference root), foot contact discs (green in contact), the base velocity arrow, a floor
+grid, and a "waiting for server" label while no state arrives.
+
+GUI (per browser tab, built in ``on_client_connect``): the HUD, the source and policy
+dropdowns, pause / resume / reset, and a camera reset. Every control is a ``Control``
+message to the server, sent with this tab's own sender id; what the GUI shows always comes
+back from the server's state, so all tabs agree.
+
+The draw loop runs at ``rate_hz`` and draws only the newest state (older ones were already
+replaced in the bus slot): a slow browser or a burst never builds a queue.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import hud
+from .bus import Snapshot, ViewerBus
+from .model import RobotModel
+from .msgs import M
+
+log = logging.getLogger("exbody_viser.app")
+
+TWIN_RGB = (235, 125, 40)  # the rerun viewer's twin colour (server/exbody/src/viewer.rs)
+GHOST_RGB = (40, 150, 255)
+GHOST_OPACITY = 0.35
+CONTACT_ON_RGB = (40, 200, 70)
+CONTACT_OFF_RGB = (90, 90, 90)
+VELOCITY_RGB = (240, 200, 0)
+VELOCITY_MIN_MPS = 0.02  # slower than this: no arrow
+FOOT_MARKERS = {"left_foot": ("LL_FOOT", (0.0, 0.0, 0.0)), "right_foot": ("LR_FOOT", (0.0, 0.0, 0.0))}
+HUD_PERIOD_S = 0.2
+# A requested source/policy is shown as chosen for this long while the server applies it;
+# then the dropdown shows the server's choice again, whatever it is.
+PENDING_S = 2.0
+NO_OPTION = "(no server)"
+AUTO_POLICY = "auto"
+
+
+@dataclass
+class RobotNodes:
+    root: object
+    joints: list  # frame handles, in the model's joint order
+
+
+def _build_robot(scene, prefix: str, model: RobotModel, cell_m: float, rgb, opacity: float | None,
+                 shadows: bool) -> RobotNodes:
+    frames: dict[str, object] = {}
+    joints: list = [None] * len(model.joint_names)
+    for body, (vertices, faces) in zip(model.bodies, model.meshes(cell_m)):
+        path = f"/{prefix}/" + model.path(body.name)
+        frames[body.name] = scene.add_frame(path, show_axes=False, position=body.origin_xyz, wxyz=body.origin_wxyz)
+        if len(faces):
+            scene.add_mesh_simple(f"{path}/mesh", vertices, faces, color=rgb, opacity=opacity,
+                                  cast_shadow=shadows, receive_shadow=shadows)
+        if body.joint is not None:
+            joints[model.joint_names.index(body.joint)] = frames[body.name]
+    return RobotNodes(root=frames[model.bodies[0].name], joints=joints)
+
+
+class ClientPanel:
+    """The GUI of one browser tab."""
+
+    def __init__(self, app: "ViewerApp", client) -> None:
+        self.app = app
+        self.client = client
+        self.sender = f"viser-{app.instance}-c{client.client_id}"
+        self._lock = threading.Lock()
+        self._pending_source: tuple[str, float] | None = None
+        self._pending_policy: tuple[str, float] | None = None
+        self._last_html = ""
+        gui = client.gui
+        gui.set_panel_label("exbody")
+        with gui.add_folder("Session"):
+            self.hud = gui.add_html(hud.to_html(hud.rows(app.bus.snapshot(), self.sender)))
+        with gui.add_folder("Control"):
+            self.source = gui.add_dropdown("Source", (NO_OPTION,), disabled=True,
+                                           hint="Motion source the server tracks (select_source)")
+            self.policy = gui.add_dropdown("Policy", (NO_OPTION,), disabled=True,
+                                           hint="Controller override; auto = the server's default (select_policy)")
+            self.pause = gui.add_button("Pause", disabled=True, hint="Hold the twin (pause)")
+            self.resume = gui.add_button("Resume", disabled=True, hint="Step the twin again (resume)")
+            self.reset = gui.add_button("Reset", disabled=True, hint="Twin back to its default pose (reset)")
+        with gui.add_folder("View"):
+            self.legend = gui.add_markdown(
+                "Orange: twin. Blue ghost: reference. Discs: foot contact. Arrow: base velocity.")
+            self.reset_camera = gui.add_button("Reset camera")
+
+        self.source.on_update(self._on_source)
+        self.policy.on_update(self._on_policy)
+        self.pause.on_click(lambda e: self._send(e, M.ControlCommand.pause()))
+        self.resume.on_click(lambda e: self._send(e, M.ControlCommand.resume()))
+        self.reset.on_click(lambda e: self._send(e, M.ControlCommand.reset()))
+        self.reset_camera.on_click(lambda _e: self.app.place_camera(self.client))
+
+    # -- user actions (viser's thread pool) -------------------------------------------------
+
+    def _send(self, event, command) -> None:
+        if event.client is None:  # a value set from here, not a user action
+            return
+        try:
+            self.app.bus.send_control(self.sender, command)
+        except Exception as e:  # noqa: BLE001 - e.g. the zenoh session is closing
+            log.warning("control %s from %s not sent: %s", command.op, self.sender, e)
+
+    def _on_source(self, event) -> None:
+        name = self.source.value
+        if event.client is None or name == NO_OPTION:
+            return
+        with self._lock:
+            self._pending_source = (name, time.monotonic())
+        self._send(event, M.ControlCommand.select_source(name))
+
+    def _on_policy(self, event) -> None:
+        name = self.policy.value
+        if event.client is None or name == NO_OPTION:
+            return
+        with self._lock:
+            self._pending_policy = (name, time.monotonic())
+        self._send(event, M.ControlCommand.select_policy("" if name == AUTO_POLICY else name))
+
+    # -- refresh from the server's state (the app's loop) ----------------------------------
+
+    def refresh(self, snap: Snapshot) -> None:
+        text = hud.to_html(hud.rows(snap, self.sender))
+        if text != self._last_html:
+            self.hud.content = text
+            self._last_html = text
+        st, info = snap.state, snap.info
+        live = snap.connected
+        now = time.monotonic()
+        with self._lock:
+            if st is None:
+                self._set_options(self.source, (NO_OPTION,), NO_OPTION)
+                self._set_options(self.policy, (NO_OPTION,), NO_OPTION)
+            else:
+                sources = list(info.sources) if info else []
+                if st.source not in sources:
+                    sources.append(st.source)
+                controllers = list(info.controllers) if info else []
+                if st.controller not in controllers:
+                    controllers.append(st.controller)
+                ps = self._pending_source
+                if ps and (st.source == ps[0] or now - ps[1] > PENDING_S):
+                    self._pending_source = ps = None
+                if ps is None:
+                    self._set_options(self.source, tuple(sources), st.source)
+                pp = self._pending_policy
+                default = (info.controllers[0] if info and info.controllers else st.controller)
+                if pp and ((pp[0] == AUTO_POLICY and st.controller == default) or st.controller == pp[0]
+                           or now - pp[1] > PENDING_S):
+                    self._pending_policy = pp = None
+                if pp is None:
+                    self._set_options(self.policy, (AUTO_POLICY, *controllers), st.controller)
+            self.source.disabled = not live
+            self.policy.disabled = not live
+            self.pause.disabled = not live or bool(st and st.paused)
+            self.resume.disabled = not live or not bool(st and st.paused)
+            self.reset.disabled = not live
+
+    @staticmethod
+    def _set_options(dropdown, options: tuple[str, ...], value: str) -> None:
+        if tuple(dropdown.options) != options:
+            dropdown.options = options
+        if dropdown.value != value:
+            dropdown.value = value
+
+
+class ViewerApp:
+    def __init__(
+        self,
+        bus: ViewerBus,
+        model: RobotModel,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        rate_hz: float = 25.0,
+        ghost_offset: tuple[float, float, float] = (0.0, 0.9, 0.0),
+        twin_cell_m: float = 0.004,
+        ghost_cell_m: float = 0.008,
+        shadows: bool = False,
+    ) -> None:
+        import viser
+
+        self.bus = bus
+        self.model = model
+        self.rate_hz = rate_hz
+        self.ghost_offset = np.asarray(ghost_offset, dtype=np.float64)
+        self.twin_cell_m, self.ghost_cell_m, self.shadows = twin_cell_m, ghost_cell_m, shadows
+        self.instance = f"{os.getpid():x}{secrets.token_hex(2)}"
+        self.server = viser.ViserServer(host=host, port=port, label="exbody", verbose=False)
+        self.port = self.server.get_port()
+        self._panels: dict[int, ClientPanel] = {}
+        self._panels_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._drawn_seq = -1
+        self._contact = [None, None]
+        self._status_text: str | None = "waiting for server"
+        self._robots_visible = True
+        self._velocity_visible = False
+        self.frames_drawn = 0
+        self._build_scene()
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+        self._thread = threading.Thread(target=self._loop, name="exbody-viser-draw", daemon=True)
+
+    # -- scene ------------------------------------------------------------------------------
+
+    def _build_scene(self) -> None:
+        scene = self.server.scene
+        scene.set_up_direction("+z")
+        scene.configure_default_lights(enabled=True, cast_shadow=self.shadows)
+        scene.add_grid("/floor", width=8.0, height=8.0, cell_size=0.25, section_size=1.0,
+                       plane="xy", shadow_opacity=0.2)
+        self.twin = _build_robot(scene, "twin", self.model, self.twin_cell_m, TWIN_RGB, None, self.shadows)
+        self.ghost = _build_robot(scene, "ghost", self.model, self.ghost_cell_m, GHOST_RGB, GHOST_OPACITY, False)
+        self.contacts = []
+        for name in FOOT_MARKERS:
+            body = next(b for b in self.model.bodies if name in b.markers)
+            point = body.markers[name]
+            self.contacts.append(scene.add_cylinder(
+                f"/twin/{self.model.path(body.name)}/{name}_contact", radius=0.06, height=0.004,
+                color=CONTACT_OFF_RGB, position=point + np.array([0.0, 0.0, 0.002]), scale=(1.8, 1.0, 1.0),
+                cast_shadow=False, receive_shadow=False))
+        self.velocity = scene.add_arrows("/base_velocity", np.zeros((1, 2, 3)), VELOCITY_RGB,
+                                         shaft_radius=0.012, head_radius=0.03, head_length=0.06, visible=False)
+        self.status = scene.add_label("/status", "waiting for server", position=(0.0, 0.0, 1.6))
+        self._set_robots_visible(False)
+        cam = self.server.initial_camera
+        cam.position, cam.look_at = self._camera_pose()
+
+    def _camera_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        centre = np.array([0.0, 0.0, 0.65]) + 0.5 * np.array([self.ghost_offset[0], self.ghost_offset[1], 0.0])
+        centre[1] += 0.2  # the GUI panel covers the right of the view
+        return centre + np.array([2.1, 0.8, 0.45]), centre
+
+    def place_camera(self, client) -> None:
+        position, look_at = self._camera_pose()
+        with client.atomic():
+            client.camera.position = position
+            client.camera.look_at = look_at
+
+    def _set_robots_visible(self, visible: bool) -> None:
+        self._robots_visible = visible
+        self.twin.root.visible = visible
+        self.ghost.root.visible = visible
+
+    def _set_status(self, text: str | None) -> None:
+        if text == self._status_text:
+            return
+        self._status_text = text
+        if text is not None:
+            self.status.text = text
+        self.status.visible = text is not None
+
+    def draw(self, snap: Snapshot) -> None:
+        """Puts the newest state into the scene; only what changed is sent."""
+        st = snap.state
+        with self.server.atomic():
+            if st is None:
+                self._set_status("waiting for server")
+                if self._robots_visible:
+                    self._set_robots_visible(False)
+                return
+            self._set_status(None if snap.connected else "server lost: waiting for server")
+            if snap.state_seq == self._drawn_seq:
+                return
+            self._drawn_seq = snap.state_seq
+            if not self._robots_visible:
+                self._set_robots_visible(True)
+            base = np.asarray(st.base_pos_m, dtype=np.float64)
+            quat = np.asarray(st.base_quat_wxyz, dtype=np.float64)
+            self.twin.root.position = base
+            self.twin.root.wxyz = quat
+            for h, q in zip(self.twin.joints, self.model.joint_quats(st.joint_pos_rad)):
+                h.wxyz = q
+            self.ghost.root.position = base + self.ghost_offset
+            self.ghost.root.wxyz = quat
+            for h, q in zip(self.ghost.joints, self.model.joint_quats(st.ref_joint_pos_rad)):
+                h.wxyz = q
+            for i, handle in enumerate(self.contacts):
+                on = bool(st.foot_contact[i])
+                if self._contact[i] != on:
+                    handle.color = CONTACT_ON_RGB if on else CONTACT_OFF_RGB
+                    self._contact[i] = on
+            v = np.asarray(st.base_lin_vel_mps, dtype=np.float64)
+            moving = float(np.linalg.norm(v)) > VELOCITY_MIN_MPS
+            if moving:
+                self.velocity.points = np.array([[base, base + v]], dtype=np.float32)
+            if moving != self._velocity_visible:
+                self.velocity.visible = moving
+                self._velocity_visible = moving
+        self.frames_drawn += 1
+
+    # -- clients ----------------------------------------------------------------------------
+
+    def _on_connect(self, client) -> None:
+        panel = ClientPanel(self, client)
+        with self._panels_lock:
+            self._panels[client.client_id] = panel
+        log.info("browser client %d connected (sender %s)", client.client_id, panel.sender)
+
+    def _on_disconnect(self, client) -> None:
+        with self._panels_lock:
+            self._panels.pop(client.client_id, None)
+        log.info("browser client %d disconnected", client.client_id)
+
+    def panels(self) -> list[ClientPanel]:
+        with self._panels_lock:
+            return list(self._panels.values())
+
+    # -- loop -------------------------------------------------------------------------------
+
+    def _loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_draw = time.monotonic()
+        next_hud = next_draw
+        while not self._stop.is_set():
+            now = time.monotonic()
+            snap = self.bus.snapshot()
+            try:
+                self.draw(snap)
+                if now >= next_hud:
+                    next_hud = now + HUD_PERIOD_S
+                    for panel in self.panels():
+                        try:
+                            panel.refresh(snap)
+                        except Exception as e:  # noqa: BLE001 - a tab closing under us
+                            log.debug("refresh of %s failed: %s", panel.sender, e)
+            except Exception:  # noqa: BLE001 - keep drawing whatever one frame did
+                log.exception("draw failed")
+            next_draw += period
+            delay = next_draw - time.monotonic()
+            if delay < 0:  # late (a slow frame): skip ahead instead of catching up
+                next_draw = time.monotonic()
+                delay = 0.0
+            self._stop.wait(delay)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.server.stop()

@@ -1,0 +1,117 @@
+"""What the HUD says, as plain functions of a bus :class:`~.bus.Snapshot` (no viser here).
+
+Each row has a stable element id (``exbody-hud-<key>``) so tests and scripts can read the
+values from the page's DOM.
+"""
+
+from __future__ import annotations
+
+import html
+from dataclasses import dataclass
+
+from .bus import STATE_TIMEOUT_S, Snapshot
+from .msgs import M
+
+
+# What each label means, shown on hover.
+_TITLES = {
+    "error": "mean and max over the 23 joints of |reference - twin|",
+    "loop": "server ticks per second measured from the states' tick numbers; states received per second",
+    "rejected": "payloads the server refused (TwinState.rejected_msgs)",
+    "refused": "payloads on the state / session keys this viewer refused",
+    "sender": "the sender id of this page's Control messages",
+}
+
+
+@dataclass(frozen=True)
+class Row:
+    key: str
+    label: str
+    value: str
+    level: str = "ok"  # ok | warn | bad | idle
+
+
+def tracking_error(state) -> tuple[float, float, str]:
+    """Mean and max of |ref - actual| over the joints (rad), and the worst joint's name."""
+    ref, act = state.ref_joint_pos_rad, state.joint_pos_rad
+    n = min(len(ref), len(act))
+    if n == 0:
+        return 0.0, 0.0, "-"
+    errs = [abs(r - a) for r, a in zip(ref[:n], act[:n])]
+    worst = max(range(n), key=errs.__getitem__)
+    names = M.EXBODY2_JOINTS
+    name = names[worst] if worst < len(names) else str(worst)
+    return sum(errs) / n, errs[worst], name.removesuffix("_joint")
+
+
+def connection_status(snap: Snapshot) -> tuple[str, str]:
+    if snap.state is None:
+        return "waiting for server", "idle"
+    if snap.state_age_s is not None and snap.state_age_s >= STATE_TIMEOUT_S:
+        return f"server lost {snap.state_age_s:.0f} s ago: waiting for server", "bad"
+    return "connected", "ok"
+
+
+def rows(snap: Snapshot, sender: str | None = None) -> list[Row]:
+    status, level = connection_status(snap)
+    out = [Row("server", "Server", status, level)]
+    info, st = snap.info, snap.state
+    out.append(Row("session", "Session", info.session_id if info else "-", "ok" if info else "idle"))
+    if st is None:
+        for key, label in (("source", "Source"), ("policy", "Policy"), ("label", "Action"), ("run", "State"),
+                           ("error", "Tracking error"), ("worst", "Worst joint"), ("loop", "Loop"),
+                           ("rejected", "Rejected")):
+            out.append(Row(key, label, "-", "idle"))
+    else:
+        live = level == "ok"
+        out.append(Row("source", "Source", st.source))
+        out.append(Row("policy", "Policy", st.controller))
+        out.append(Row("label", "Action", st.label or "-", "ok" if st.label else "idle"))
+        if st.fallen:
+            run, run_level = "FALLEN", "bad"
+        elif st.paused:
+            run, run_level = "paused", "warn"
+        else:
+            run, run_level = "running", "ok"
+        out.append(Row("run", "State", run, run_level if live else "idle"))
+        mean, worst, joint = tracking_error(st)
+        out.append(Row("error", "Tracking error", f"{mean:.3f} rad mean, {worst:.3f} max",
+                       "warn" if mean > 0.1 else "ok"))
+        out.append(Row("worst", "Worst joint", joint, "idle"))
+        if snap.tick_rate_hz is not None and live:
+            hz = snap.tick_rate_hz
+            expected = info.control_hz if info else 50.0
+            loop = f"{hz:.1f} Hz, {snap.recv_rate_hz:.0f}/s received, tick {st.tick}"
+            loop_level = "ok" if abs(hz - expected) <= 0.1 * expected else "warn"
+        else:
+            loop, loop_level = f"tick {st.tick}", "idle" if not live else "ok"
+        out.append(Row("loop", "Loop", loop, loop_level))
+        out.append(Row("rejected", "Rejected", str(st.rejected_msgs), "warn" if st.rejected_msgs else "ok"))
+    refused = snap.refused_total
+    err = snap.last_error
+    out.append(Row("refused", "Refused here", f"{refused}" + (f" (last: {err})" if err and refused else ""),
+                   "warn" if refused else "ok"))
+    if sender:
+        out.append(Row("sender", "This viewer", sender, "idle"))
+    return out
+
+
+_COLOURS = {"ok": "inherit", "warn": "#c77700", "bad": "#d0312d", "idle": "#888888"}
+
+
+def to_html(rows_: list[Row]) -> str:
+    """One line per row whatever the values (long ones are cut with an ellipsis and shown
+    whole on hover), so the controls below the HUD never move under the pointer."""
+    cells = []
+    for r in rows_:
+        colour = _COLOURS.get(r.level, "inherit")
+        value = html.escape(r.value)
+        cells.append(
+            f'<tr><td title="{html.escape(_TITLES.get(r.key, r.label))}" style="width:34%;padding:1px 6px 1px 0;'
+            f'color:#888;white-space:nowrap;overflow:hidden;text-overflow:ellipsis">{html.escape(r.label)}</td>'
+            f'<td id="exbody-hud-{r.key}" data-level="{r.level}" title="{value}" '
+            f'style="padding:1px 0;color:{colour};white-space:nowrap;overflow:hidden;text-overflow:ellipsis">'
+            f"{value}</td></tr>"
+        )
+    return ('<table id="exbody-hud" style="font-size:0.8em;border-collapse:collapse;width:100%;'
+            'table-layout:fixed">' + "".join(cells) + "</table>")
