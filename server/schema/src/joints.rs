@@ -49,3 +49,38 @@ pub const KEY_BODIES: [&str; 12] = [
 
 /// Number of key bodies.
 pub const NUM_KEY_BODIES: usize = KEY_BODIES.len();
+
+/// The 29 joints of the G1 (29-DoF body) in the URDF and Unitree SDK motor order: left leg 6,
+/// right leg 6, waist yaw/roll/pitch, left arm 7 (shoulder pitch, roll, yaw, elbow, wrist roll,
+/// pitch, yaw), right arm 7.
+pub const G1_JOINTS_29: [&str; 29] = [
+    "left_hip_pitch_joint",
+    "left_hip_roll_joint",
+    "left_hip_yaw_joint",
+    "left_knee_joint",
+    "left_ankle_pitch_joint",
+    "left_ankle_roll_joint",
+    "right_hip_pitch_joint",
+    "right_hip_roll_joint",
+    "right_hip_yaw_joint",
+    "right_knee_joint",
+    "right_ankle_pitch_joint",
+    "right_ankle_roll_joint",
+    "waist_yaw_joint",
+    "waist_roll_joint",
+    "waist_pitch_joint",
+    "left_shoulder_pitch_joint",
+    "left_shoulder_roll_joint",
+    "left_shoulder_yaw_joint",
+    "left_elbow_joint",
+    "left_wrist_roll_joint",
+    "left_wrist_pitch_joint",
+    "left_wrist_yaw_joint",
+    "right_shoulder_pitch_joint",
+    "right_shoulder_roll_joint",
+    "right_shoulder_yaw_joint",
+    "right_elbow_joint",
+    "right_wrist_roll_joint",
+    "right_wrist_pitch_joint",
+    "right_wrist_yaw_joint",
+];
