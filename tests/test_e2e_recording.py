@@ -162,3 +162,11 @@ def test_bad_recordings_get_clear_errors(tmp_path):
     empty.write_bytes(b"EXREC\x00v1")
     out = run("replay", "--fast", str(empty))
     assert out.returncode != 0 and "no header" in out.stderr, out.stderr
+
+
+def test_committed_sample_replays_bit_for_bit():
+    """Golden file: the demo's sample recording (see recordings/README.md)."""
+    sample = REPO / "recordings" / "samples" / "demo.exrec"
+    out = run("replay", "--fast", str(sample))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "bit-identical" in out.stdout, out.stdout
