@@ -1,6 +1,6 @@
 //! `exbody`: the teleoperation and visualization server for the Unitree G1.
 
-use exbody::{bench, cli, replay, session};
+use exbody::{bench, cli, motion_cli, replay, session};
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -23,6 +23,9 @@ enum Command {
     Recordings(replay::RecordingsCommand),
     /// Benchmark the twin against MuJoCo on the same G1 (prints a markdown table).
     Bench(bench::BenchArgs),
+    /// Motion files: import, retarget onto the G1 (motion library), inspect in rerun.
+    #[command(subcommand)]
+    Motion(motion_cli::MotionCommand),
 }
 
 fn main() -> std::process::ExitCode {
@@ -39,6 +42,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(args) => bench::bench(args),
         Command::Replay(args) => replay::replay(&cli.zenoh, args),
         Command::Recordings(cmd) => replay::recordings(cmd),
+        Command::Motion(cmd) => motion_cli::run(cmd),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

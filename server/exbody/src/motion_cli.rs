@@ -1,0 +1,694 @@
+//! `exbody motion`: import human/G1 motion files, retarget them onto the G1 into the motion
+//! library (`.exmotion`, with a content-addressed cache), and inspect a clip in rerun.
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, anyhow, bail};
+use clap::{Args, Subcommand, ValueEnum};
+use exbody_motion::retarget::Reference;
+use exbody_motion::retarget::metrics::{self, ClipMetrics};
+use exbody_motion::{
+    BvhOptions, CMU_FPS, ClipInfo, ClipMeta, HumanPositions, LAFAN1_G1_FPS, Label, RetargetConfig, RetargetedClip,
+    RobotModel, RobotMotion, SmplOptions, label_from_metadata, library,
+};
+use exbody_schema::EXBODY2_JOINTS;
+use exbody_twin::{G1Model, Kinematics};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+use crate::{assets, session, viewer};
+
+#[derive(Debug, Subcommand)]
+pub enum MotionCommand {
+    /// Parse motion files and print a summary of each.
+    Import(ImportArgs),
+    /// Retarget human clips onto the G1 and write `.exmotion` library files.
+    Retarget(RetargetArgs),
+    /// Log a clip (human skeleton + retargeted G1, or a library clip) to rerun.
+    Inspect(InspectArgs),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    Auto,
+    Cmu,
+    Bvh,
+    Deepmimic,
+    Smpl,
+    G1csv,
+    G1npz,
+    /// A motion library clip (`.exmotion`).
+    Exmotion,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct SourceArgs {
+    /// Input format (auto: from the extension and content).
+    #[arg(long, value_enum, default_value_t = Format::Auto)]
+    pub format: Format,
+    /// CMU skeleton (default: `<subject>.asf` beside the AMC).
+    #[arg(long)]
+    pub asf: Option<PathBuf>,
+    /// DeepMimic character (default: `character_humanoid3d.txt` beside the clip).
+    #[arg(long)]
+    pub character: Option<PathBuf>,
+    /// Frame rate override (CMU default 120, G1 CSV default 30).
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// CMU `clips.csv` for labels (default: a `clips.csv` found above a CMU clip).
+    #[arg(long)]
+    pub labels: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct ImportArgs {
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    #[command(flatten)]
+    pub source: SourceArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct RetargetArgs {
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// Output folder for `<name>.exmotion`.
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// Cache folder (default: `<out>/.cache`).
+    #[arg(long)]
+    pub cache_dir: Option<PathBuf>,
+    /// G1 URDF (default: the installed description).
+    #[arg(long)]
+    pub urdf: Option<PathBuf>,
+    #[command(flatten)]
+    pub source: SourceArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    pub file: PathBuf,
+    /// Write the recording to this `.rrd` (default: a file in the temp folder).
+    #[arg(long)]
+    pub rrd: Option<PathBuf>,
+    /// Serve the web viewer and wait for Ctrl-C.
+    #[arg(long)]
+    pub viewer: bool,
+    #[arg(long, default_value_t = 9090)]
+    pub web_port: u16,
+    #[arg(long, default_value_t = 9876)]
+    pub grpc_port: u16,
+    /// G1 URDF (default: the installed description).
+    #[arg(long)]
+    pub urdf: Option<PathBuf>,
+    #[command(flatten)]
+    pub source: SourceArgs,
+}
+
+pub fn run(cmd: &MotionCommand) -> Result<()> {
+    match cmd {
+        MotionCommand::Import(a) => import(a),
+        MotionCommand::Retarget(a) => retarget(a),
+        MotionCommand::Inspect(a) => inspect(a),
+    }
+}
+
+// ---------------------------------------------------------------- loading
+
+enum Loaded {
+    Human(HumanPositions),
+    Robot(RobotMotion),
+    Library(RetargetedClip),
+}
+
+struct Source {
+    path: PathBuf,
+    format: Format,
+    name: String,
+    label: Label,
+    loaded: Loaded,
+    /// Every input byte stream (clip plus skeleton/character): the cache key's sources.
+    bytes: Vec<Vec<u8>>,
+}
+
+impl Source {
+    fn frames(&self) -> usize {
+        match &self.loaded {
+            Loaded::Human(p) => p.num_frames(),
+            Loaded::Robot(r) => r.num_frames(),
+            Loaded::Library(c) => c.num_frames(),
+        }
+    }
+    fn fps(&self) -> f64 {
+        match &self.loaded {
+            Loaded::Human(p) => p.fps,
+            Loaded::Robot(r) => r.fps,
+            Loaded::Library(c) => c.fps,
+        }
+    }
+    fn joints(&self) -> usize {
+        match &self.loaded {
+            Loaded::Human(p) => p.joint_names.len(),
+            Loaded::Robot(_) => exbody_motion::G1_NUM_JOINTS,
+            Loaded::Library(_) => exbody_schema::ACTION_DIM,
+        }
+    }
+}
+
+fn stem(path: &Path) -> String {
+    path.file_stem().and_then(|s| s.to_str()).unwrap_or("clip").to_owned()
+}
+
+fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))
+}
+
+fn read_text(path: &Path) -> Result<String> {
+    let b = read_bytes(path)?;
+    String::from_utf8(b).map_err(|_| anyhow!("{}: not UTF-8 text", path.display()))
+}
+
+fn detect(path: &Path, bytes: &[u8]) -> Result<Format> {
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    Ok(match ext.as_str() {
+        "amc" => Format::Cmu,
+        "bvh" => Format::Bvh,
+        "csv" => Format::G1csv,
+        "exmotion" => Format::Exmotion,
+        "npz" => {
+            let names = exbody_motion::import::npy::Npz::new(bytes, &path.display().to_string())
+                .map(|z| z.names())
+                .unwrap_or_default();
+            let g1 = ["joint_pos", "dof_pos", "body_pos_w", "qpos"];
+            if names.iter().any(|n| g1.iter().any(|g| n.trim_end_matches(".npy") == *g)) {
+                Format::G1npz
+            } else {
+                Format::Smpl
+            }
+        }
+        "txt" | "json" => {
+            let head = String::from_utf8_lossy(&bytes[..bytes.len().min(4096)]).to_string();
+            if head.trim_start().starts_with('{') {
+                Format::Deepmimic
+            } else {
+                bail!("{}: cannot tell the format (pass --format)", path.display())
+            }
+        }
+        _ => bail!("{}: cannot tell the format from the extension `{ext}` (pass --format)", path.display()),
+    })
+}
+
+/// CMU label metadata: from `--labels`, else the first `clips.csv` found up to 3 folders above.
+fn cmu_labels(path: &Path, explicit: Option<&Path>, cache: &mut BTreeMap<PathBuf, Vec<ClipMeta>>) -> Option<ClipMeta> {
+    let csv = match explicit {
+        Some(p) => Some(p.to_path_buf()),
+        None => path.ancestors().skip(1).take(3).map(|d| d.join("clips.csv")).find(|p| p.exists()),
+    }?;
+    if !cache.contains_key(&csv) {
+        let metas = std::fs::read_to_string(&csv)
+            .ok()
+            .and_then(|t| exbody_motion::parse_cmu_clips_csv(&t, &csv.display().to_string()).ok())
+            .unwrap_or_default();
+        cache.insert(csv.clone(), metas);
+    }
+    let s = stem(path);
+    cache.get(&csv)?.iter().find(|m| m.clip == s).cloned()
+}
+
+struct Loader {
+    labels: BTreeMap<PathBuf, Vec<ClipMeta>>,
+}
+
+impl Loader {
+    fn new() -> Self {
+        Self { labels: BTreeMap::new() }
+    }
+
+    fn load(&mut self, path: &Path, a: &SourceArgs) -> Result<Source> {
+        let bytes = read_bytes(path)?;
+        let format = if a.format == Format::Auto { detect(path, &bytes)? } else { a.format };
+        let src = path.display().to_string();
+        let text = || String::from_utf8(bytes.clone()).map_err(|_| anyhow!("{src}: not UTF-8 text"));
+        let file_name = path.file_name().and_then(|n| n.to_str()).unwrap_or("").to_owned();
+        let mut name = stem(path);
+        let mut label = label_from_metadata(None, None, &file_name);
+        let mut all_bytes = vec![bytes.clone()];
+        let loaded = match format {
+            Format::Auto => unreachable!("resolved above"),
+            Format::Cmu => {
+                let asf_path = match &a.asf {
+                    Some(p) => p.clone(),
+                    None => find_asf(path)?,
+                };
+                let asf_bytes = read_bytes(&asf_path)?;
+                let asf_text =
+                    String::from_utf8(asf_bytes.clone()).map_err(|_| anyhow!("{}: not UTF-8", asf_path.display()))?;
+                let asf = exbody_motion::parse_asf(&asf_text, &asf_path.display().to_string())?;
+                let m = exbody_motion::parse_amc(&text()?, &asf, &src, a.fps.unwrap_or(CMU_FPS))?;
+                all_bytes.push(asf_bytes);
+                if let Some(meta) = cmu_labels(path, a.labels.as_deref(), &mut self.labels) {
+                    label = meta.label();
+                }
+                Loaded::Human(m.to_positions())
+            }
+            Format::Bvh => {
+                let b = exbody_motion::parse_bvh(&text()?, &src, &BvhOptions::default())?;
+                let mut p = b.motion.to_positions();
+                if let Some(f) = a.fps {
+                    p.fps = f;
+                }
+                Loaded::Human(p)
+            }
+            Format::Deepmimic => {
+                let ch_path = match &a.character {
+                    Some(p) => p.clone(),
+                    None => path.with_file_name("character_humanoid3d.txt"),
+                };
+                if !ch_path.exists() {
+                    bail!("{src}: DeepMimic character {} not found (pass --character)", ch_path.display());
+                }
+                let ch_bytes = read_bytes(&ch_path)?;
+                let ch_text =
+                    String::from_utf8(ch_bytes.clone()).map_err(|_| anyhow!("{}: not UTF-8", ch_path.display()))?;
+                let ch = exbody_motion::parse_deepmimic_character(&ch_text, &ch_path.display().to_string())?;
+                let m = exbody_motion::parse_deepmimic_motion(&text()?, &ch, &src)?;
+                all_bytes.push(ch_bytes);
+                let mut p = m.to_positions();
+                if let Some(f) = a.fps {
+                    p.fps = f;
+                }
+                Loaded::Human(p)
+            }
+            Format::Smpl => {
+                let opts = SmplOptions { fps: a.fps, ..Default::default() };
+                Loaded::Human(exbody_motion::parse_smpl_npz(&bytes, &src, &opts)?.into_positions())
+            }
+            Format::G1csv => Loaded::Robot(exbody_motion::parse_g1_csv(&text()?, &src, a.fps.unwrap_or(LAFAN1_G1_FPS))?),
+            Format::G1npz => Loaded::Robot(exbody_motion::parse_g1_npz(&bytes, &src, a.fps)?),
+            Format::Exmotion => {
+                let c = library::decode(&bytes).map_err(|e| anyhow!("{src}: {e}"))?;
+                name = c.name.clone();
+                label = c.label;
+                Loaded::Library(c)
+            }
+        };
+        Ok(Source { path: path.to_path_buf(), format, name, label, loaded, bytes: all_bytes })
+    }
+}
+
+/// `<subject>.asf` beside the AMC (subject = the file name up to `_`), else the only `.asf` there.
+fn find_asf(amc: &Path) -> Result<PathBuf> {
+    let dir = amc.parent().unwrap_or(Path::new("."));
+    let s = stem(amc);
+    let subject = s.split('_').next().unwrap_or(&s);
+    let p = dir.join(format!("{subject}.asf"));
+    if p.exists() {
+        return Ok(p);
+    }
+    let asfs: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|rd| rd.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "asf")).collect())
+        .unwrap_or_default();
+    match asfs.as_slice() {
+        [one] => Ok(one.clone()),
+        _ => bail!("{}: skeleton {} not found (pass --asf)", amc.display(), p.display()),
+    }
+}
+
+fn format_name(f: Format) -> &'static str {
+    match f {
+        Format::Auto => "auto",
+        Format::Cmu => "cmu",
+        Format::Bvh => "bvh",
+        Format::Deepmimic => "deepmimic",
+        Format::Smpl => "smpl",
+        Format::G1csv => "g1csv",
+        Format::G1npz => "g1npz",
+        Format::Exmotion => "exmotion",
+    }
+}
+
+// ---------------------------------------------------------------- import
+
+fn import(a: &ImportArgs) -> Result<()> {
+    let mut loader = Loader::new();
+    let mut failed = 0usize;
+    for path in &a.files {
+        match loader.load(path, &a.source) {
+            Ok(s) => {
+                let fps = s.fps();
+                let n = s.frames();
+                println!(
+                    "{}: format {}, {} frames, {:.2} fps, {:.2} s, {} joints, label {}",
+                    s.path.display(),
+                    format_name(s.format),
+                    n,
+                    fps,
+                    if fps > 0.0 { n as f64 / fps } else { 0.0 },
+                    s.joints(),
+                    s.label.as_str()
+                );
+            }
+            Err(e) => {
+                failed += 1;
+                eprintln!("error: {e:#}");
+            }
+        }
+    }
+    if failed > 0 {
+        bail!("{failed} of {} files failed to import", a.files.len());
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------- retarget
+
+fn robot_model(urdf: Option<&Path>) -> Result<RobotModel> {
+    let p = assets::find_g1_urdf(urdf)?;
+    let text = assets::read_text(&p)?;
+    RobotModel::from_urdf(&text).with_context(|| format!("G1 model from {}", p.display()))
+}
+
+fn info_of(s: &Source) -> ClipInfo {
+    ClipInfo { name: s.name.clone(), label: s.label, source_file: s.path.display().to_string() }
+}
+
+struct Row {
+    name: String,
+    label: Label,
+    frames: usize,
+    metrics: Option<ClipMetrics>,
+    cached: bool,
+}
+
+fn metrics_json(m: &ClipMetrics) -> String {
+    serde_json::to_string(m).unwrap_or_default()
+}
+
+fn metrics_from_json(text: &str) -> Option<ClipMetrics> {
+    let v: serde_json::Value = serde_json::from_str(text).ok()?;
+    let f = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
+    Some(ClipMetrics {
+        frames: f("frames")? as usize,
+        key_body_error_m: f("key_body_error_m")?,
+        lower_key_body_error_m: f("lower_key_body_error_m").unwrap_or(0.0),
+        upper_key_body_error_m: f("upper_key_body_error_m").unwrap_or(0.0),
+        joint_limit_violations: f("joint_limit_violations")? as usize,
+        contact_foot_frames: f("contact_foot_frames").unwrap_or(0.0) as usize,
+        foot_penetration_m: f("foot_penetration_m").unwrap_or(0.0),
+        foot_penetration_max_m: f("foot_penetration_max_m").unwrap_or(0.0),
+        foot_height_error_m: f("foot_height_error_m").unwrap_or(0.0),
+        foot_skating_mps: f("foot_skating_mps").unwrap_or(0.0),
+        frames_per_sec: f("frames_per_sec").unwrap_or(0.0),
+    })
+}
+
+/// Writes via a temporary file and a rename, so a crash never leaves a half clip.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+}
+
+fn retarget_one(
+    model: &RobotModel,
+    config: &RetargetConfig,
+    s: &Source,
+    out_dir: &Path,
+    cache_dir: &Path,
+) -> Result<Row> {
+    let positions = match &s.loaded {
+        Loaded::Human(p) => p,
+        Loaded::Robot(_) | Loaded::Library(_) => {
+            bail!("{}: already robot-space ({}); nothing to retarget", s.path.display(), format_name(s.format))
+        }
+    };
+    let sources: Vec<&[u8]> = s.bytes.iter().map(Vec::as_slice).collect();
+    let key = library::cache_key(&sources, config);
+    let cached_path = cache_dir.join(format!("{key}.exmotion"));
+    let metrics_path = cache_dir.join(format!("{key}.metrics.json"));
+    let out_path = out_dir.join(format!("{}.exmotion", s.name));
+    if let Ok(bytes) = std::fs::read(&cached_path)
+        && let Ok(clip) = library::decode(&bytes)
+        && library::is_current(&clip)
+    {
+        write_atomic(&out_path, &bytes)?;
+        let metrics = std::fs::read_to_string(&metrics_path).ok().and_then(|t| metrics_from_json(&t));
+        return Ok(Row { name: s.name.clone(), label: s.label, frames: clip.num_frames(), metrics, cached: true });
+    }
+    let map = positions.canonical();
+    let (clip, _reference, m) = metrics::retarget_and_evaluate(model, positions, &map, &info_of(s), config)
+        .map_err(|e| anyhow!("{}: retarget: {e}", s.path.display()))?;
+    let bytes = library::encode(&clip).map_err(|e| anyhow!("{}: encode: {e}", s.path.display()))?;
+    write_atomic(&out_path, &bytes)?;
+    write_atomic(&cached_path, &bytes)?;
+    write_atomic(&metrics_path, metrics_json(&m).as_bytes())?;
+    Ok(Row { name: s.name.clone(), label: s.label, frames: clip.num_frames(), metrics: Some(m), cached: false })
+}
+
+fn row_line(r: &Row) -> String {
+    let m = match &r.metrics {
+        Some(m) => format!(
+            "key-body error {:.2} cm, {} limit violations, {:.0} frames/s",
+            m.key_body_error_m * 100.0,
+            m.joint_limit_violations,
+            m.frames_per_sec
+        ),
+        None => "metrics not cached".into(),
+    };
+    format!("{}: {} frames ({}){}", r.name, r.frames, m, if r.cached { " [cached]" } else { "" })
+}
+
+fn retarget(a: &RetargetArgs) -> Result<()> {
+    let model = robot_model(a.urdf.as_deref())?;
+    let config = RetargetConfig::default();
+    let cache_dir = a.cache_dir.clone().unwrap_or_else(|| a.out.join(".cache"));
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    std::fs::create_dir_all(&cache_dir).with_context(|| format!("creating {}", cache_dir.display()))?;
+
+    let tty = std::io::stderr().is_terminal();
+    let bar = if tty {
+        let pb = indicatif::ProgressBar::new(a.files.len() as u64);
+        pb.set_style(
+            indicatif::ProgressStyle::with_template("{bar:40.cyan/blue} {pos}/{len} clips, {elapsed} elapsed, ETA {eta} {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        Some(pb)
+    } else {
+        None
+    };
+    let say = |line: String| match &bar {
+        Some(pb) => pb.println(line),
+        None => println!("{line}"),
+    };
+
+    let start = Instant::now();
+    let mut loader = Loader::new();
+    let mut rows = Vec::new();
+    let mut failed = 0usize;
+    for (i, path) in a.files.iter().enumerate() {
+        if let Some(pb) = &bar {
+            pb.set_message(stem(path));
+        }
+        let result =
+            loader.load(path, &a.source).and_then(|s| retarget_one(&model, &config, &s, &a.out, &cache_dir));
+        match result {
+            Ok(r) => {
+                if bar.is_none() {
+                    say(format!("[{}/{}] {}", i + 1, a.files.len(), row_line(&r)));
+                }
+                rows.push(r);
+            }
+            Err(e) => {
+                failed += 1;
+                say(format!("error: {e:#}"));
+            }
+        }
+        if let Some(pb) = &bar {
+            pb.inc(1);
+        }
+    }
+    if let Some(pb) = &bar {
+        pb.finish_and_clear();
+    }
+    let wall = start.elapsed().as_secs_f64();
+
+    println!();
+    println!("| clip | label | frames (50 Hz) | key-body error (cm) | limit violations | frames/s | cache |");
+    println!("|---|---|---:|---:|---:|---:|---|");
+    for r in &rows {
+        let (err, lim, fps) = match &r.metrics {
+            Some(m) => (
+                format!("{:.2}", m.key_body_error_m * 100.0),
+                m.joint_limit_violations.to_string(),
+                format!("{:.0}", m.frames_per_sec),
+            ),
+            None => ("-".into(), "-".into(), "-".into()),
+        };
+        println!(
+            "| {} | {} | {} | {err} | {lim} | {fps} | {} |",
+            r.name,
+            r.label.as_str(),
+            r.frames,
+            if r.cached { "cached" } else { "new" }
+        );
+    }
+    let ms: Vec<ClipMetrics> = rows.iter().filter_map(|r| r.metrics).collect();
+    let agg = metrics::aggregate(&ms);
+    let frames: usize = rows.iter().map(|r| r.frames).sum();
+    let cached = rows.iter().filter(|r| r.cached).count();
+    println!(
+        "| **total** ({} clips, {cached} cached) | | {frames} | {:.2} | {} | {:.0} (wall) | |",
+        rows.len(),
+        agg.key_body_error_m * 100.0,
+        agg.joint_limit_violations,
+        if wall > 0.0 { frames as f64 / wall } else { 0.0 }
+    );
+    println!("wrote {} clips to {} (cache {})", rows.len(), a.out.display(), cache_dir.display());
+    if failed > 0 {
+        bail!("{failed} of {} files failed", a.files.len());
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------- inspect
+
+/// Joint angles in ExBody2 order → angles per model joint.
+fn model_q(model: &G1Model, q: &[f64]) -> Vec<f64> {
+    let mut out = vec![0.0; model.joints.len()];
+    for (i, name) in EXBODY2_JOINTS.iter().enumerate() {
+        if let (Some(j), Some(v)) = (model.joint_index(name), q.get(i)) {
+            out[j] = *v;
+        }
+    }
+    out
+}
+
+fn iso(pos: [f64; 3], quat_wxyz: [f64; 4]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(pos[0], pos[1], pos[2]),
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(quat_wxyz[0], quat_wxyz[1], quat_wxyz[2], quat_wxyz[3])),
+    )
+}
+
+fn transform(t: &Isometry3<f64>) -> rerun::Transform3D {
+    let p = t.translation.vector;
+    let q = t.rotation.quaternion();
+    rerun::Transform3D::from_translation_rotation(
+        [p.x as f32, p.y as f32, p.z as f32],
+        rerun::Quaternion::from_xyzw([q.i as f32, q.j as f32, q.k as f32, q.w as f32]),
+    )
+}
+
+/// One G1 pose: body transforms under `world/g1/<body>` (where `log_static_scene` put the meshes).
+fn log_g1(
+    rec: &rerun::RecordingStream,
+    model: &G1Model,
+    kin: &mut Kinematics<'_>,
+    root_pos: [f64; 3],
+    root_quat_wxyz: [f64; 4],
+    q_exbody: &[f64],
+) -> Result<()> {
+    kin.update(&iso(root_pos, root_quat_wxyz), &model_q(model, q_exbody));
+    for (b, pose) in kin.body_poses().iter().enumerate() {
+        rec.log(format!("world/g1/{}", model.bodies[b].name).as_str(), &transform(pose))?;
+    }
+    Ok(())
+}
+
+/// Sideways offset of the human skeleton from the G1 (side by side).
+const HUMAN_OFFSET_Y_M: f64 = 1.0;
+
+/// Bones between the 12 key bodies (`exbody_schema::KEY_BODIES` order).
+const KEY_BONES: [&[usize]; 5] = [&[2, 1, 0, 6, 7, 8], &[5, 4, 3, 9, 10, 11], &[0, 3], &[6, 9], &[0, 9]];
+
+fn log_human(rec: &rerun::RecordingStream, keys: &[[f64; 3]]) -> Result<()> {
+    let p: Vec<[f32; 3]> =
+        keys.iter().map(|k| [k[0] as f32, (k[1] + HUMAN_OFFSET_Y_M) as f32, k[2] as f32]).collect();
+    rec.log(
+        "world/human/keypoints",
+        &rerun::Points3D::new(p.clone()).with_radii([0.025]).with_colors([rerun::Color::from_rgb(60, 140, 255)]),
+    )?;
+    let strips: Vec<Vec<[f32; 3]>> =
+        KEY_BONES.iter().map(|chain| chain.iter().filter_map(|i| p.get(*i).copied()).collect()).collect();
+    rec.log(
+        "world/human/bones",
+        &rerun::LineStrips3D::new(strips).with_radii([0.01]).with_colors([rerun::Color::from_rgb(60, 140, 255)]),
+    )?;
+    Ok(())
+}
+
+fn inspect(a: &InspectArgs) -> Result<()> {
+    let mut loader = Loader::new();
+    let s = loader.load(&a.file, &a.source)?;
+    let twin_config = session::load_twin_config(None)?;
+    let (model, mesh_dir, _) = session::load_model(&twin_config, a.urdf.as_deref())?;
+
+    // What to draw: per frame the G1 pose, and for human clips the scaled human key bodies.
+    let mut reference: Option<Reference> = None;
+    let clip: Option<RetargetedClip> = match &s.loaded {
+        Loaded::Human(p) => {
+            let rmodel = RobotModel::from_g1_model(&model).map_err(|e| anyhow!("G1 model: {e}"))?;
+            let config = RetargetConfig::default();
+            let (clip, r) =
+                exbody_motion::retarget::retarget_clip_with_reference(&rmodel, p, &p.canonical(), &info_of(&s), &config)
+                    .map_err(|e| anyhow!("{}: retarget: {e}", s.path.display()))?;
+            let m = metrics::evaluate(&rmodel, &clip, &r);
+            println!(
+                "{}: retargeted {} frames, key-body error {:.2} cm, {} limit violations",
+                s.path.display(),
+                clip.num_frames(),
+                m.key_body_error_m * 100.0,
+                m.joint_limit_violations
+            );
+            reference = Some(r);
+            Some(clip)
+        }
+        Loaded::Library(c) => Some(c.clone()),
+        Loaded::Robot(_) => None,
+    };
+
+    let rrd = a.rrd.clone().unwrap_or_else(|| std::env::temp_dir().join(format!("exbody-inspect-{}.rrd", s.name)));
+    let opts = a.viewer.then(|| viewer::ViewerOptions { web_port: a.web_port, grpc_port: a.grpc_port });
+    let v = viewer::open(&format!("inspect-{}", s.name), &rrd, opts.as_ref())?;
+    let rec = &v.rec;
+    viewer::log_static_scene(rec, &model, &mesh_dir)?;
+    let mut kin = Kinematics::new(&model);
+    let frames = match (&clip, &s.loaded) {
+        (Some(c), _) => {
+            for (i, f) in c.frames.iter().enumerate() {
+                rec.set_time_sequence("frame", i as i64);
+                rec.set_duration_secs("time", i as f64 / c.fps);
+                log_g1(rec, &model, &mut kin, f.root_pos_m, f.root_quat_wxyz, &f.joint_pos_rad)?;
+                if let Some(keys) = reference.as_ref().and_then(|r| r.keypoints_m.get(i)) {
+                    log_human(rec, keys)?;
+                }
+            }
+            c.frames.len()
+        }
+        (None, Loaded::Robot(r)) => {
+            let q = r.exbody_joint_pos_rad();
+            for i in 0..r.num_frames() {
+                rec.set_time_sequence("frame", i as i64);
+                rec.set_duration_secs("time", i as f64 / r.fps);
+                log_g1(rec, &model, &mut kin, r.root_pos_m[i], r.root_quat_wxyz[i], &q[i])?;
+            }
+            r.num_frames()
+        }
+        (None, _) => 0,
+    };
+    rec.flush_blocking().map_err(|e| anyhow!("flushing {}: {e}", rrd.display()))?;
+    println!("logged {frames} frames of {} to {}", s.name, rrd.display());
+    if let Some(url) = &v.url {
+        println!("viewer: {url}  (Ctrl-C to quit)");
+        let (tx, rx) = crossbeam_channel::bounded::<()>(1);
+        ctrlc::set_handler(move || {
+            let _ = tx.try_send(());
+        })
+        .context("installing the Ctrl-C handler")?;
+        let _ = rx.recv();
+        rec.flush_blocking().map_err(|e| anyhow!("flushing {}: {e}", rrd.display()))?;
+    }
+    Ok(())
+}
