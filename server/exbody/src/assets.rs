@@ -49,3 +49,33 @@ fn check(p: PathBuf) -> Result<PathBuf> {
 pub fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
 }
+
+/// The site-packages folder of the project's venv (where setup installs registry packages).
+pub fn site_packages() -> Option<PathBuf> {
+    let urdf = find_g1_urdf(None).ok()?;
+    // .../site-packages/holosoma/data/robots/g1/g1_29dof.urdf
+    urdf.ancestors().nth(URDF_IN_SITE_PACKAGES.split('/').count()).map(Path::to_path_buf)
+}
+
+/// Loads an ONNX policy from its manifest: the model is a repository file (relative to the
+/// repository root, e.g. `../shared/...` or `policies/test_models/...`) or a file inside an
+/// installed package.
+pub fn load_policy(manifest_path: &Path) -> Result<exbody_policy::OnnxPolicy> {
+    let text = read_text(manifest_path)?;
+    let manifest = exbody_policy::Manifest::from_toml(&text).with_context(|| format!("policy manifest {}", manifest_path.display()))?;
+    let onnx = match &manifest.model.location {
+        exbody_policy::ModelLocation::Repo { path } => {
+            // Paths are relative to the repository root: the manifest's nearest ancestor
+            // holding the workspace `Cargo.toml`.
+            let abs = manifest_path.canonicalize().with_context(|| format!("{}", manifest_path.display()))?;
+            let repo = abs.ancestors().skip(1).find(|d| d.join("Cargo.toml").is_file()).map(Path::to_path_buf).unwrap_or_default();
+            repo.join(path)
+        }
+        exbody_policy::ModelLocation::Package { requirement, path } => site_packages()
+            .map(|sp| sp.join(path))
+            .filter(|p| p.exists())
+            .with_context(|| format!("{}: install {requirement} (./dev setup does)", manifest_path.display()))?,
+    };
+    let bytes = std::fs::read(&onnx).with_context(|| format!("reading policy {}", onnx.display()))?;
+    exbody_policy::OnnxPolicy::load(&bytes, manifest).map_err(|e| anyhow::anyhow!("{}: {e}", manifest_path.display()))
+}

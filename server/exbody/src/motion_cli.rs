@@ -165,11 +165,6 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))
 }
 
-fn read_text(path: &Path) -> Result<String> {
-    let b = read_bytes(path)?;
-    String::from_utf8(b).map_err(|_| anyhow!("{}: not UTF-8 text", path.display()))
-}
-
 fn detect(path: &Path, bytes: &[u8]) -> Result<Format> {
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
     Ok(match ext.as_str() {
@@ -650,7 +645,7 @@ fn inspect(a: &InspectArgs) -> Result<()> {
     };
 
     let rrd = a.rrd.clone().unwrap_or_else(|| std::env::temp_dir().join(format!("exbody-inspect-{}.rrd", s.name)));
-    let opts = a.viewer.then(|| viewer::ViewerOptions { web_port: a.web_port, grpc_port: a.grpc_port });
+    let opts = a.viewer.then_some(viewer::ViewerOptions { web_port: a.web_port, grpc_port: a.grpc_port });
     let v = viewer::open(&format!("inspect-{}", s.name), &rrd, opts.as_ref())?;
     let rec = &v.rec;
     viewer::log_static_scene(rec, &model, &mesh_dir)?;
@@ -669,10 +664,10 @@ fn inspect(a: &InspectArgs) -> Result<()> {
         }
         (None, Loaded::Robot(r)) => {
             let q = r.exbody_joint_pos_rad();
-            for i in 0..r.num_frames() {
+            for (i, ((pos, quat), qi)) in r.root_pos_m.iter().zip(&r.root_quat_wxyz).zip(&q).enumerate() {
                 rec.set_time_sequence("frame", i as i64);
                 rec.set_duration_secs("time", i as f64 / r.fps);
-                log_g1(rec, &model, &mut kin, r.root_pos_m[i], r.root_quat_wxyz[i], &q[i])?;
+                log_g1(rec, &model, &mut kin, *pos, *quat, qi)?;
             }
             r.num_frames()
         }

@@ -56,6 +56,9 @@ pub struct RecordingHeader {
 pub struct ControllerInfo {
     pub name: String,
     pub hash: String,
+    /// The policy manifest it was loaded from (`None`: built in).
+    #[serde(default)]
+    pub manifest: Option<String>,
 }
 
 /// Everything that entered the loop in one tick, and what came out.

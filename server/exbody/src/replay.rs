@@ -142,14 +142,16 @@ fn run_replay(
         tracing::warn!("the G1 description differs from the recording's ({} vs {}): states will differ", urdf_hash, rec.header.urdf_hash);
     }
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
-    let mut ctrls = controllers(&config);
+    let recorded_policies: Vec<PathBuf> = rec.header.controllers.iter().filter_map(|c| c.manifest.as_ref().map(PathBuf::from)).collect();
+    let (ctrls, _) = controllers(&config, &recorded_policies)?;
+    for (c, info) in ctrls.iter().zip(&rec.header.controllers) {
+        if c.content_hash() != info.hash {
+            tracing::warn!(controller = c.name(), "controller differs from the recorded one ({} vs {})", c.content_hash(), info.hash);
+        }
+    }
     let mut inputs = ReplayInputs::new(rec);
-    if let Some(name) = controller {
-        let i = ctrls
-            .iter()
-            .position(|c| c.name() == name)
-            .with_context(|| format!("unknown controller `{name}` (have: {})", ctrls.iter().map(|c| c.name().to_owned()).collect::<Vec<_>>().join(", ")))?;
-        ctrls.swap(0, i);
+    if controller.is_some() {
+        // The counterfactual controller replaces the recorded policy choices.
         inputs.drop_commands(|c| matches!(c, ControlCommand::SelectPolicy { .. }));
     }
     let collect = SinkQueue::new("replay", rec.ticks.len() + 1);
@@ -172,6 +174,9 @@ fn run_replay(
         None => None,
     };
     let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks)?;
+    if let Some(name) = controller {
+        rt.select_controller(name)?;
+    }
     let stop = Arc::new(AtomicBool::new(false));
     if !fast {
         let s = Arc::clone(&stop);

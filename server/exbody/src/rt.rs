@@ -19,6 +19,8 @@ use exbody_twin::{ControlInput, Controller, Sensors, Twin};
 
 /// Name of the in-process built-in source.
 pub const BUILTIN_SOURCE: &str = "builtin";
+/// The standing controller the loop falls back to when a policy fails.
+pub const FALLBACK_CONTROLLER: &str = exbody_twin::ReferencePd::NAME;
 /// A source silent for this long is reported stale; the loop holds its last frame.
 pub const STALE_AFTER_SECS: f64 = 0.5;
 
@@ -452,6 +454,17 @@ impl RtLoop {
         true
     }
 
+    /// Makes the named controller active before the first tick (a `--controller` flag).
+    pub fn select_controller(&mut self, name: &str) -> anyhow::Result<()> {
+        let i = self
+            .controllers
+            .iter()
+            .position(|c| c.name() == name)
+            .ok_or_else(|| anyhow::anyhow!("unknown controller `{name}` (have: {})", self.controller_names().join(", ")))?;
+        self.activate_controller(i);
+        Ok(())
+    }
+
     fn activate_controller(&mut self, i: usize) {
         self.active_controller = i;
         self.controllers[i].reset();
@@ -494,7 +507,24 @@ impl RtLoop {
         let sensors_before = self.twin.sensors();
         let velocity_cmd = self.inputs.velocity_cmd(self.tick);
         let input = ControlInput { sensors: &sensors_before, reference: self.last_reference.as_deref(), velocity_cmd };
-        let targets = self.controllers[self.active_controller].act(&input);
+        let mut targets = self.controllers[self.active_controller].act(&input);
+        // A failing policy hands over to the standing controller, in this very tick.
+        let fallback = if self.controllers[self.active_controller].needs_fallback() {
+            self.controllers.iter().position(|c| c.name() == FALLBACK_CONTROLLER).filter(|i| *i != self.active_controller)
+        } else {
+            None
+        };
+        if let Some(i) = fallback {
+            tracing::error!(
+                tick = self.tick,
+                failed = self.controllers[self.active_controller].name(),
+                "controller failed: falling back to {FALLBACK_CONTROLLER}"
+            );
+            self.activate_controller(i);
+            info_changed = true;
+            let input = ControlInput { sensors: &sensors_before, reference: self.last_reference.as_deref(), velocity_cmd };
+            targets = self.controllers[i].act(&input);
+        }
         if !self.paused {
             self.twin.step(&targets);
         }

@@ -40,6 +40,13 @@ pub struct ServeArgs {
     /// Folder for session recordings.
     #[arg(long, default_value = "recordings")]
     pub recordings_dir: PathBuf,
+    /// An ONNX policy to offer (its TOML manifest; repeatable). Select it with a
+    /// `select_policy` control or `--controller`.
+    #[arg(long = "policy")]
+    pub policies: Vec<PathBuf>,
+    /// The controller to start with (default: reference_pd).
+    #[arg(long)]
+    pub controller: Option<String>,
     /// Stop after this much simulated time (default: run until Ctrl-C).
     #[arg(long)]
     pub duration_secs: Option<f64>,
@@ -95,9 +102,18 @@ pub fn load_model(config: &TwinConfig, urdf: Option<&std::path::Path>) -> Result
     Ok((model, mesh_dir, recording::fnv1a64(urdf_text.as_bytes())))
 }
 
-/// The controllers a session offers, the first being the default.
-pub fn controllers(config: &TwinConfig) -> Vec<Box<dyn Controller>> {
-    vec![Box::new(ReferencePd::new(config.reference_gains(), config.default_pose()))]
+/// The controllers a session offers: the reference PD first (the default and the fallback),
+/// then one ONNX policy per manifest. Also returns each controller's manifest path.
+pub fn controllers(config: &TwinConfig, policy_manifests: &[PathBuf]) -> Result<(Vec<Box<dyn Controller>>, Vec<Option<String>>)> {
+    let mut out: Vec<Box<dyn Controller>> = vec![Box::new(ReferencePd::new(config.reference_gains(), config.default_pose()))];
+    let mut manifests = vec![None];
+    for path in policy_manifests {
+        let policy = assets::load_policy(path)?;
+        tracing::info!(policy = policy.name(), manifest = %path.display(), "policy loaded");
+        out.push(Box::new(policy));
+        manifests.push(Some(path.display().to_string()));
+    }
+    Ok((out, manifests))
 }
 
 pub fn host_description() -> String {
@@ -120,7 +136,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let control_hz = config.control_hz();
     let physics_hz = 1.0 / config.sim.dt_secs;
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
-    let controllers = controllers(&config);
+    let (controllers, manifests) = controllers(&config, &args.policies)?;
     let builtin = BuiltinProgram::embedded(config.default_pose(), config.sim.spawn_height_m)?;
 
     let keys = Keys::new(z.prefix.clone());
@@ -152,7 +168,11 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         started_unix_secs: meta.started_unix_secs,
         twin_config_toml: config_text,
         urdf_hash,
-        controllers: controllers.iter().map(|c| recording::ControllerInfo { name: c.name().to_owned(), hash: c.content_hash() }).collect(),
+        controllers: controllers
+            .iter()
+            .zip(&manifests)
+            .map(|(c, m)| recording::ControllerInfo { name: c.name().to_owned(), hash: c.content_hash(), manifest: m.clone() })
+            .collect(),
         initial_source: args.source.clone(),
         control_hz,
         physics_hz,
@@ -177,6 +197,9 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     }
     let live = LiveInputs::new(Arc::clone(&inputs), builtin);
     let mut rt = RtLoop::new(twin, controllers, &args.source, Box::new(live), vec![rerun_q.clone(), zenoh_q.clone(), record_q.clone()])?;
+    if let Some(name) = &args.controller {
+        rt.select_controller(name)?;
+    }
     println!("exbody session {id}");
     println!("  zenoh prefix  : {}/ (motion in: {}, state out: {})", keys.prefix, keys.motion_all(), keys.twin_state());
     println!("  recording     : {} (+ {})", rec_path.display(), rrd_path.display());

@@ -233,3 +233,47 @@ fn shipped_zenoh_config_parses() {
     let text = format!("{config:?}");
     assert!(text.contains("127.0.0.1:7447"), "loopback listen endpoint present");
 }
+
+
+/// A policy that returns NaN is clamped, counted, and replaced by the standing controller
+/// without a fall.
+#[test]
+fn failing_policy_falls_back_to_the_standing_controller() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let twin = Twin::new(model, cfg.clone()).expect("twin");
+    let (controllers, manifests) =
+        exbody::session::controllers(&cfg, &[repo_root().join("policies/test_models/nan_policy.toml")]).expect("controllers");
+    assert_eq!(manifests.len(), 2);
+    let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("t", 500);
+    let rx = sink.receiver();
+    let mut lp = RtLoop::new(twin, controllers, "builtin", Box::new(LiveInputs::new(inputs, builtin)), vec![sink]).expect("loop");
+    lp.select_controller("broken_nan").expect("select");
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(250));
+    let recs: Vec<_> = rx.try_iter().collect();
+    assert_eq!(&*recs[0].controller, "broken_nan");
+    let switch = recs.iter().position(|r| &*r.controller == "reference_pd").expect("fell back");
+    assert!(switch <= 4, "fallback after {switch} ticks");
+    assert!(recs[switch].info_changed, "the switch is announced");
+    assert!(recs.iter().all(|r| r.targets_rad.iter().all(|t| t.is_finite())), "no NaN ever reaches the twin");
+    assert!(recs.iter().all(|r| !r.sensors.fallen), "no fall");
+    assert!(recs[switch..].iter().all(|r| &*r.controller == "reference_pd"));
+}
+
+#[test]
+fn a_policy_that_does_not_match_its_manifest_is_refused_by_name() {
+    let dir = std::env::temp_dir().join(format!("exbody-bad-manifest-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("policies")).expect("dir");
+    std::fs::write(dir.join("Cargo.toml"), "").expect("a repository root marker");
+    let text = std::fs::read_to_string(repo_root().join("policies/test_models/nan_policy.toml"))
+        .expect("fixture")
+        .replace("input_size = 6", "input_size = 9")
+        .replace("[[obs]]\nterm = \"projected_gravity\"", "[[obs]]\nterm = \"projected_gravity\"\n\n[[obs]]\nterm = \"base_ang_vel\"")
+        .replace("path = \"policies/test_models/", &format!("path = \"{}/policies/test_models/", repo_root().display()));
+    let path = dir.join("policies/bad.toml");
+    std::fs::write(&path, text).expect("write");
+    let err = exbody::assets::load_policy(&path).err().expect("refused").to_string();
+    assert!(err.contains("9") && err.contains("6"), "{err}");
+}

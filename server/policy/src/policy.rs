@@ -543,6 +543,10 @@ impl Controller for OnnxPolicy {
     }
 
     /// Identifies the weights and the manifest (gains, layout) in recordings.
+    fn needs_fallback(&self) -> bool {
+        self.health_monitor().needs_fallback()
+    }
+
     fn content_hash(&self) -> String {
         self.content_hash.clone()
     }

@@ -25,6 +25,11 @@ pub trait Controller: Send {
     fn act(&mut self, input: &ControlInput<'_>) -> [f64; ACTION_DIM];
     /// Called when the controller becomes active (clear histories).
     fn reset(&mut self) {}
+    /// True when the controller can no longer be trusted (a policy producing non-finite
+    /// actions, an inference error): the loop then switches to the standing controller.
+    fn needs_fallback(&self) -> bool {
+        false
+    }
     /// A hash of what defines the controller (policy weights, gains), for recordings.
     fn content_hash(&self) -> String {
         let g = self.gains();

@@ -1,0 +1,113 @@
+"""`exbody motion` end to end with the real binary on the shared mocap data:
+
+- import 3 CMU clips and a DeepMimic clip (summary per file);
+- retarget them into a tmp folder, then again: the second run comes from the cache;
+- inspect one with --rrd, verified by the rerun CLI;
+- a truncated AMC fails with a non-zero exit and an error naming the file and line.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+MOCAP = SHARED / "data" / "mocap"
+CMU_CLIPS = ["amc/02/02_01.amc", "amc/02/02_03.amc", "amc/16/16_15.amc"]
+DM_CLIP = "humanoid3d_walk.txt"
+
+
+def exbody_bin() -> Path:
+    if os.environ.get("EXBODY_BIN"):
+        return Path(os.environ["EXBODY_BIN"])
+    target = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
+    return target / "release" / "exbody"
+
+
+def run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([str(exbody_bin()), *args], capture_output=True, text=True, timeout=timeout, cwd=REPO)
+
+
+@pytest.fixture(scope="module")
+def clips() -> list[Path]:
+    paths = [MOCAP / "cmu" / c for c in CMU_CLIPS] + [MOCAP / "deepmimic" / DM_CLIP]
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        msg = f"../shared not found: {', '.join(missing)}"
+        if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    if not exbody_bin().exists():
+        pytest.fail(f"exbody binary not found at {exbody_bin()} (build it or set EXBODY_BIN)")
+    return paths
+
+
+def test_import(clips: list[Path]) -> None:
+    r = run("motion", "import", *map(str, clips))
+    assert r.returncode == 0, r.stderr
+    lines = [l for l in r.stdout.splitlines() if "frames" in l]
+    assert len(lines) == 4, r.stdout
+    for p, line in zip(clips, lines):
+        assert str(p) in line
+    assert "format cmu" in lines[0] and "label walk" in lines[0], lines[0]
+    assert "format deepmimic" in lines[3], lines[3]
+    for line in lines:
+        m = re.search(r"(\d+) frames, ([\d.]+) fps", line)
+        assert m and int(m.group(1)) > 0 and float(m.group(2)) > 0, line
+
+
+def test_retarget_then_cache(clips: list[Path], tmp_path: Path) -> None:
+    out = tmp_path / "lib"
+    cache = tmp_path / "cache"
+    args = ("motion", "retarget", *map(str, clips), "-o", str(out), "--cache-dir", str(cache))
+    first = run(*args)
+    assert first.returncode == 0, first.stdout + first.stderr
+    names = ["02_01", "02_03", "16_15", "humanoid3d_walk"]
+    for n in names:
+        f = out / f"{n}.exmotion"
+        assert f.exists() and f.stat().st_size > 1000, f
+    assert "cached" not in first.stdout.replace("0 cached", ""), first.stdout
+    assert "| **total** (4 clips, 0 cached)" in first.stdout, first.stdout
+    assert len(list(cache.glob("*.exmotion"))) == 4
+
+    mtimes = {n: (out / f"{n}.exmotion").read_bytes() for n in names}
+    second = run(*args)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "cached" in second.stdout
+    assert "| **total** (4 clips, 4 cached)" in second.stdout, second.stdout
+    for n in names:
+        assert (out / f"{n}.exmotion").read_bytes() == mtimes[n]
+
+
+def test_inspect_rrd(clips: list[Path], tmp_path: Path) -> None:
+    rrd = tmp_path / "inspect.rrd"
+    r = run("motion", "inspect", str(clips[0]), "--rrd", str(rrd))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert rrd.exists() and rrd.stat().st_size > 10_000
+    rerun = Path(sys.executable).parent / "rerun"
+    if not rerun.exists():
+        pytest.fail(f"rerun CLI not found at {rerun}")
+    v = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=300)
+    assert v.returncode == 0, v.stdout + v.stderr
+
+
+def test_truncated_amc_fails(clips: list[Path], tmp_path: Path) -> None:
+    src = clips[0]
+    lines = src.read_text().splitlines(keepends=True)
+    bad = tmp_path / "02_99.amc"
+    # Cut mid-frame: keep the header and some frames, end on half a bone line.
+    cut = lines[: len(lines) // 2]
+    cut[-1] = cut[-1].split()[0] + "\n"
+    bad.write_text("".join(cut))
+    (tmp_path / "02.asf").write_bytes((src.parent / "02.asf").read_bytes())
+    r = run("motion", "import", str(clips[1]), str(bad))
+    assert r.returncode != 0
+    assert str(clips[1]) in r.stdout, "the good file is still reported"
+    m = re.search(re.escape(str(bad)) + r" line (\d+)", r.stderr)
+    assert m, r.stderr
