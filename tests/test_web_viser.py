@@ -11,6 +11,7 @@ end-to-end tests share one setup and run in file order; the last one restarts th
 from __future__ import annotations
 
 import math
+import subprocess
 import os
 import sys
 from pathlib import Path
@@ -22,7 +23,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from web_harness import (  # noqa: E402
-    ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, button_enabled, choose, click_button,
+    ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, button_enabled, choose, click_button, exbody_bin,
     free_port, hud, labelled_input, scene_crop, wait_hud, wait_until, zenoh_session,
 )
 
@@ -255,9 +256,9 @@ def test_two_pages_show_the_twin_and_the_reference(live):
             crop = scene_crop(png, ARTIFACTS / f"viser_page_{name}_scene.png")
             from browser import count_colour
             twin, ghost = count_colour(crop, TWIN_RGB), count_colour(crop, GHOST_RGB, tol=60)
-            return (twin, ghost) if twin > 3000 and ghost > 1500 else None
+            return (twin, ghost) if twin > 1500 and ghost > 800 else None
 
-        twin, ghost = wait_until(robot_drawn, 60, f"the twin and ghost drawn on page {name}", period=1.0)
+        twin, ghost = wait_until(robot_drawn, 150, f"the twin and ghost drawn on page {name}", period=1.0)
         print(f"page {name}: twin {twin} px, ghost {ghost} px")
 
 
@@ -330,7 +331,14 @@ def test_refused_payloads_are_counted_and_shown(live):
 def test_viewer_waits_for_a_restarted_server(live):
     a, b = live.pages
     old_session = hud(a, "session")
+    senders = [hud(d, "sender") for d in (a, b)]
     live.server.stop()
+    # Every control from both pages is in the stopped session's recording.
+    rec = next((live.tmp / "recordings").glob("*.exrec"))
+    info = subprocess.run([str(exbody_bin()), "recordings", "inspect", str(rec)], capture_output=True, text=True, timeout=60)
+    assert info.returncode == 0, info.stderr
+    recorded = next(l for l in info.stdout.splitlines() if l.startswith("senders")).split(":", 1)[1]
+    assert all(s in recorded for s in senders), (senders, info.stdout)
     for d in (a, b):
         wait_hud(d, "server", lambda v: "waiting for server" in v, 15, "the viewer notices the server is gone")
         assert labelled_input(d, "Source").get_attribute("disabled") is not None

@@ -292,6 +292,7 @@ pub enum RecordingsCommand {
 }
 
 struct Summary {
+    senders: Vec<String>,
     sources: Vec<String>,
     labels: Vec<String>,
     controllers: Vec<String>,
@@ -306,6 +307,7 @@ fn summarize(rec: &Recording) -> Summary {
     let mut falls = 0;
     let mut was = false;
     let mut controls = 0;
+    let mut senders = Vec::new();
     let push = |v: &mut Vec<String>, s: &str| {
         if !v.iter().any(|x| x == s) {
             v.push(s.to_owned());
@@ -322,8 +324,11 @@ fn summarize(rec: &Recording) -> Summary {
         }
         was = t.state.fallen;
         controls += t.controls.len();
+        for c in &t.controls {
+            push(&mut senders, &c.sender);
+        }
     }
-    Summary { sources, labels, controllers, falls, controls }
+    Summary { senders, sources, labels, controllers, falls, controls }
 }
 
 pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
@@ -368,6 +373,7 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
             println!("labels      : {}", s.labels.join(", "));
             println!("controllers : {} (available: {})", s.controllers.join(", "), h.controllers.iter().map(|c| format!("{} [{}]", c.name, c.hash)).collect::<Vec<_>>().join(", "));
             println!("controls    : {}", s.controls);
+            println!("senders     : {}", s.senders.join(", "));
             println!("falls       : {}", s.falls);
             println!("model       : urdf {}", h.urdf_hash);
             match (&rec.footer, &rec.truncated) {
