@@ -12,9 +12,11 @@ use clap::{Args, Subcommand};
 use exbody_schema::{ACTION_DIM, ControlCommand, TwinState};
 use exbody_twin::{Twin, TwinConfig};
 
+use crate::bus::{self, SessionMeta};
 use crate::cli::ZenohArgs;
+use exbody_schema::keys::Keys;
 use crate::recording::{self, Recording, ReplayInputs};
-use crate::rt::{RealClock, RtLoop, SimClock, SinkQueue};
+use crate::rt::{Inputs, RealClock, RtLoop, SimClock, SinkQueue};
 use crate::session::{self, controllers, load_model};
 use crate::viewer::{self, ViewerOptions};
 
@@ -38,6 +40,10 @@ pub struct ReplayArgs {
     /// Counterfactual: use this twin config instead of the recorded one.
     #[arg(long)]
     pub twin_config: Option<PathBuf>,
+    /// Publish the replayed twin states on zenoh (`<prefix>/twin/state`, session info), so
+    /// browser viewers (the viser app) can watch the replay. Uses the shared zenoh flags.
+    #[arg(long)]
+    pub publish: bool,
     /// Write the comparison report (markdown) here.
     #[arg(long)]
     pub report: Option<PathBuf>,
@@ -119,7 +125,7 @@ fn first_difference(a: &TwinState, b: &TwinState) -> Option<String> {
 
 /// Replays a recording headless and compares (the core of `exbody replay`, used by tests).
 pub fn replay_headless(rec: &Recording, twin_config: Option<TwinConfig>, controller: Option<&str>, urdf: Option<&Path>) -> Result<(ReplayOutcome, Vec<TwinState>)> {
-    run_replay(rec, twin_config, controller, urdf, None, true)
+    run_replay(rec, twin_config, controller, urdf, None, None, true)
 }
 
 fn run_replay(
@@ -128,6 +134,7 @@ fn run_replay(
     controller: Option<&str>,
     urdf: Option<&Path>,
     viewer: Option<&ViewerOptions>,
+    publish: Option<&ZenohArgs>,
     fast: bool,
 ) -> Result<(ReplayOutcome, Vec<TwinState>)> {
     if rec.ticks.is_empty() {
@@ -173,6 +180,28 @@ fn run_replay(
         }
         None => None,
     };
+    let mut publisher = None;
+    let zsession = match publish {
+        Some(z) => {
+            let session = bus::open_session(z.to_config()?)?;
+            let keys = Keys::new(z.prefix.clone());
+            let meta = SessionMeta {
+                session_id: format!("replay-{}", rec.header.session_id),
+                started_unix_secs: session::unix_now_secs(),
+                controllers: ctrls.iter().map(|c| c.name().to_owned()).collect(),
+                control_hz: rec.header.control_hz,
+                physics_hz: rec.header.physics_hz,
+                recording_path: Some(rec.path.display().to_string()),
+                viewer_url: None,
+            };
+            let q = SinkQueue::new("zenoh", 64);
+            publisher = Some(bus::spawn_publisher(session.clone(), keys.clone(), meta, Arc::new(Inputs::default()), q.receiver())?);
+            sinks.push(q);
+            println!("  publishing on {}", keys.twin_state());
+            Some(session)
+        }
+        None => None,
+    };
     let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks)?;
     if let Some(name) = controller {
         rt.select_controller(name)?;
@@ -192,6 +221,10 @@ fn run_replay(
     if let Some(l) = logger {
         let _ = l.join();
     }
+    if let Some(p) = publisher {
+        let _ = p.join();
+    }
+    drop(zsession);
     drop(viewer_handle);
     let replayed: Vec<TwinState> = rx.try_iter().map(|r| r.twin_state()).collect();
     let recorded: Vec<TwinState> = rec.ticks.iter().map(|t| t.state.clone()).collect();
@@ -228,7 +261,7 @@ fn report_markdown(rec: &Recording, outcome: &ReplayOutcome, what: &str) -> Stri
     s
 }
 
-pub fn replay(_z: &ZenohArgs, args: &ReplayArgs) -> Result<()> {
+pub fn replay(z: &ZenohArgs, args: &ReplayArgs) -> Result<()> {
     let rec = recording::read_recording(&args.recording)?;
     if let Some(why) = &rec.truncated {
         println!("note: the recording ends early ({why}); replaying the {} complete ticks", rec.ticks.len());
@@ -245,7 +278,7 @@ pub fn replay(_z: &ZenohArgs, args: &ReplayArgs) -> Result<()> {
     };
     let viewer = args.viewer.then(|| ViewerOptions { web_port: args.web_port, grpc_port: args.grpc_port });
     let t0 = std::time::Instant::now();
-    let (outcome, _) = run_replay(&rec, config, args.controller.as_deref(), args.g1_urdf.as_deref(), viewer.as_ref(), args.fast)?;
+    let (outcome, _) = run_replay(&rec, config, args.controller.as_deref(), args.g1_urdf.as_deref(), viewer.as_ref(), args.publish.then_some(z), args.fast)?;
     let wall = t0.elapsed().as_secs_f64();
     let report = report_markdown(&rec, &outcome, &what);
     print!("{report}");
