@@ -170,3 +170,38 @@ def test_committed_sample_replays_bit_for_bit():
     out = run("replay", "--fast", str(sample))
     assert out.returncode == 0, out.stdout + out.stderr
     assert "bit-identical" in out.stdout, out.stdout
+
+
+def test_replay_publishes_to_viewers_in_real_time():
+    """`exbody replay --publish` streams the replayed states on zenoh, as a live session does."""
+    from test_e2e_serve import free_port
+
+    port = free_port()
+    prefix = f"replay{os.getpid()}"
+    sample = REPO / "recordings" / "samples" / "demo.exrec"
+    proc = subprocess.Popen(
+        [str(exbody_bin()), "replay", str(sample), "--publish", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+    )
+    try:
+        s = zenoh_session(port)
+        ticks: list[int] = []
+        sub = s.declare_subscriber(M.Keys(prefix).twin_state(),
+                                   lambda smp: ticks.append(M.decode(bytes(smp.payload.to_bytes()), M.TwinState).tick))
+        t0 = time.time()
+        while len(ticks) < 150:
+            assert time.time() - t0 < 30, f"{len(ticks)} states received"
+            assert proc.poll() is None or len(ticks) >= 150, "replay ended early"
+            time.sleep(0.05)
+        elapsed = time.time() - t0
+        assert ticks == sorted(ticks), "states arrive in tick order"
+        # Real time: 150 ticks take about 3 s at 50 Hz (well over 1 s even with start-up).
+        assert elapsed > 1.5, f"150 ticks in {elapsed:.2f} s is faster than real time"
+        sub.undeclare()
+        s.close()
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert "bit-identical" in out, out
