@@ -29,6 +29,29 @@ pub struct BenchArgs {
     /// Only the shipped config (no variants).
     #[arg(long)]
     pub quick: bool,
+    /// Also time whole loop ticks (controller + twin) with these policy manifests.
+    #[arg(long = "policy")]
+    pub policies: Vec<PathBuf>,
+}
+
+/// Loop tick compute time (µs) percentiles over a headless run with the given controller.
+fn loop_ticks(cfg: &TwinConfig, controller: &str, policies: &[PathBuf], seconds: f64) -> Result<(f64, f64, f64)> {
+    use crate::rt::{Inputs, LiveInputs, RtLoop, SimClock, SinkQueue};
+    let (model, _, _) = crate::session::load_model(cfg, None)?;
+    let twin = Twin::new(model, cfg.clone())?;
+    let (ctrls, _) = crate::session::controllers(cfg, policies)?;
+    let builtin = exbody_motion::BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m)?;
+    let ticks = (seconds * cfg.control_hz()).round() as u64;
+    let q = SinkQueue::new("bench", ticks as usize + 1);
+    let rx = q.receiver();
+    let live = LiveInputs::new(std::sync::Arc::new(Inputs::default()), builtin);
+    let mut rt = RtLoop::new(twin, ctrls, crate::rt::BUILTIN_SOURCE, Box::new(live), vec![q])?;
+    rt.select_controller(controller)?;
+    rt.run(&mut SimClock::default(), &std::sync::atomic::AtomicBool::new(false), Some(ticks));
+    let mut us: Vec<f64> = rx.try_iter().skip(1).map(|r| r.compute_us).collect();
+    us.sort_by(f64::total_cmp);
+    let pct = |p: f64| us.get(((us.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(0.0);
+    Ok((pct(0.5), pct(0.99), us.last().copied().unwrap_or(0.0)))
 }
 
 struct Row {
@@ -88,6 +111,14 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         rows.push(run_variant(name, &urdf, cfg, args.seconds).with_context(|| name.clone())?);
     }
 
+    let mut loop_rows = vec![("reference_pd".to_owned(), loop_ticks(&base, "reference_pd", &[], args.seconds)?)];
+    for p in &args.policies {
+        let policy = assets::load_policy(p)?;
+        let name = exbody_twin::Controller::name(&policy).to_owned();
+        eprintln!("[bench] loop ticks with {name}");
+        loop_rows.push((name.clone(), loop_ticks(&base, &name, std::slice::from_ref(p), args.seconds)?));
+    }
+
     let python = args.python.clone().unwrap_or_else(|| PathBuf::from(".venv/bin/python"));
     eprintln!("[bench] mujoco: same G1, same gains, same dt");
     let out = Command::new(&python)
@@ -120,5 +151,10 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         base.sim.dt_secs * 1e6 / mj_us,
         if mj["stood"].as_bool().unwrap_or(false) { "yes" } else { "no" }
     );
+    println!("\n| loop tick (controller + 10 physics steps), {} s headless | p50 µs | p99 µs | max µs | budget at 50 Hz |", args.seconds);
+    println!("|---|---|---|---|---|");
+    for (name, (p50, p99, max)) in &loop_rows {
+        println!("| {name} | {p50:.0} | {p99:.0} | {max:.0} | 20000 |");
+    }
     Ok(())
 }
