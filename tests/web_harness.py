@@ -25,18 +25,7 @@ import exbody_msgs as M  # noqa: E402
 ARTIFACTS = REPO / "tests" / "artifacts"
 
 
-def exbody_bin() -> Path:
-    env = os.environ.get("EXBODY_BIN")
-    if env:
-        return Path(env)
-    target = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
-    return target / "release" / "exbody"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from test_e2e_serve import exbody_bin, free_port  # noqa: E402  (one definition for all e2e tests)
 
 
 def wait_until(pred: Callable[[], object], timeout: float, what: str, period: float = 0.1, detail=None):

@@ -14,9 +14,7 @@ use exbody_motion::{
     BvhOptions, CMU_FPS, ClipInfo, ClipMeta, HumanPositions, LAFAN1_G1_FPS, Label, RetargetConfig, RetargetedClip,
     RobotModel, RobotMotion, SmplOptions, label_from_metadata, library,
 };
-use exbody_schema::EXBODY2_JOINTS;
 use exbody_twin::{G1Model, Kinematics};
-use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
 use crate::{assets, session, viewer};
 
@@ -549,32 +547,7 @@ fn retarget(a: &RetargetArgs) -> Result<()> {
 
 // ---------------------------------------------------------------- inspect
 
-/// Joint angles in ExBody2 order → angles per model joint.
-fn model_q(model: &G1Model, q: &[f64]) -> Vec<f64> {
-    let mut out = vec![0.0; model.joints.len()];
-    for (i, name) in EXBODY2_JOINTS.iter().enumerate() {
-        if let (Some(j), Some(v)) = (model.joint_index(name), q.get(i)) {
-            out[j] = *v;
-        }
-    }
-    out
-}
-
-fn iso(pos: [f64; 3], quat_wxyz: [f64; 4]) -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Translation3::new(pos[0], pos[1], pos[2]),
-        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(quat_wxyz[0], quat_wxyz[1], quat_wxyz[2], quat_wxyz[3])),
-    )
-}
-
-fn transform(t: &Isometry3<f64>) -> rerun::Transform3D {
-    let p = t.translation.vector;
-    let q = t.rotation.quaternion();
-    rerun::Transform3D::from_translation_rotation(
-        [p.x as f32, p.y as f32, p.z as f32],
-        rerun::Quaternion::from_xyzw([q.i as f32, q.j as f32, q.k as f32, q.w as f32]),
-    )
-}
+use crate::viewer::{body_path, iso, model_q, transform};
 
 /// One G1 pose: body transforms under `world/g1/<body>` (where `log_static_scene` put the meshes).
 fn log_g1(
@@ -587,7 +560,7 @@ fn log_g1(
 ) -> Result<()> {
     kin.update(&iso(root_pos, root_quat_wxyz), &model_q(model, q_exbody));
     for (b, pose) in kin.body_poses().iter().enumerate() {
-        rec.log(format!("world/g1/{}", model.bodies[b].name).as_str(), &transform(pose))?;
+        rec.log(body_path(model, b).as_str(), &transform(pose))?;
     }
     Ok(())
 }

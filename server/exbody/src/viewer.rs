@@ -77,7 +77,7 @@ fn urlencode(s: &str) -> String {
         .collect()
 }
 
-fn transform(t: &Isometry3<f64>) -> rerun::Transform3D {
+pub(crate) fn transform(t: &Isometry3<f64>) -> rerun::Transform3D {
     let p = t.translation.vector;
     let q = t.rotation.quaternion();
     rerun::Transform3D::from_translation_rotation(
@@ -86,7 +86,7 @@ fn transform(t: &Isometry3<f64>) -> rerun::Transform3D {
     )
 }
 
-fn body_path(model: &G1Model, body: usize) -> String {
+pub(crate) fn body_path(model: &G1Model, body: usize) -> String {
     format!("world/g1/{}", model.bodies[body].name)
 }
 
@@ -181,7 +181,7 @@ pub fn send_blueprint(rec: &rerun::RecordingStream) -> Result<()> {
 }
 
 /// Joint angles in ExBody2 order → angles per model joint.
-fn model_q(model: &G1Model, q: &[f64]) -> Vec<f64> {
+pub(crate) fn model_q(model: &G1Model, q: &[f64]) -> Vec<f64> {
     let mut out = vec![0.0; model.joints.len()];
     for (i, name) in EXBODY2_JOINTS.iter().enumerate() {
         if let (Some(j), Some(v)) = (model.joint_index(name), q.get(i)) {
@@ -191,7 +191,7 @@ fn model_q(model: &G1Model, q: &[f64]) -> Vec<f64> {
     out
 }
 
-fn iso(pos: [f64; 3], quat_wxyz: [f64; 4]) -> Isometry3<f64> {
+pub(crate) fn iso(pos: [f64; 3], quat_wxyz: [f64; 4]) -> Isometry3<f64> {
     Isometry3::from_parts(
         Translation3::new(pos[0], pos[1], pos[2]),
         UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(quat_wxyz[0], quat_wxyz[1], quat_wxyz[2], quat_wxyz[3])),
