@@ -198,6 +198,9 @@ def _fmt_float(v: float) -> str:
 #   ("barr", n)         [bool; n]
 #   ("svec",)           Vec<String>
 #   ("command",)        ControlCommand
+#   ("struct", cls)     a nested message struct (its own FIELDS)
+#   ("opt_u64",), ("opt_struct", cls)   Options of the above
+# A class may name DEFAULTS (field -> factory) for fields added later with a serde default.
 
 
 @dataclass(kw_only=True)
@@ -257,18 +260,44 @@ CONTROL_OPS: tuple[str, ...] = (
     "select_source",
     "select_policy",
     "shutdown",
+    "start_recording",
+    "stop_recording",
+    "seek",
+    "set_speed",
 )
 """Every ``op`` of ``ControlCommand`` (Rust variant names in snake_case)."""
 
 CONTROL_OPS_WITH_NAME: frozenset[str] = frozenset({"select_source", "select_policy"})
 
+MAX_REPLAY_SPEED = 16.0
+"""Fastest replay speed a viewer may ask for (``set_speed``)."""
+
 
 @dataclass
 class ControlCommand:
-    """What a control request asks for: ``op`` and, for ``select_*``, ``name``."""
+    """What a control request asks for: ``op`` and, for ``select_*``, ``name``; ``tick`` for
+    ``seek``, ``factor`` for ``set_speed``."""
 
     op: str
     name: str | None = None
+    tick: int | None = None
+    factor: float | None = None
+
+    @classmethod
+    def start_recording(cls) -> "ControlCommand":
+        return cls("start_recording")
+
+    @classmethod
+    def stop_recording(cls) -> "ControlCommand":
+        return cls("stop_recording")
+
+    @classmethod
+    def seek(cls, tick: int) -> "ControlCommand":
+        return cls("seek", tick=tick)
+
+    @classmethod
+    def set_speed(cls, factor: float) -> "ControlCommand":
+        return cls("set_speed", factor=factor)
 
     @classmethod
     def resume(cls) -> "ControlCommand":
@@ -358,6 +387,25 @@ class TwinState:
 
 
 @dataclass(kw_only=True)
+class ReplayStatus:
+    """Where a replay stands (``SessionInfo.replay``)."""
+
+    FIELDS: ClassVar[tuple] = (
+        ("tick", ("u64",)),
+        ("first_tick", ("u64",)),
+        ("total_ticks", ("u64",)),
+        ("speed", ("f64",)),
+        ("paused", ("bool",)),
+    )
+
+    tick: int
+    first_tick: int
+    total_ticks: int
+    speed: float
+    paused: bool
+
+
+@dataclass(kw_only=True)
 class SessionInfo:
     """Session metadata (server -> viewer), on change, at 1 Hz and on query."""
 
@@ -376,7 +424,11 @@ class SessionInfo:
         ("physics_hz", ("f64",)),
         ("recording_path", ("opt_str",)),
         ("viewer_url", ("opt_str",)),
+        ("clip_from_tick", ("opt_u64",)),
+        ("clips", ("svec",)),
+        ("replay", ("opt_struct", ReplayStatus)),
     )
+    DEFAULTS: ClassVar[dict] = {"clips": list}
 
     session_id: str
     started_unix_secs: float
@@ -391,6 +443,9 @@ class SessionInfo:
     physics_hz: float
     recording_path: str | None = None
     viewer_url: str | None = None
+    clip_from_tick: int | None = None
+    clips: list[str] = field(default_factory=list)
+    replay: ReplayStatus | None = None
 
 
 MESSAGE_TYPES: tuple[type, ...] = (MotionFrame, VelocityCommand, Control, TwinState, SessionInfo)
@@ -449,6 +504,11 @@ def _validate_velocity_command(v: VelocityCommand) -> None:
 def _validate_control(c: Control) -> None:
     if c.command.op == "select_source" and not c.command.name:
         raise SchemaError.invalid("command.name", "empty source")
+    if c.command.op == "set_speed":
+        f = c.command.factor
+        if not (math.isfinite(f) and 0.0 < f <= MAX_REPLAY_SPEED):
+            raise SchemaError.invalid(
+                "command.factor", f"speed factor {_fmt_float(f)} is not in (0, {_fmt_float(MAX_REPLAY_SPEED)}]")
 
 
 def _validate_twin_state(t: TwinState) -> None:
@@ -467,6 +527,8 @@ def _validate_session_info(s: SessionInfo) -> None:
     if len(s.joint_names) != ACTION_DIM:
         raise SchemaError.wrong_length("joint_names", ACTION_DIM, len(s.joint_names))
     check_values("rates", [s.control_hz, s.physics_hz])
+    if s.replay is not None:
+        check_values("replay.speed", [s.replay.speed])
 
 
 _VALIDATORS = {
@@ -540,10 +602,18 @@ def _enc_command(name: str, v: Any) -> dict[str, Any]:
         raise TypeError(f"`{name}`: expected a ControlCommand, got {type(v).__name__}")
     if v.op not in CONTROL_OPS:
         raise ValueError(f"`{name}.op`: unknown op {v.op!r} (expected one of {CONTROL_OPS})")
+    if v.op not in CONTROL_OPS_WITH_NAME and v.name is not None:
+        raise ValueError(f"`{name}`: op `{v.op}` takes no name")
+    if v.op != "seek" and v.tick is not None:
+        raise ValueError(f"`{name}`: op `{v.op}` takes no tick")
+    if v.op != "set_speed" and v.factor is not None:
+        raise ValueError(f"`{name}`: op `{v.op}` takes no factor")
     if v.op in CONTROL_OPS_WITH_NAME:
         return {"op": v.op, "name": _enc_str(f"{name}.name", v.name)}
-    if v.name is not None:
-        raise ValueError(f"`{name}`: op `{v.op}` takes no name")
+    if v.op == "seek":
+        return {"op": v.op, "tick": _enc_uint(f"{name}.tick", v.tick, U64_MAX)}
+    if v.op == "set_speed":
+        return {"op": v.op, "factor": _enc_float(f"{name}.factor", v.factor)}
     return {"op": v.op}
 
 
@@ -572,6 +642,10 @@ def _enc_field(name: str, spec: tuple, v: Any) -> Any:
         return [_enc_str(f"{name}[{i}]", x) for i, x in enumerate(v)]
     if t == "command":
         return _enc_command(name, v)
+    if t == "struct":
+        if not isinstance(v, spec[1]):
+            raise TypeError(f"`{name}`: expected a {spec[1].__name__}, got {type(v).__name__}")
+        return {n: _enc_field(f"{name}.{n}", sp, getattr(v, n)) for n, sp in spec[1].FIELDS}
     raise AssertionError(f"unknown field spec {spec}")
 
 
@@ -691,6 +765,14 @@ def _dec_command(path: str, v: Any) -> ControlCommand:
         if "name" not in v:
             raise _Malformed(f"`{path}`: missing field `name`")
         return ControlCommand(op, _dec_str(f"{path}.name", v["name"]))
+    if op == "seek":
+        if "tick" not in v:
+            raise _Malformed(f"`{path}`: missing field `tick`")
+        return ControlCommand(op, tick=_dec_uint(f"{path}.tick", v["tick"], U64_MAX, "u64"))
+    if op == "set_speed":
+        if "factor" not in v:
+            raise _Malformed(f"`{path}`: missing field `factor`")
+        return ControlCommand(op, factor=_dec_float(f"{path}.factor", v["factor"]))
     # Unit variants ignore any other entries, as serde does.
     return ControlCommand(op)
 
@@ -731,7 +813,25 @@ def _dec_field(name: str, spec: tuple, v: Any) -> Any:
         return [_dec_str(f"{name}[{i}]", x) for i, x in enumerate(_dec_array(name, v))]
     if t == "command":
         return _dec_command(name, v)
+    if t == "struct":
+        return _dec_struct(name, spec[1], v)
     raise AssertionError(f"unknown field spec {spec}")
+
+
+def _dec_struct(path: str, cls: type, v: Any) -> Any:
+    v = _untag(v)
+    if not isinstance(v, dict):
+        raise _invalid_type(path, v, f"struct {cls.__name__}")
+    _check_keys(path, v)
+    kwargs = {}
+    for name, spec in cls.FIELDS:
+        if name not in v:
+            if spec[0].startswith("opt_"):
+                kwargs[name] = None
+                continue
+            raise _Malformed(f"`{path}`: missing field `{name}`")
+        kwargs[name] = _dec_field(f"{path}.{name}", spec, v[name])
+    return cls(**kwargs)
 
 
 def _check_keys(path: str, body: dict) -> None:
@@ -752,10 +852,14 @@ def from_body(cls: type, body: Any) -> Any:
             raise _invalid_type("body", body, f"struct {cls.__name__}")
         _check_keys("body", body)
         kwargs = {}
+        defaults = getattr(cls, "DEFAULTS", {})
         for name, spec in cls.FIELDS:
             if name not in body:
                 if spec[0].startswith("opt_"):
                     kwargs[name] = None
+                    continue
+                if name in defaults:  # a field added later, with a serde default
+                    kwargs[name] = defaults[name]()
                     continue
                 raise _Malformed(f"missing field `{name}`")
             kwargs[name] = _dec_field(name, spec, body[name])
@@ -923,6 +1027,10 @@ def sample_controls() -> list[Control]:
         ControlCommand.select_source("builtin"),
         ControlCommand.select_policy("reference_pd"),
         ControlCommand.shutdown(),
+        ControlCommand.start_recording(),
+        ControlCommand.stop_recording(),
+        ControlCommand.seek(321),
+        ControlCommand.set_speed(2.5),
     ]
     return [Control(sender="viewer-1", seq=i, command=c) for i, c in enumerate(commands)]
 
@@ -965,11 +1073,14 @@ def sample_session_info() -> SessionInfo:
         physics_hz=500.0,
         recording_path="recordings/20261212-154600-abcd.rrd",
         viewer_url=None,
+        clip_from_tick=200,
+        clips=["recordings/20261212-154600-abcd-clip1.exrec"],
+        replay=ReplayStatus(tick=450, first_tick=100, total_ticks=600, speed=0.5, paused=True),
     )
 
 
 def sample_messages() -> list[Any]:
-    """One of every message (all six controls), in the Rust ``samples::all_encoded`` order."""
+    """One of every message (all ten controls), in the Rust ``samples::all_encoded`` order."""
     return [
         sample_motion_frame(),
         sample_velocity_command(),

@@ -377,6 +377,42 @@ def test_control_validation():
         M.encode(M.Control(sender="v", seq=0, command=M.ControlCommand("pause", "x")))
 
 
+
+def _ctl(command) -> bytes:
+    return M.encode(M.Control(sender="v", seq=0, command=command))
+
+
+def test_recording_and_replay_controls():
+    """The same rules as `set_speed_is_checked` in server/schema/src/tests.rs."""
+    assert cbor2.loads(_ctl(M.ControlCommand.seek(7)))[2]["command"] == {"op": "seek", "tick": 7}
+    assert cbor2.loads(_ctl(M.ControlCommand.set_speed(2)))[2]["command"] == {"op": "set_speed", "factor": 2.0}
+    assert cbor2.loads(_ctl(M.ControlCommand.start_recording()))[2]["command"] == {"op": "start_recording"}
+    for ok in (0.01, 1.0, 2.5, M.MAX_REPLAY_SPEED):
+        assert M.decode(_ctl(M.ControlCommand.set_speed(ok))).command.factor == ok
+    for bad in (0.0, -1.0, M.MAX_REPLAY_SPEED + 0.001, math.nan, math.inf):
+        err = expect(_ctl(M.ControlCommand.set_speed(bad)), "invalid", field="command.factor")
+        assert M._fmt_float(bad) in str(err), str(err)
+    seek = _ctl(M.ControlCommand.seek(7))
+    expect(reencode(seek, lambda b: b["command"].pop("tick")), "malformed")
+    expect(reencode(seek, lambda b: b["command"].update(tick=-3)), "malformed")
+    expect(reencode(seek, lambda b: b["command"].update(tick=1.5)), "malformed")
+    with pytest.raises(ValueError):
+        _ctl(M.ControlCommand("pause", tick=3))
+    with pytest.raises(ValueError):
+        _ctl(M.ControlCommand.seek(-1))
+
+
+def test_session_info_from_an_older_build_still_decodes():
+    old = reencode(M.encode(M.sample_session_info()),
+                   lambda b: [b.pop(k) for k in ("clip_from_tick", "clips", "replay")])
+    s = M.decode(old, M.SessionInfo)
+    assert (s.clip_from_tick, s.clips, s.replay) == (None, [], None)
+    bad = M.sample_session_info()
+    bad.replay.speed = math.nan
+    expect(M.encode(bad), "bad_value", field="replay.speed")
+    expect(reencode(M.encode(M.sample_session_info()), lambda b: b["replay"].pop("tick")), "malformed")
+
+
 # ---------------------------------------------------------------- keys
 
 

@@ -19,9 +19,9 @@ pub mod viewer_to_server;
 use serde::{Serialize, de::DeserializeOwned};
 
 pub use joints::{ACTION_DIM, EXBODY2_JOINTS, G1_JOINTS_29, KEY_BODIES, NUM_KEY_BODIES};
-pub use server_to_viewer::{SessionInfo, TwinState};
+pub use server_to_viewer::{ReplayStatus, SessionInfo, TwinState};
 pub use source_to_server::{MotionFrame, VelocityCommand};
-pub use viewer_to_server::{Control, ControlCommand};
+pub use viewer_to_server::{Control, ControlCommand, MAX_REPLAY_SPEED};
 
 /// The schema version written by this build. Decoders refuse any other.
 pub const SCHEMA_VERSION: u16 = 1;

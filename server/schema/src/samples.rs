@@ -36,6 +36,10 @@ pub fn controls() -> Vec<Control> {
         ControlCommand::SelectSource { name: "builtin".into() },
         ControlCommand::SelectPolicy { name: "reference_pd".into() },
         ControlCommand::Shutdown,
+        ControlCommand::StartRecording,
+        ControlCommand::StopRecording,
+        ControlCommand::Seek { tick: 321 },
+        ControlCommand::SetSpeed { factor: 2.5 },
     ]
     .into_iter()
     .enumerate()
@@ -81,6 +85,9 @@ pub fn session_info() -> SessionInfo {
         physics_hz: 500.0,
         recording_path: Some("recordings/20261212-154600-abcd.rrd".into()),
         viewer_url: None,
+        clip_from_tick: Some(200),
+        clips: vec!["recordings/20261212-154600-abcd-clip1.exrec".into()],
+        replay: Some(crate::ReplayStatus { tick: 450, first_tick: 100, total_ticks: 600, speed: 0.5, paused: true }),
     }
 }
 

@@ -67,6 +67,30 @@ pub struct SessionInfo {
     pub physics_hz: f64,
     pub recording_path: Option<String>,
     pub viewer_url: Option<String>,
+    /// Live session: a clip is being recorded since this tick (`start_recording`).
+    #[serde(default)]
+    pub clip_from_tick: Option<u64>,
+    /// Live session: clip files written so far (`stop_recording`), oldest first.
+    #[serde(default)]
+    pub clips: Vec<String>,
+    /// Set when the server is a replay (`exbody replay --publish`).
+    #[serde(default)]
+    pub replay: Option<ReplayStatus>,
+}
+
+/// Where a replay stands (`SessionInfo.replay`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReplayStatus {
+    /// The tick of the state shown last.
+    pub tick: u64,
+    /// First tick a viewer can seek to (a clip's start; 0 for a whole recording).
+    pub first_tick: u64,
+    /// Ticks in the recording (the last one is `total_ticks - 1`).
+    pub total_ticks: u64,
+    /// Times real time.
+    pub speed: f64,
+    /// Playback paused (by a viewer, or held at the end).
+    pub paused: bool,
 }
 
 impl Message for SessionInfo {
@@ -80,6 +104,10 @@ impl Message for SessionInfo {
                 got: self.joint_names.len(),
             });
         }
-        check_values("rates", &[self.control_hz, self.physics_hz], None)
+        check_values("rates", &[self.control_hz, self.physics_hz], None)?;
+        if let Some(r) = &self.replay {
+            check_values("replay.speed", &[r.speed], None)?;
+        }
+        Ok(())
     }
 }

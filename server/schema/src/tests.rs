@@ -134,3 +134,47 @@ fn keys_parse_their_source() {
     assert_eq!(k.source_of("exbody/motion/a/b"), None);
     assert_eq!(k.source_of("other/motion/cam0"), None);
 }
+
+fn control(command: ControlCommand) -> Vec<u8> {
+    encode(&Control { sender: "v".into(), seq: 0, command })
+}
+
+#[test]
+fn set_speed_is_checked() {
+    for ok in [0.01, 1.0, 2.5, MAX_REPLAY_SPEED] {
+        assert!(decode::<Control>(&control(ControlCommand::SetSpeed { factor: ok })).is_ok(), "{ok}");
+    }
+    for bad in [0.0, -1.0, MAX_REPLAY_SPEED + 0.001, f64::NAN, f64::INFINITY] {
+        match decode::<Control>(&control(ControlCommand::SetSpeed { factor: bad })) {
+            Err(SchemaError::Invalid { field: "command.factor", reason }) => {
+                assert!(reason.contains(&bad.to_string()), "{reason}");
+            }
+            other => panic!("factor {bad}: {other:?}"),
+        }
+    }
+    // A seek names its tick; a missing or negative tick is malformed.
+    let seek = control(ControlCommand::Seek { tick: 7 });
+    assert!(matches!(decode::<Control>(&seek).map(|c| c.command), Ok(ControlCommand::Seek { tick: 7 })));
+    let no_tick = reencode_body(&seek, |b| {
+        set_field(b, "command", ciborium::Value::Map(vec![("op".into(), "seek".into())]));
+    });
+    assert!(matches!(decode::<Control>(&no_tick), Err(SchemaError::Malformed { .. })));
+    let negative = reencode_body(&seek, |b| {
+        set_field(b, "command", ciborium::Value::Map(vec![("op".into(), "seek".into()), ("tick".into(), (-3).into())]));
+    });
+    assert!(matches!(decode::<Control>(&negative), Err(SchemaError::Malformed { .. })));
+}
+
+#[test]
+fn session_info_without_the_recording_and_replay_fields_still_decodes() {
+    // A message from a build before clips and replay scrubbing.
+    let old = reencode_body(&encode(&samples::session_info()), |b| {
+        let map = b.as_map_mut().expect("map");
+        map.retain(|(k, _)| !matches!(k.as_text(), Some("clip_from_tick" | "clips" | "replay")));
+    });
+    let s = decode::<SessionInfo>(&old).expect("old session info");
+    assert_eq!((s.clip_from_tick, s.clips.len(), s.replay), (None, 0, None));
+    let mut bad = samples::session_info();
+    bad.replay.as_mut().expect("replay").speed = f64::NAN;
+    assert!(matches!(decode::<SessionInfo>(&encode(&bad)), Err(SchemaError::BadValue { field: "replay.speed", .. })));
+}

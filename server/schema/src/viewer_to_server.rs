@@ -31,7 +31,20 @@ pub enum ControlCommand {
     SelectPolicy { name: String },
     /// Stop the session (the server shuts down cleanly).
     Shutdown,
+    /// Live session: start a clip at this tick (the session's full recording runs anyway).
+    StartRecording,
+    /// Live session: end the clip before this tick and write it to
+    /// `<recordings>/<session>-clip<N>.exrec`.
+    StopRecording,
+    /// Replay: show the state at this tick (clamped to the recording; forward by stepping,
+    /// backward by replaying from the start: the states stay exact).
+    Seek { tick: u64 },
+    /// Replay: play at this many times real time, in (0, [`MAX_REPLAY_SPEED`]].
+    SetSpeed { factor: f64 },
 }
+
+/// Fastest replay speed a viewer may ask for (`set_speed`).
+pub const MAX_REPLAY_SPEED: f64 = 16.0;
 
 impl Message for Control {
     const KIND: &'static str = "control";
@@ -40,6 +53,12 @@ impl Message for Control {
         match &self.command {
             ControlCommand::SelectSource { name } if name.is_empty() => {
                 Err(SchemaError::Invalid { field: "command.name", reason: "empty source".into() })
+            }
+            ControlCommand::SetSpeed { factor } if !(factor.is_finite() && *factor > 0.0 && *factor <= MAX_REPLAY_SPEED) => {
+                Err(SchemaError::Invalid {
+                    field: "command.factor",
+                    reason: format!("speed factor {factor} is not in (0, {MAX_REPLAY_SPEED}]"),
+                })
             }
             _ => Ok(()),
         }
