@@ -24,8 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from web_harness import (  # noqa: E402
     ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, button_enabled, choose, click_button, exbody_bin,
-    free_port, hud, labelled_input, scene_crop, wait_hud, wait_until, zenoh_session,
+    free_port, hud, labelled_input, scene_crop, type_number, wait_hud, wait_until, zenoh_session,
 )
+import exrec  # noqa: E402
 
 from web.exbody_viser import hud as hudmod  # noqa: E402
 from web.exbody_viser.app import FOOT_MARKERS, GHOST_RGB, TWIN_RGB  # noqa: E402
@@ -112,6 +113,23 @@ def test_hud_says_what_the_state_says():
     evil = M.replace(st, source="<img src=x onerror=alert(1)>")
     html = hudmod.to_html(hudmod.rows(_snap(evil, info)))
     assert "<img" not in html and "&lt;img" in html
+
+
+def test_hud_shows_clip_recording_live_and_the_position_in_a_replay():
+    st = M.sample_twin_state()
+    live_info = M.replace(M.sample_session_info(), replay=None, clip_from_tick=None, clips=[])
+    rows = {r.key: r for r in hudmod.rows(_snap(st, live_info))}
+    assert rows["rec"].value == "off" and "replay" not in rows
+    rec = M.replace(live_info, clip_from_tick=150, clips=["/x/recordings/s-clip1.exrec"])
+    rows = {r.key: r for r in hudmod.rows(_snap(st, rec))}
+    assert rows["rec"].value == "REC since tick 150 (3.0 s); last clip s-clip1.exrec" and rows["rec"].level == "bad"
+    done = M.replace(rec, clip_from_tick=None)
+    assert {r.key: r.value for r in hudmod.rows(_snap(st, done))}["rec"] == "off; last clip s-clip1.exrec (1 written)"
+    replay = M.sample_session_info()  # replay: tick 450 of 100..599 at 0.5x, paused
+    rows = {r.key: r for r in hudmod.rows(_snap(st, replay))}
+    assert "rec" not in rows
+    # The position is the newest state's tick (1234 in the sample state), not the 1 Hz info's.
+    assert rows["replay"].value == "tick 1234 of 100-599 (24.68 s / 11.98 s), 0.5x, paused"
 
 
 class _FakeSession:
@@ -315,6 +333,43 @@ def test_pause_resume_and_policy_override_across_pages(live):
                    "the policy dropdown shows the server's choice")
 
 
+def test_clip_recorded_from_one_page_is_shown_on_the_other_and_replays(live):
+    a, b = live.pages
+    sender_a = hud(a, "sender")
+    for d in (a, b):
+        wait_hud(d, "rec", lambda v: v == "off", 15, "no clip recording yet")
+    assert not button_enabled(b, "Stop recording")
+    click_button(a, "Start recording")
+    ctl = live.watch.wait_control(lambda c: c.command.op == "start_recording", 10, "start_recording from page A")
+    assert ctl.sender == sender_a
+    since = wait_hud(b, "rec", lambda v: v.startswith("REC since tick"), 15, "page B shows the clip recording")
+    start_tick = int(since.split()[3])
+    wait_until(lambda: button_enabled(b, "Stop recording") and not button_enabled(b, "Start recording"), 10,
+               "page B offers Stop recording, not Start")
+    live.watch.wait_state(lambda s: s.tick > start_tick + 100, 15, "2 s of clip")
+    click_button(a, "Stop recording")
+    live.watch.wait_control(lambda c: c.command.op == "stop_recording" and c.sender == sender_a, 10,
+                            "stop_recording from page A")
+    after_stop = live.watch.latest().tick
+    for d in (a, b):
+        wait_hud(d, "rec", lambda v: v.startswith("off; last clip") and v.endswith("-clip1.exrec (1 written)"), 20,
+                 "the clip written, on both pages")
+    clips = list((live.tmp / "recordings").glob("*-clip1.exrec"))
+    assert len(clips) == 1, clips
+    info = subprocess.run([str(exbody_bin()), "recordings", "inspect", str(clips[0])], capture_output=True,
+                          text=True, timeout=60)
+    assert info.returncode == 0, info.stderr
+    line = next(l for l in info.stdout.splitlines() if l.startswith("clip        :"))
+    frm, to = (int(x) for x in line.split("[", 1)[1].split(")", 1)[0].split(","))
+    assert frm == start_tick and start_tick + 100 < to <= after_stop + 50, (line, start_tick, after_stop)
+    recorded = exrec.read(clips[0])
+    assert recorded.header["clip_from_tick"] == start_tick and len(recorded.ticks) == to
+    # The clip replays exactly: ticks before its start unseen, then the clip.
+    out = subprocess.run([str(exbody_bin()), "replay", "--fast", str(clips[0])], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0 and "bit-identical" in out.stdout, out.stdout + out.stderr
+
+
 def test_refused_payloads_are_counted_and_shown(live):
     a, b = live.pages
     before = int(hud(b, "refused").split()[0])
@@ -356,3 +411,58 @@ def test_viewer_waits_for_a_restarted_server(live):
     wait_hud(b, "run", lambda v: v == "paused", 10, "page B shows paused")
     assert live.viewer.proc.poll() is None, _logs(live)
 
+
+
+def test_replay_is_scrubbed_from_a_page_and_shows_the_recorded_states(live):
+    """The server becomes a replay of the committed sample (`exbody replay --publish --hold` on
+    the same endpoint, started paused): the pages switch to the replay controls; seeks typed on page A (back,
+    then forward) show the recorded state at each tick, bit for bit, on the bus and page B."""
+    a, b = live.pages
+    live.server2.stop()
+    for d in (a, b):
+        wait_hud(d, "server", lambda v: "waiting for server" in v, 15, "the live server gone")
+    sample = REPO / "recordings" / "samples" / "demo.exrec"
+    recorded = exrec.read(sample)
+    live.replay = Proc("exbody replay", [str(exbody_bin()), "replay", str(sample), "--publish", "--hold", "--paused",
+                                         "--listen", f"tcp/127.0.0.1:{live.zport}", "--prefix", live.prefix])
+    live.procs.append(live.replay)
+    for d in (a, b):
+        wait_hud(d, "replay", lambda v: v.startswith("tick "), 30, "the page shows the replay")
+        wait_until(lambda: not button_enabled(d, "Start recording") and labelled_input(d, "Source")
+                   .get_attribute("disabled") is not None, 10, "no session controls in a replay")
+    for d in (a, b):
+        wait_hud(d, "replay", lambda v: v.startswith("tick 0 of 0-") and v.endswith("paused"), 15,
+                 "the replay paused at its first tick (--paused)")
+    click_button(b, "Play")
+    live.watch.wait_control(lambda c: c.command.op == "resume", 10, "play (resume) from page B")
+    live.watch.wait_state(lambda s: s.tick > 60, 15, "the replay playing")
+    click_button(a, "Pause replay")
+    live.watch.wait_control(lambda c: c.command.op == "pause", 10, "pause from page A")
+    wait_hud(b, "replay", lambda v: v.endswith("paused"), 15, "page B shows the replay paused")
+    paused_at = live.watch.wait_state(lambda s: True, 5, "a replay state").tick
+    back = max(1, paused_at // 2)
+    forward = min(len(recorded.ticks) - 1, back + 237)
+    assert back < paused_at and forward > back
+    for target in (back, forward):
+        type_number(a, "Seek to tick", target)
+        click_button(a, "Seek")
+        live.watch.wait_control(lambda c: c.command.op == "seek" and c.command.tick == target, 10,
+                                f"seek {target} from page A")
+        st = live.watch.wait_state(lambda s: s.tick == target, 30, f"the replay's state at tick {target}")
+        assert M.encode(st) == M.encode(recorded.state(target)), f"state at tick {target} differs from the recording"
+        for d in (a, b):
+            wait_hud(d, "replay", lambda v: v.startswith(f"tick {target} of 0-") and v.endswith("paused"), 15,
+                     f"the page at tick {target}")
+        replies = list(live.session.get(live.keys.session_info(), timeout=5.0))
+        info = M.decode(bytes(replies[0].ok.payload.to_bytes()), M.SessionInfo)
+        assert info.replay.tick == target and info.replay.paused and info.replay.total_ticks == len(recorded.ticks)
+        assert info.replay.first_tick == 0
+    # Speed and play from page B: the replay runs on from the last seek, 4x faster.
+    choose(b, "Speed", "4x")
+    live.watch.wait_control(lambda c: c.command.op == "set_speed" and c.command.factor == 4.0, 10, "4x from page B")
+    click_button(b, "Play")
+    live.watch.wait_state(lambda s: s.tick > forward + 20, 15, "the replay playing on")
+    wait_hud(a, "replay", lambda v: "4x, playing" in v, 15, "page A shows 4x, playing")
+    st = live.watch.wait_state(lambda s: s.tick > forward + 20, 5, "a later state")
+    assert M.encode(st) == M.encode(recorded.state(st.tick))
+    assert live.viewer.proc.poll() is None, _logs(live)

@@ -238,6 +238,24 @@ def click_button(driver, text: str, timeout: float = 20.0) -> None:
     wait_until(click, timeout, f"an enabled `{text}` button", period=0.25)
 
 
+def type_number(driver, label: str, value: int, timeout: float = 20.0) -> None:
+    """Types ``value`` into the viser number input labelled ``label``, as a user does."""
+    from selenium.webdriver.common.keys import Keys
+
+    def put():
+        inp = labelled_input(driver, label)
+        if inp.get_attribute("disabled") is not None:
+            return False
+        inp.click()
+        inp.send_keys(Keys.CONTROL, "a")
+        inp.send_keys(Keys.BACKSPACE)
+        inp.send_keys(str(value))
+        inp.send_keys(Keys.TAB)
+        return inp.get_attribute("value") == str(value)
+
+    wait_until(put, timeout, f"`{value}` typed into `{label}`", period=0.5)
+
+
 def button_enabled(driver, text: str) -> bool:
     from selenium.webdriver.common.by import By
 

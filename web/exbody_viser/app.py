@@ -7,9 +7,11 @@ reference root), foot contact discs (green in contact), the base velocity arrow,
 grid, and a "waiting for server" label while no state arrives.
 
 GUI (per browser tab, built in ``on_client_connect``): the HUD, the source and policy
-dropdowns, pause / resume / reset, and a camera reset. Every control is a ``Control``
-message to the server, sent with this tab's own sender id; what the GUI shows always comes
-back from the server's state, so all tabs agree.
+dropdowns, pause / resume / reset, and a camera reset. A live session also gets start / stop
+recording (a clip of the session, written by the server); a replay (``exbody replay
+--publish``) gets a tick slider, seek-to-tick, play / pause and speed instead. Every control
+is a ``Control`` message to the server, sent with this tab's own sender id; what the GUI
+shows always comes back from the server's state, so all tabs agree.
 
 The draw loop runs at ``rate_hz`` and draws only the newest state (older ones were already
 replaced in the bus slot): a slow browser or a burst never builds a queue.
@@ -47,6 +49,9 @@ HUD_PERIOD_S = 0.2
 PENDING_S = 2.0
 NO_OPTION = "(no server)"
 AUTO_POLICY = "auto"
+SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "8x", "16x")
+# Slider drags are sent as seeks at most this often (the newest position wins).
+SEEK_PERIOD_S = 0.3
 
 
 @dataclass
@@ -80,6 +85,11 @@ class ClientPanel:
         self._lock = threading.Lock()
         self._pending_source: tuple[str, float] | None = None
         self._pending_policy: tuple[str, float] | None = None
+        self._pending_speed: tuple[str, float] | None = None
+        # Slider: the position asked for, when it was asked, whether it was sent.
+        self._slider_target: tuple[int, float, bool] | None = None
+        self._last_seek_sent = 0.0
+        self._replay_mode: bool | None = None
         self._last_html = ""
         gui = client.gui
         gui.set_panel_label("exbody")
@@ -93,6 +103,22 @@ class ClientPanel:
             self.pause = gui.add_button("Pause", disabled=True, hint="Hold the twin (pause)")
             self.resume = gui.add_button("Resume", disabled=True, hint="Step the twin again (resume)")
             self.reset = gui.add_button("Reset", disabled=True, hint="Twin back to its default pose (reset)")
+        self.rec_folder = gui.add_folder("Recording")
+        with self.rec_folder:
+            self.rec_start = gui.add_button("Start recording", disabled=True,
+                                            hint="Start a clip of the session (start_recording); every viewer sees it")
+            self.rec_stop = gui.add_button("Stop recording", disabled=True,
+                                           hint="End the clip: the server writes <session>-clipN.exrec (stop_recording)")
+        self.replay_folder = gui.add_folder("Replay", visible=False)
+        with self.replay_folder:
+            self.slider = gui.add_slider("Tick", min=0, max=1, step=1, initial_value=0, disabled=True,
+                                         hint="The replay's tick: drag to seek (seek)")
+            self.seek_to = gui.add_number("Seek to tick", 0, min=0, step=1, hint="A tick to show (seek)")
+            self.seek_button = gui.add_button("Seek", disabled=True, hint="Show the state at that tick (seek)")
+            self.play = gui.add_button("Play", disabled=True, hint="Play the replay (resume)")
+            self.pause_replay = gui.add_button("Pause replay", disabled=True, hint="Hold the replay (pause)")
+            self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x", disabled=True,
+                                          hint="Times real time (set_speed)")
         with gui.add_folder("View"):
             self.legend = gui.add_markdown(
                 "Orange: twin. Blue ghost: reference. Discs: foot contact. Arrow: base velocity.")
@@ -103,6 +129,13 @@ class ClientPanel:
         self.pause.on_click(lambda e: self._send(e, M.ControlCommand.pause()))
         self.resume.on_click(lambda e: self._send(e, M.ControlCommand.resume()))
         self.reset.on_click(lambda e: self._send(e, M.ControlCommand.reset()))
+        self.rec_start.on_click(lambda e: self._send(e, M.ControlCommand.start_recording()))
+        self.rec_stop.on_click(lambda e: self._send(e, M.ControlCommand.stop_recording()))
+        self.play.on_click(lambda e: self._send(e, M.ControlCommand.resume()))
+        self.pause_replay.on_click(lambda e: self._send(e, M.ControlCommand.pause()))
+        self.seek_button.on_click(self._on_seek_button)
+        self.slider.on_update(self._on_slider)
+        self.speed.on_update(self._on_speed)
         self.reset_camera.on_click(lambda _e: self.app.place_camera(self.client))
 
     # -- user actions (viser's thread pool) -------------------------------------------------
@@ -130,6 +163,61 @@ class ClientPanel:
         with self._lock:
             self._pending_policy = (name, time.monotonic())
         self._send(event, M.ControlCommand.select_policy("" if name == AUTO_POLICY else name))
+
+    def _on_seek_button(self, event) -> None:
+        try:
+            tick = max(0, int(round(float(self.seek_to.value))))
+        except (TypeError, ValueError):
+            return
+        with self._lock:
+            self._slider_target = (tick, time.monotonic(), True)
+        self._send(event, M.ControlCommand.seek(tick))
+
+    def _on_slider(self, event) -> None:
+        if event.client is None:
+            return
+        with self._lock:
+            # Sent from refresh(), at most every SEEK_PERIOD_S: a drag is many updates.
+            self._slider_target = (int(self.slider.value), time.monotonic(), False)
+
+    def _on_speed(self, event) -> None:
+        value = self.speed.value
+        if event.client is None or value not in SPEEDS:
+            return
+        with self._lock:
+            self._pending_speed = (value, time.monotonic())
+        self._send(event, M.ControlCommand.set_speed(float(value[:-1])))
+
+    def _refresh_replay(self, snap: Snapshot, live: bool, now: float) -> None:
+        info, st = snap.info, snap.state
+        r = info.replay
+        tick = st.tick if st is not None else r.tick
+        lo, hi = int(r.first_tick), max(int(r.total_ticks) - 1, int(r.first_tick) + 1)
+        if (self.slider.min, self.slider.max) != (lo, hi):
+            self.slider.min, self.slider.max = lo, hi
+        target = self._slider_target
+        if target is not None and not target[2] and now - self._last_seek_sent >= SEEK_PERIOD_S:
+            self._last_seek_sent = now
+            self._slider_target = target = (target[0], now, True)
+            try:
+                self.app.bus.send_control(self.sender, M.ControlCommand.seek(target[0]))
+            except Exception as e:  # noqa: BLE001
+                log.warning("seek from %s not sent: %s", self.sender, e)
+        if target is not None and target[2] and (tick == target[0] or now - target[1] > PENDING_S):
+            self._slider_target = target = None
+        if target is None and self.slider.value != min(max(tick, lo), hi):
+            self.slider.value = min(max(tick, lo), hi)
+        self.slider.disabled = not live
+        self.seek_button.disabled = not live
+        self.play.disabled = not live or not r.paused
+        self.pause_replay.disabled = not live or r.paused
+        speed = f"{r.speed:g}x"
+        ps = self._pending_speed
+        if ps and (ps[0] == speed or now - ps[1] > PENDING_S):
+            self._pending_speed = ps = None
+        if ps is None and speed in SPEEDS and self.speed.value != speed:
+            self.speed.value = speed
+        self.speed.disabled = not live
 
     # -- refresh from the server's state (the app's loop) ----------------------------------
 
@@ -164,11 +252,23 @@ class ClientPanel:
                     self._pending_policy = pp = None
                 if pp is None:
                     self._set_options(self.policy, (AUTO_POLICY, *controllers), st.controller)
-            self.source.disabled = not live
-            self.policy.disabled = not live
-            self.pause.disabled = not live or bool(st and st.paused)
-            self.resume.disabled = not live or not bool(st and st.paused)
-            self.reset.disabled = not live
+            replay = hud.is_replay(snap)
+            if replay != self._replay_mode:
+                self._replay_mode = replay
+                self.rec_folder.visible = not replay
+                self.replay_folder.visible = replay
+            # A replay plays recorded inputs: the session controls do not apply to it.
+            session_live = live and not replay
+            self.source.disabled = not session_live
+            self.policy.disabled = not session_live
+            self.pause.disabled = not session_live or bool(st and st.paused)
+            self.resume.disabled = not session_live or not bool(st and st.paused)
+            self.reset.disabled = not session_live
+            recording = bool(info and info.clip_from_tick is not None)
+            self.rec_start.disabled = not session_live or info is None or recording
+            self.rec_stop.disabled = not session_live or not recording
+            if replay:
+                self._refresh_replay(snap, live, now)
 
     @staticmethod
     def _set_options(dropdown, options: tuple[str, ...], value: str) -> None:

@@ -20,7 +20,41 @@ _TITLES = {
     "rejected": "payloads the server refused (TwinState.rejected_msgs)",
     "refused": "payloads on the state / session keys this viewer refused",
     "sender": "the sender id of this page's Control messages",
+    "rec": "clip recording (start/stop_recording); the session's full recording always runs",
+    "replay": "the replay's position (tick of the state shown), speed and play/pause",
 }
+
+
+def is_replay(snap: Snapshot) -> bool:
+    """The server is a replay (``exbody replay --publish``), not a live session."""
+    return snap.info is not None and snap.info.replay is not None
+
+
+def recording_status(snap: Snapshot) -> tuple[str, str]:
+    """Live sessions: whether a clip is recording, and the last clip written."""
+    info = snap.info
+    if info is None:
+        return "-", "idle"
+    hz = info.control_hz or 50.0
+    last = f"last clip {info.clips[-1].replace(chr(92), '/').rsplit('/', 1)[-1]}" if info.clips else ""
+    if info.clip_from_tick is not None:
+        text = f"REC since tick {info.clip_from_tick} ({info.clip_from_tick / hz:.1f} s)"
+        return text + (f"; {last}" if last else ""), "bad"
+    return (f"off; {last} ({len(info.clips)} written)" if last else "off"), "ok" if last else "idle"
+
+
+def replay_status(snap: Snapshot) -> tuple[str, str]:
+    """Replays: the tick shown (from the newest state), of how many, the speed, play/pause."""
+    info = snap.info
+    r = info.replay if info is not None else None
+    if r is None:
+        return "-", "idle"
+    hz = info.control_hz or 50.0
+    tick = snap.state.tick if snap.state is not None else r.tick
+    last = max(r.total_ticks - 1, 0)
+    mode = "paused" if r.paused else "playing"
+    return (f"tick {tick} of {r.first_tick}-{last} ({tick / hz:.2f} s / {last / hz:.2f} s), "
+            f"{r.speed:g}x, {mode}"), "warn" if r.paused else "ok"
 
 
 @dataclass(frozen=True)
@@ -87,6 +121,10 @@ def rows(snap: Snapshot, sender: str | None = None) -> list[Row]:
             loop, loop_level = f"tick {st.tick}", "idle" if not live else "ok"
         out.append(Row("loop", "Loop", loop, loop_level))
         out.append(Row("rejected", "Rejected", str(st.rejected_msgs), "warn" if st.rejected_msgs else "ok"))
+    if is_replay(snap):
+        out.append(Row("replay", "Replay", *replay_status(snap)))
+    else:
+        out.append(Row("rec", "Recording", *recording_status(snap)))
     refused = snap.refused_total
     err = snap.last_error
     out.append(Row("refused", "Refused here", f"{refused}" + (f" (last: {err})" if err and refused else ""),

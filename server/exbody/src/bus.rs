@@ -8,13 +8,29 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use crossbeam_channel::Receiver;
 use exbody_schema::keys::Keys;
-use exbody_schema::{EXBODY2_JOINTS, SCHEMA_VERSION, SessionInfo, encode};
+use exbody_schema::{EXBODY2_JOINTS, ReplayStatus, SCHEMA_VERSION, SessionInfo, encode};
 use zenoh::Wait;
 
 use crate::rt::{BUILTIN_SOURCE, Inputs, TickRecord};
 
 pub fn open_session(config: zenoh::Config) -> Result<zenoh::Session> {
     zenoh::open(config).wait().map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
+}
+
+/// Session metadata that changes outside the tick records: the clips written (live) and the
+/// replay's position. The publisher sends `SessionInfo` at its next record when `changed`.
+#[derive(Debug, Default)]
+pub struct DynamicInfo {
+    pub clips: Vec<String>,
+    pub replay: Option<ReplayStatus>,
+    pub changed: bool,
+}
+
+pub type SharedInfo = Arc<Mutex<DynamicInfo>>;
+
+/// Locks the dynamic info (a poisoned lock still holds plain data).
+pub fn lock_info(info: &SharedInfo) -> std::sync::MutexGuard<'_, DynamicInfo> {
+    info.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// The session's fixed metadata.
@@ -27,12 +43,17 @@ pub struct SessionMeta {
     pub physics_hz: f64,
     pub recording_path: Option<String>,
     pub viewer_url: Option<String>,
+    pub dynamic: SharedInfo,
 }
 
 impl SessionMeta {
     pub fn info(&self, inputs: &Inputs, rec: Option<&TickRecord>) -> SessionInfo {
         let mut sources = vec![BUILTIN_SOURCE.to_owned()];
         sources.extend(inputs.source_names().into_iter().filter(|s| s != BUILTIN_SOURCE));
+        let (clips, replay) = {
+            let d = lock_info(&self.dynamic);
+            (d.clips.clone(), d.replay.clone())
+        };
         SessionInfo {
             session_id: self.session_id.clone(),
             started_unix_secs: self.started_unix_secs,
@@ -50,6 +71,9 @@ impl SessionMeta {
             physics_hz: self.physics_hz,
             recording_path: self.recording_path.clone(),
             viewer_url: self.viewer_url.clone(),
+            clip_from_tick: rec.and_then(|r| r.clip_from_tick),
+            clips,
+            replay,
         }
     }
 }
@@ -117,7 +141,8 @@ pub fn spawn_publisher(
                 tracing::debug!("twin state publish failed: {e}");
             }
             let n_sources = inputs.source_names().len();
-            if rec.info_changed || n_sources != known_sources || last_info.elapsed() >= Duration::from_secs(1) {
+            let dynamic_changed = std::mem::take(&mut lock_info(&meta.dynamic).changed);
+            if rec.info_changed || dynamic_changed || n_sources != known_sources || last_info.elapsed() >= Duration::from_secs(1) {
                 known_sources = n_sources;
                 let bytes = encode(&meta.info(&inputs, Some(&rec)));
                 *latest_info.lock().unwrap_or_else(|p| p.into_inner()) = bytes.clone();

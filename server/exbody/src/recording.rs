@@ -50,6 +50,11 @@ pub struct RecordingHeader {
     pub host: String,
     /// Set when this file was cut from a longer recording.
     pub trimmed_from: Option<String>,
+    /// Set in a clip (`start_recording` … `stop_recording`): the clip starts at this tick. The
+    /// file still holds every tick from 0 (the twin cannot be restored mid-run), so a replay
+    /// steps to here without showing anything, then plays.
+    #[serde(default)]
+    pub clip_from_tick: Option<u64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -141,13 +146,60 @@ impl TickEntry {
     }
 }
 
+/// Called with a clip's path once its file is complete.
+pub type OnClip = Arc<dyn Fn(PathBuf) + Send + Sync>;
+
+/// Where clip `n` of a session goes: next to the session's recording.
+pub fn clip_path(recording: &Path, session_id: &str, n: u32) -> PathBuf {
+    recording.with_file_name(format!("{session_id}-clip{n}.exrec"))
+}
+
+/// Writes a clip of `source` (a session recording, possibly still being written): ticks
+/// `0..to` with `clip_from_tick = from`. Written to a temporary name, then renamed.
+pub fn write_clip(source: &Path, from: u64, to: u64, out: &Path) -> Result<u64> {
+    let mut rec = read_recording(source)?;
+    rec.ticks.retain(|t| t.tick < to);
+    let contiguous = rec.ticks.iter().enumerate().all(|(i, t)| t.tick == i as u64);
+    if rec.ticks.len() as u64 != to || !contiguous {
+        bail!("{}: ticks 0..{to} are not all in the recording (the recorder dropped some?)", source.display());
+    }
+    rec.header.clip_from_tick = Some(from);
+    rec.footer = Some(RecordingFooter { ticks: to, ended_unix_secs: crate::session::unix_now_secs(), dropped_records: 0 });
+    let part = out.with_extension("exrec.part");
+    write_recording(&part, &rec)?;
+    std::fs::rename(&part, out).with_context(|| format!("renaming {} to {}", part.display(), out.display()))?;
+    Ok(to)
+}
+
+fn spawn_clip_writer(source: PathBuf, from: u64, to: u64, out: PathBuf, on_clip: OnClip) -> Option<JoinHandle<()>> {
+    let spawned = std::thread::Builder::new().name("clip-writer".into()).spawn(move || match write_clip(&source, from, to, &out) {
+        Ok(_) => {
+            tracing::info!(clip = %out.display(), from, to, "clip written");
+            on_clip(out);
+        }
+        Err(e) => tracing::error!("writing clip {}: {e:#}", out.display()),
+    });
+    match spawned {
+        Ok(h) => Some(h),
+        Err(e) => {
+            tracing::error!("starting the clip writer: {e}");
+            None
+        }
+    }
+}
+
 /// Starts the recorder sink: writes the header now, then blocks as records arrive, and the
 /// footer when the queue closes. Returns the thread; its result says whether all went well.
+///
+/// With `on_clip`, the recorder also writes clips: when a record's `clip_from_tick` ends (a
+/// `stop_recording`, or the session's end), ticks `0..stop` of this recording go to
+/// [`clip_path`] (`<session>-clip<N>.exrec`) with the clip's start in the header.
 pub fn spawn_recorder(
     path: &Path,
     header: &RecordingHeader,
     rx: Receiver<Arc<TickRecord>>,
     dropped: impl Fn() -> u64 + Send + 'static,
+    on_clip: Option<OnClip>,
 ) -> Result<JoinHandle<Result<u64>>> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -157,9 +209,14 @@ pub fn spawn_recorder(
     w.write_all(MAGIC)?;
     write_block(&mut w, BLOCK_HEADER, &cbor(header)?)?;
     let path = path.to_path_buf();
+    let session_id = header.session_id.clone();
     Ok(std::thread::Builder::new().name("recorder".into()).spawn(move || {
         let mut buf: Vec<TickEntry> = Vec::with_capacity(TICKS_PER_BLOCK);
         let mut ticks = 0u64;
+        let mut clip_from: Option<u64> = None;
+        let mut clips = 0u32;
+        let mut writers = Vec::new();
+        let mut last_tick = None;
         let flush = |buf: &mut Vec<TickEntry>, w: &mut BufWriter<File>| -> Result<()> {
             if !buf.is_empty() {
                 write_block(w, BLOCK_TICKS, &cbor(&*buf)?)?;
@@ -168,6 +225,17 @@ pub fn spawn_recorder(
             Ok(())
         };
         for r in rx.iter() {
+            if let (Some(from), Some(on_clip)) = (clip_from, on_clip.as_ref()) {
+                if r.clip_from_tick != Some(from) {
+                    // The clip ended before this tick: its ticks must be on disk for the writer.
+                    flush(&mut buf, &mut w).with_context(|| format!("writing {}", path.display()))?;
+                    clips += 1;
+                    let out = clip_path(&path, &session_id, clips);
+                    writers.extend(spawn_clip_writer(path.clone(), from, r.tick, out, Arc::clone(on_clip)));
+                }
+            }
+            clip_from = r.clip_from_tick;
+            last_tick = Some(r.tick);
             buf.push(TickEntry::from_record(&r));
             ticks += 1;
             if buf.len() >= TICKS_PER_BLOCK {
@@ -185,6 +253,16 @@ pub fn spawn_recorder(
         };
         write_block(&mut w, BLOCK_FOOTER, &cbor(&footer)?)?;
         w.into_inner().map_err(|e| anyhow::anyhow!("closing {}: {e}", path.display()))?.sync_all()?;
+        // A clip still recording when the session ends ends with it.
+        if let (Some(from), Some(on_clip), Some(last)) = (clip_from, on_clip.as_ref(), last_tick) {
+            let out = clip_path(&path, &session_id, clips + 1);
+            writers.extend(spawn_clip_writer(path.clone(), from, last + 1, out, Arc::clone(on_clip)));
+        }
+        for h in writers {
+            if h.join().is_err() {
+                tracing::error!("a clip writer panicked");
+            }
+        }
         Ok(ticks)
     })?)
 }

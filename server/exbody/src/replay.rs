@@ -9,14 +9,18 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use exbody_schema::{ACTION_DIM, ControlCommand, TwinState};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::Receiver;
+use exbody_schema::{ACTION_DIM, Control, ControlCommand, ReplayStatus, TwinState, decode};
+use zenoh::Wait;
 use exbody_twin::{Twin, TwinConfig};
 
-use crate::bus::{self, SessionMeta};
+use crate::bus::{self, SessionMeta, SharedInfo};
 use crate::cli::ZenohArgs;
 use exbody_schema::keys::Keys;
 use crate::recording::{self, Recording, ReplayInputs};
-use crate::rt::{Inputs, RealClock, RtLoop, SimClock, SinkQueue};
+use crate::rt::{Inputs, RtLoop, SinkQueue, TickRecord};
 use crate::session::{self, controllers, load_model};
 use crate::viewer::{self, ViewerOptions};
 
@@ -44,6 +48,13 @@ pub struct ReplayArgs {
     /// browser viewers (the viser app) can watch the replay. Uses the shared zenoh flags.
     #[arg(long)]
     pub publish: bool,
+    /// With --publish: at the end, hold the last state (paused) for viewers to seek, instead
+    /// of ending the replay.
+    #[arg(long)]
+    pub hold: bool,
+    /// With --publish: start paused at the first tick (a viewer plays or seeks).
+    #[arg(long)]
+    pub paused: bool,
     /// Write the comparison report (markdown) here.
     #[arg(long)]
     pub report: Option<PathBuf>,
@@ -125,9 +136,174 @@ fn first_difference(a: &TwinState, b: &TwinState) -> Option<String> {
 
 /// Replays a recording headless and compares (the core of `exbody replay`, used by tests).
 pub fn replay_headless(rec: &Recording, twin_config: Option<TwinConfig>, controller: Option<&str>, urdf: Option<&Path>) -> Result<(ReplayOutcome, Vec<TwinState>)> {
-    run_replay(rec, twin_config, controller, urdf, None, None, true)
+    run_replay(rec, twin_config, controller, urdf, None, None, true, false, false)
 }
 
+/// What every loop of one replay is built from: the recorded (or counterfactual) twin config,
+/// the G1 model, the recorded policies.
+pub struct ReplaySetup {
+    pub config: TwinConfig,
+    pub model: Arc<exbody_twin::G1Model>,
+    pub mesh_dir: PathBuf,
+    pub recorded_policies: Vec<PathBuf>,
+    pub controller_names: Vec<String>,
+}
+
+impl ReplaySetup {
+    /// Loads what `rec` needs (another twin config for a counterfactual); warns when the model
+    /// or a controller differs from the recorded one.
+    pub fn new(rec: &Recording, twin_config: Option<TwinConfig>, urdf: Option<&Path>) -> Result<Self> {
+        if rec.ticks.is_empty() {
+            bail!("{}: the recording holds no ticks", rec.path.display());
+        }
+        let config = match twin_config {
+            Some(c) => c,
+            None => TwinConfig::from_toml(&rec.header.twin_config_toml).context("the recorded twin config")?,
+        };
+        let (model, mesh_dir, urdf_hash) = load_model(&config, urdf)?;
+        if urdf_hash != rec.header.urdf_hash {
+            tracing::warn!("the G1 description differs from the recording's ({} vs {}): states will differ", urdf_hash, rec.header.urdf_hash);
+        }
+        let recorded_policies: Vec<PathBuf> = rec.header.controllers.iter().filter_map(|c| c.manifest.as_ref().map(PathBuf::from)).collect();
+        let (ctrls, _) = controllers(&config, &recorded_policies)?;
+        for (c, info) in ctrls.iter().zip(&rec.header.controllers) {
+            if c.content_hash() != info.hash {
+                tracing::warn!(controller = c.name(), "controller differs from the recorded one ({} vs {})", c.content_hash(), info.hash);
+            }
+        }
+        let controller_names = ctrls.iter().map(|c| c.name().to_owned()).collect();
+        Ok(Self { config, model, mesh_dir, recorded_policies, controller_names })
+    }
+
+    /// A scrubber over `rec` whose shown records go to `sinks` (`controller`: counterfactual).
+    pub fn scrubber<'r>(&'r self, rec: &'r Recording, controller: Option<&'r str>, sinks: Vec<SinkQueue>) -> Result<Scrubber<'r>> {
+        let build = move || -> Result<RtLoop> {
+            let twin = Twin::new(Arc::clone(&self.model), self.config.clone())?;
+            let (ctrls, _) = controllers(&self.config, &self.recorded_policies)?;
+            let mut inputs = ReplayInputs::new(rec);
+            if controller.is_some() {
+                // The counterfactual controller replaces the recorded policy choices.
+                inputs.drop_commands(|c| matches!(c, ControlCommand::SelectPolicy { .. }));
+            }
+            let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks.clone())?;
+            if let Some(name) = controller {
+                rt.select_controller(name)?;
+            }
+            Ok(rt)
+        };
+        Scrubber::new(rec, Box::new(build))
+    }
+}
+
+/// Steps a replay loop, compares every state it steps with the recorded one, and seeks: forward
+/// by stepping unseen (muted) up to the target, backward by building a fresh loop on the same
+/// recorded inputs and stepping from tick 0. The loop is deterministic, so the state shown
+/// after a seek is the recorded state at that tick, bit for bit.
+pub struct Scrubber<'r> {
+    rec: &'r Recording,
+    build: Box<dyn FnMut() -> Result<RtLoop> + 'r>,
+    rt: RtLoop,
+    /// Each tick's state the first time it was stepped, in order.
+    replayed: Vec<TwinState>,
+    first_divergence: Option<(u64, String)>,
+    last: Option<Arc<TickRecord>>,
+    rebuilds: u32,
+}
+
+impl<'r> Scrubber<'r> {
+    pub fn new(rec: &'r Recording, mut build: Box<dyn FnMut() -> Result<RtLoop> + 'r>) -> Result<Self> {
+        let rt = build()?;
+        Ok(Self { rec, build, rt, replayed: Vec::new(), first_divergence: None, last: None, rebuilds: 0 })
+    }
+
+    /// Ticks in the recording.
+    pub fn total_ticks(&self) -> u64 {
+        self.rec.ticks.len() as u64
+    }
+
+    /// Where a viewer may seek from: a clip's start, else 0.
+    pub fn first_tick(&self) -> u64 {
+        self.rec.header.clip_from_tick.unwrap_or(0).min(self.total_ticks().saturating_sub(1))
+    }
+
+    /// The tick of the state stepped last.
+    pub fn shown_tick(&self) -> Option<u64> {
+        self.last.as_ref().map(|r| r.tick)
+    }
+
+    pub fn last(&self) -> Option<&Arc<TickRecord>> {
+        self.last.as_ref()
+    }
+
+    pub fn finished(&self) -> bool {
+        self.rt.finished()
+    }
+
+    /// Loops built for backward seeks so far.
+    pub fn rebuilds(&self) -> u32 {
+        self.rebuilds
+    }
+
+    pub fn first_divergence(&self) -> Option<&(u64, String)> {
+        self.first_divergence.as_ref()
+    }
+
+    /// Steps one tick (handed to the sinks when `show`); false at the recording's end.
+    pub fn step(&mut self, show: bool) -> bool {
+        if self.rt.finished() {
+            return false;
+        }
+        self.rt.set_muted(!show);
+        let r = self.rt.step_once();
+        let st = r.twin_state();
+        if self.first_divergence.is_none() {
+            let recorded = usize::try_from(r.tick).ok().and_then(|i| self.rec.ticks.get(i));
+            match recorded {
+                Some(t) => {
+                    if let Some(d) = first_difference(&t.state, &st) {
+                        self.first_divergence = Some((r.tick, d));
+                    }
+                }
+                None => self.first_divergence = Some((r.tick, "no such tick in the recording".into())),
+            }
+        }
+        if r.tick == self.replayed.len() as u64 {
+            self.replayed.push(st);
+        }
+        self.last = Some(r);
+        true
+    }
+
+    /// Shows the state at `target` (clamped to [`Self::first_tick`], last tick]); the ticks
+    /// before it are stepped unseen.
+    pub fn seek(&mut self, target: u64) -> Result<u64> {
+        let target = target.clamp(self.first_tick(), self.total_ticks().saturating_sub(1));
+        if self.shown_tick() == Some(target) {
+            if let Some(r) = &self.last {
+                self.rt.push_to_sinks(r);
+            }
+            return Ok(target);
+        }
+        if target < self.rt.tick() {
+            // Back: the twin cannot be restored mid-run, so replay the inputs from the start.
+            self.rt = (self.build)()?;
+            self.rebuilds += 1;
+        }
+        while self.rt.tick() < target && self.step(false) {}
+        self.step(true);
+        Ok(target)
+    }
+
+    /// The replayed states (first pass of each tick) and the first divergence.
+    pub fn finish(self) -> (Vec<TwinState>, Option<(u64, String)>) {
+        (self.replayed, self.first_divergence)
+    }
+}
+
+/// Seconds a paused replay waits between re-sending its state (viewers stay connected).
+const PAUSED_REFRESH: Duration = Duration::from_millis(100);
+
+#[allow(clippy::too_many_arguments)]
 fn run_replay(
     rec: &Recording,
     twin_config: Option<TwinConfig>,
@@ -136,34 +312,13 @@ fn run_replay(
     viewer: Option<&ViewerOptions>,
     publish: Option<&ZenohArgs>,
     fast: bool,
+    hold: bool,
+    start_paused: bool,
 ) -> Result<(ReplayOutcome, Vec<TwinState>)> {
-    if rec.ticks.is_empty() {
-        bail!("{}: the recording holds no ticks", rec.path.display());
-    }
-    let config = match twin_config {
-        Some(c) => c,
-        None => TwinConfig::from_toml(&rec.header.twin_config_toml).context("the recorded twin config")?,
-    };
-    let (model, mesh_dir, urdf_hash) = load_model(&config, urdf)?;
-    if urdf_hash != rec.header.urdf_hash {
-        tracing::warn!("the G1 description differs from the recording's ({} vs {}): states will differ", urdf_hash, rec.header.urdf_hash);
-    }
-    let twin = Twin::new(Arc::clone(&model), config.clone())?;
-    let recorded_policies: Vec<PathBuf> = rec.header.controllers.iter().filter_map(|c| c.manifest.as_ref().map(PathBuf::from)).collect();
-    let (ctrls, _) = controllers(&config, &recorded_policies)?;
-    for (c, info) in ctrls.iter().zip(&rec.header.controllers) {
-        if c.content_hash() != info.hash {
-            tracing::warn!(controller = c.name(), "controller differs from the recorded one ({} vs {})", c.content_hash(), info.hash);
-        }
-    }
-    let mut inputs = ReplayInputs::new(rec);
-    if controller.is_some() {
-        // The counterfactual controller replaces the recorded policy choices.
-        inputs.drop_commands(|c| matches!(c, ControlCommand::SelectPolicy { .. }));
-    }
-    let collect = SinkQueue::new("replay", rec.ticks.len() + 1);
-    let rx = collect.receiver();
-    let mut sinks = vec![collect];
+    let setup = ReplaySetup::new(rec, twin_config, urdf)?;
+    let (model, mesh_dir) = (Arc::clone(&setup.model), setup.mesh_dir.clone());
+    let controller_names = setup.controller_names.clone();
+    let mut sinks = Vec::new();
     let mut logger = None;
     let viewer_handle = match viewer {
         Some(v) => {
@@ -180,7 +335,10 @@ fn run_replay(
         }
         None => None,
     };
+    let dynamic = SharedInfo::default();
     let mut publisher = None;
+    let mut control_rx = None;
+    let mut control_sub = None;
     let zsession = match publish {
         Some(z) => {
             let session = bus::open_session(z.to_config()?)?;
@@ -188,36 +346,61 @@ fn run_replay(
             let meta = SessionMeta {
                 session_id: format!("replay-{}", rec.header.session_id),
                 started_unix_secs: session::unix_now_secs(),
-                controllers: ctrls.iter().map(|c| c.name().to_owned()).collect(),
+                controllers: controller_names.clone(),
                 control_hz: rec.header.control_hz,
                 physics_hz: rec.header.physics_hz,
                 recording_path: Some(rec.path.display().to_string()),
                 viewer_url: None,
+                dynamic: Arc::clone(&dynamic),
             };
             let q = SinkQueue::new("zenoh", 64);
             publisher = Some(bus::spawn_publisher(session.clone(), keys.clone(), meta, Arc::new(Inputs::default()), q.receiver())?);
             sinks.push(q);
+            // Viewers scrub the replay through the same control key as a live session.
+            let (tx, rx) = crossbeam_channel::bounded::<Control>(256);
+            let key = keys.control();
+            control_sub = Some(
+                session
+                    .declare_subscriber(key.as_str())
+                    .callback(move |sample| match decode::<Control>(&sample.payload().to_bytes()) {
+                        Ok(c) => {
+                            if tx.try_send(c).is_err() {
+                                tracing::warn!("replay control queue full: request dropped");
+                            }
+                        }
+                        Err(e) => tracing::warn!("refused control payload: {e}"),
+                    })
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?,
+            );
+            control_rx = Some(rx);
             println!("  publishing on {}", keys.twin_state());
+            if !fast {
+                println!("  controls on {}: pause, resume, seek, set_speed", keys.control());
+            }
             Some(session)
         }
         None => None,
     };
-    let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks)?;
-    if let Some(name) = controller {
-        rt.select_controller(name)?;
-    }
+    let mut sc = setup.scrubber(rec, controller, sinks)?;
     let stop = Arc::new(AtomicBool::new(false));
     if !fast {
         let s = Arc::clone(&stop);
         // A second handler install fails in tests that replay twice; Ctrl-C then just kills.
         let _ = ctrlc::set_handler(move || s.store(true, Ordering::Relaxed));
     }
+    // A clip: step to its start unseen, then play.
+    let first_tick = sc.first_tick();
+    while sc.rt.tick() < first_tick && sc.step(false) {}
     if fast {
-        rt.run(&mut SimClock::default(), &stop, None);
+        while !stop.load(Ordering::Relaxed) && sc.step(true) {}
     } else {
-        rt.run(&mut RealClock::new(), &stop, None);
+        let start_paused = start_paused && control_rx.is_some();
+        play_real_time(&mut sc, control_rx.as_ref(), &dynamic, &stop, rec.header.control_hz, hold, start_paused)?;
     }
-    drop(rt);
+    let rebuilds = sc.rebuilds();
+    let (replayed, first_divergence) = sc.finish();
+    drop(control_sub);
     if let Some(l) = logger {
         let _ = l.join();
     }
@@ -226,15 +409,111 @@ fn run_replay(
     }
     drop(zsession);
     drop(viewer_handle);
-    let replayed: Vec<TwinState> = rx.try_iter().map(|r| r.twin_state()).collect();
+    if rebuilds > 0 {
+        tracing::info!(rebuilds, "replayed from the start for backward seeks");
+    }
     let recorded: Vec<TwinState> = rec.ticks.iter().map(|t| t.state.clone()).collect();
-    let first_divergence = recorded
-        .iter()
-        .zip(&replayed)
-        .find_map(|(a, b)| first_difference(a, b).map(|d| (a.tick, d)))
+    let first_divergence = first_divergence
         .or_else(|| (recorded.len() != replayed.len()).then(|| (replayed.len() as u64, format!("{} ticks recorded, {} replayed", recorded.len(), replayed.len()))));
     let outcome = ReplayOutcome { ticks: replayed.len(), first_divergence, recorded: stats(&recorded), replayed: stats(&replayed) };
     Ok((outcome, replayed))
+}
+
+/// The replay's state for `SessionInfo.replay`, and a nudge for the publisher.
+fn set_status(dynamic: &SharedInfo, sc: &Scrubber<'_>, speed: f64, paused: bool, changed: bool) {
+    let mut d = bus::lock_info(dynamic);
+    d.replay = Some(ReplayStatus {
+        tick: sc.shown_tick().unwrap_or(sc.first_tick()),
+        first_tick: sc.first_tick(),
+        total_ticks: sc.total_ticks(),
+        speed,
+        paused,
+    });
+    d.changed |= changed;
+}
+
+/// Real-time playback (times `set_speed`), with the viewers' controls applied between ticks:
+/// pause, resume, seek, set_speed (shutdown ends it). With `hold`, the end pauses instead of
+/// ending the replay (a viewer can seek back; resume plays again from the start).
+fn play_real_time(
+    sc: &mut Scrubber<'_>,
+    controls: Option<&Receiver<Control>>,
+    dynamic: &SharedInfo,
+    stop: &AtomicBool,
+    control_hz: f64,
+    hold: bool,
+    start_paused: bool,
+) -> Result<()> {
+    let period = Duration::from_secs_f64(1.0 / control_hz);
+    let (mut speed, mut paused) = (1.0_f64, start_paused);
+    if start_paused {
+        sc.step(true); // the first state, for the viewers to show
+    }
+    let mut next = Instant::now();
+    let mut last_push = Instant::now();
+    set_status(dynamic, sc, speed, paused, true);
+    while !stop.load(Ordering::Relaxed) {
+        let wait = if paused { PAUSED_REFRESH } else { next.saturating_duration_since(Instant::now()) };
+        let got = match controls {
+            Some(rx) => rx.recv_timeout(wait).ok(),
+            None => {
+                std::thread::sleep(wait);
+                None
+            }
+        };
+        if let Some(c) = got {
+            match c.command {
+                ControlCommand::Pause => paused = true,
+                ControlCommand::Resume => {
+                    if sc.finished() {
+                        sc.seek(sc.first_tick())?;
+                    }
+                    paused = false;
+                }
+                ControlCommand::SetSpeed { factor } => speed = factor,
+                ControlCommand::Seek { tick } => {
+                    let shown = sc.seek(tick)?;
+                    tracing::info!(sender = c.sender, requested = tick, shown, "seek");
+                }
+                ControlCommand::Shutdown => break,
+                other => {
+                    tracing::warn!(sender = c.sender, op = ?other, "a replay takes pause, resume, seek, set_speed, shutdown: request ignored");
+                    continue;
+                }
+            }
+            next = Instant::now() + period.div_f64(speed);
+            set_status(dynamic, sc, speed, paused, true);
+            continue;
+        }
+        if paused {
+            if last_push.elapsed() >= PAUSED_REFRESH {
+                if let Some(r) = sc.last() {
+                    sc.rt.push_to_sinks(r);
+                }
+                last_push = Instant::now();
+            }
+            continue;
+        }
+        if Instant::now() < next {
+            continue;
+        }
+        if !sc.step(true) {
+            if hold && controls.is_some() {
+                paused = true;
+                set_status(dynamic, sc, speed, paused, true);
+                println!("replay at its end (tick {}): holding; seek or resume to play again, Ctrl-C to stop", sc.shown_tick().unwrap_or(0));
+                continue;
+            }
+            break;
+        }
+        last_push = Instant::now();
+        next += period.div_f64(speed);
+        if Instant::now() > next + Duration::from_millis(250) {
+            next = Instant::now(); // far behind (a stall): do not race to catch up
+        }
+        set_status(dynamic, sc, speed, paused, false);
+    }
+    Ok(())
 }
 
 fn report_markdown(rec: &Recording, outcome: &ReplayOutcome, what: &str) -> String {
@@ -278,7 +557,7 @@ pub fn replay(z: &ZenohArgs, args: &ReplayArgs) -> Result<()> {
     };
     let viewer = args.viewer.then(|| ViewerOptions { web_port: args.web_port, grpc_port: args.grpc_port });
     let t0 = std::time::Instant::now();
-    let (outcome, _) = run_replay(&rec, config, args.controller.as_deref(), args.g1_urdf.as_deref(), viewer.as_ref(), args.publish.then_some(z), args.fast)?;
+    let (outcome, _) = run_replay(&rec, config, args.controller.as_deref(), args.g1_urdf.as_deref(), viewer.as_ref(), args.publish.then_some(z), args.fast, args.hold, args.paused)?;
     let wall = t0.elapsed().as_secs_f64();
     let report = report_markdown(&rec, &outcome, &what);
     print!("{report}");
@@ -331,6 +610,8 @@ struct Summary {
     controllers: Vec<String>,
     falls: u64,
     controls: usize,
+    /// Clips marked in the session (`start_recording` … `stop_recording`): [from, to) ticks.
+    clips: Vec<(u64, u64)>,
 }
 
 fn summarize(rec: &Recording) -> Summary {
@@ -341,6 +622,8 @@ fn summarize(rec: &Recording) -> Summary {
     let mut was = false;
     let mut controls = 0;
     let mut senders = Vec::new();
+    let mut clips = Vec::new();
+    let mut clip_from: Option<u64> = None;
     let push = |v: &mut Vec<String>, s: &str| {
         if !v.iter().any(|x| x == s) {
             v.push(s.to_owned());
@@ -359,9 +642,21 @@ fn summarize(rec: &Recording) -> Summary {
         controls += t.controls.len();
         for c in &t.controls {
             push(&mut senders, &c.sender);
+            // As the loop applies them: a second start or a stray stop changes nothing.
+            match (&c.command, clip_from) {
+                (ControlCommand::StartRecording, None) => clip_from = Some(t.tick),
+                (ControlCommand::StopRecording, Some(from)) => {
+                    clips.push((from, t.tick));
+                    clip_from = None;
+                }
+                _ => {}
+            }
         }
     }
-    Summary { senders, sources, labels, controllers, falls, controls }
+    if let (Some(from), Some(last)) = (clip_from, rec.ticks.last()) {
+        clips.push((from, last.tick + 1));
+    }
+    Summary { senders, sources, labels, controllers, falls, controls, clips }
 }
 
 pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
@@ -416,6 +711,20 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
             }
             if let Some(t) = &h.trimmed_from {
                 println!("trimmed from: {t}");
+            }
+            let hz = h.control_hz;
+            if let Some(from) = h.clip_from_tick {
+                let to = rec.ticks.len() as u64;
+                println!(
+                    "clip        : ticks [{from}, {to}) = {:.2} s to {:.2} s ({:.2} s; replay steps ticks 0..{from} unseen, then plays)",
+                    from as f64 / hz,
+                    to as f64 / hz,
+                    to.saturating_sub(from) as f64 / hz
+                );
+            }
+            if !s.clips.is_empty() {
+                let list: Vec<String> = s.clips.iter().map(|(a, b)| format!("[{a}, {b}) = {:.2}-{:.2} s", *a as f64 / hz, *b as f64 / hz)).collect();
+                println!("clips marked: {}", list.join(", "));
             }
         }
         RecordingsCommand::Trim { recording: path, from_secs, to_secs, output } => {

@@ -248,8 +248,11 @@ pub struct TickRecord {
     pub compute_us: f64,
     /// Controls applied before this tick.
     pub controls: Vec<Control>,
-    /// Set when the session metadata changed (source, controller, pause).
+    /// Set when the session metadata changed (source, controller, pause, clip).
     pub info_changed: bool,
+    /// A clip is being recorded since this tick (`start_recording`; the recorder writes it
+    /// at `stop_recording`).
+    pub clip_from_tick: Option<u64>,
 }
 
 impl TickRecord {
@@ -355,6 +358,8 @@ pub struct RtLoop {
     fallen_ticks: u32,
     late_ticks: u64,
     shutdown_requested: bool,
+    clip_from: Option<u64>,
+    muted: bool,
 }
 
 impl RtLoop {
@@ -384,6 +389,8 @@ impl RtLoop {
             fallen_ticks: 0,
             late_ticks: 0,
             shutdown_requested: false,
+            clip_from: None,
+            muted: false,
         };
         let gains = lp.controllers[0].gains();
         lp.twin.set_gains(gains);
@@ -404,6 +411,34 @@ impl RtLoop {
 
     pub fn twin(&self) -> &Twin {
         &self.twin
+    }
+
+    /// The next tick to step (the number of ticks stepped so far).
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    /// The inputs have no tick `tick()` (a replay at its end).
+    pub fn finished(&self) -> bool {
+        self.inputs.finished(self.tick)
+    }
+
+    /// A muted loop steps without handing its records to the sinks (a replay fast-forwarding
+    /// to a seek target or a clip's start).
+    pub fn set_muted(&mut self, muted: bool) {
+        self.muted = muted;
+    }
+
+    /// Hands a record to every sink again (a paused replay keeps its viewers' state fresh).
+    pub fn push_to_sinks(&self, rec: &Arc<TickRecord>) {
+        for s in &self.sinks {
+            s.push(rec);
+        }
+    }
+
+    /// The clip being recorded: since which tick (live sessions).
+    pub fn clip_from_tick(&self) -> Option<u64> {
+        self.clip_from
     }
 
     /// Runs until `stop` is set, a `Shutdown` control arrives, or `max_ticks` ticks ran.
@@ -450,6 +485,23 @@ impl RtLoop {
                 }
             }
             ControlCommand::Shutdown => self.shutdown_requested = true,
+            ControlCommand::StartRecording => {
+                if let Some(from) = self.clip_from {
+                    tracing::warn!(sender = c.sender, "start_recording: a clip is already recording since tick {from}");
+                    return false;
+                }
+                self.clip_from = Some(self.tick);
+            }
+            ControlCommand::StopRecording => {
+                if self.clip_from.take().is_none() {
+                    tracing::warn!(sender = c.sender, "stop_recording: no clip is recording");
+                    return false;
+                }
+            }
+            ControlCommand::Seek { .. } | ControlCommand::SetSpeed { .. } => {
+                tracing::warn!(sender = c.sender, op = ?c.command, "only a replay seeks or changes speed: request ignored");
+                return false;
+            }
         }
         true
     }
@@ -482,8 +534,9 @@ impl RtLoop {
         self.activate_controller(i);
     }
 
-    /// One tick: controls, reference, controller, physics, record.
-    pub fn step_once(&mut self) {
+    /// One tick: controls, reference, controller, physics, record (returned, and handed to
+    /// the sinks unless muted).
+    pub fn step_once(&mut self) -> Arc<TickRecord> {
         let t0 = Instant::now();
         let controls = self.inputs.controls(self.tick);
         let mut info_changed = self.tick == 0;
@@ -561,10 +614,14 @@ impl RtLoop {
             compute_us: t0.elapsed().as_secs_f64() * 1e6,
             controls,
             info_changed,
+            clip_from_tick: self.clip_from,
         });
-        for s in &self.sinks {
-            s.push(&record);
+        if !self.muted {
+            for s in &self.sinks {
+                s.push(&record);
+            }
         }
         self.tick += 1;
+        record
     }
 }

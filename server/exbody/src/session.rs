@@ -11,7 +11,7 @@ use exbody_schema::keys::Keys;
 use exbody_twin::{Controller, ReferencePd, Twin, TwinConfig};
 
 use crate::assets;
-use crate::bus::{self, SessionMeta};
+use crate::bus::{self, SessionMeta, SharedInfo};
 use crate::cli::ZenohArgs;
 use crate::recording;
 use crate::rt::{BUILTIN_SOURCE, Inputs, LiveInputs, RealClock, RtLoop, SimClock, SinkQueue};
@@ -159,6 +159,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         physics_hz,
         recording_path: Some(rec_path.display().to_string()),
         viewer_url: viewer.url.clone(),
+        dynamic: SharedInfo::default(),
     };
     let header = recording::RecordingHeader {
         format_version: recording::FORMAT_VERSION,
@@ -178,15 +179,27 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         physics_hz,
         host: host_description(),
         trimmed_from: None,
+        clip_from_tick: None,
     };
     let rerun_q = SinkQueue::new("rerun", 256);
     let zenoh_q = SinkQueue::new("zenoh", 64);
     // The recorder must not lose data: a minute of headroom before it would drop.
     let record_q = SinkQueue::new("recorder", 3000);
     let record_dropped = record_q.drop_counter();
-    let recorder = recording::spawn_recorder(&rec_path, &header, record_q.receiver(), move || {
-        record_dropped.load(std::sync::atomic::Ordering::Relaxed)
-    })?;
+    let dynamic = Arc::clone(&meta.dynamic);
+    let on_clip: recording::OnClip = Arc::new(move |path: PathBuf| {
+        println!("clip written: {}", path.display());
+        let mut d = bus::lock_info(&dynamic);
+        d.clips.push(path.display().to_string());
+        d.changed = true;
+    });
+    let recorder = recording::spawn_recorder(
+        &rec_path,
+        &header,
+        record_q.receiver(),
+        move || record_dropped.load(std::sync::atomic::Ordering::Relaxed),
+        Some(on_clip),
+    )?;
     let logger = viewer::spawn_logger(viewer.rec.clone(), Arc::clone(&model), rerun_q.receiver())?;
     let publisher = bus::spawn_publisher(zsession.clone(), keys.clone(), meta, Arc::clone(&inputs), zenoh_q.receiver())?;
 

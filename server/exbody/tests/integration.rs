@@ -277,3 +277,135 @@ fn a_policy_that_does_not_match_its_manifest_is_refused_by_name() {
     let err = exbody::assets::load_policy(&path).err().expect("refused").to_string();
     assert!(err.contains("9") && err.contains("6"), "{err}");
 }
+
+fn control(seq: u64, command: ControlCommand) -> Control {
+    Control { sender: "t".into(), seq, command }
+}
+
+/// start/stop_recording mark a clip in the loop's records; a second start, a stray stop, and
+/// the replay-only seek/set_speed change nothing in a live session.
+#[test]
+fn recording_controls_mark_a_clip_and_replay_controls_are_ignored_live() {
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("t", 100);
+    let rx = sink.receiver();
+    let mut lp = make_loop(Arc::clone(&inputs), vec![sink]);
+    let stop = AtomicBool::new(false);
+    inputs.push_control(control(0, ControlCommand::StopRecording));
+    inputs.push_control(control(1, ControlCommand::Seek { tick: 3 }));
+    inputs.push_control(control(2, ControlCommand::SetSpeed { factor: 2.0 }));
+    lp.run(&mut SimClock::default(), &stop, Some(5));
+    inputs.push_control(control(3, ControlCommand::StartRecording));
+    lp.run(&mut SimClock::default(), &stop, Some(5));
+    inputs.push_control(control(4, ControlCommand::StartRecording));
+    lp.run(&mut SimClock::default(), &stop, Some(5));
+    inputs.push_control(control(5, ControlCommand::StopRecording));
+    lp.run(&mut SimClock::default(), &stop, Some(5));
+    let recs: Vec<_> = rx.try_iter().collect();
+    assert_eq!(recs.len(), 20);
+    let clip: Vec<Option<u64>> = recs.iter().map(|r| r.clip_from_tick).collect();
+    assert!(clip[..5].iter().all(Option::is_none), "{clip:?}");
+    assert!(clip[5..15].iter().all(|c| *c == Some(5)), "the second start keeps the first: {clip:?}");
+    assert!(clip[15..].iter().all(Option::is_none), "{clip:?}");
+    assert_eq!(recs[0].controls.len(), 3, "ignored requests are still recorded");
+    // Tick 0 always announces the session; the ignored requests change nothing else.
+    assert!(recs[5].info_changed && !recs[10].info_changed && recs[15].info_changed);
+    assert_eq!(lp.clip_from_tick(), None);
+}
+
+/// A live loop with the recorder: the clip marked between ticks 20 and 60 is written with
+/// ticks 0..60 and its start in the header, and replays bit for bit.
+#[test]
+fn stop_recording_writes_a_clip_that_replays_exactly() {
+    let dir = std::env::temp_dir().join(format!("exbody-clip-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("sess.exrec");
+    let cfg_text = exbody_twin::DEFAULT_CONFIG_TOML.to_owned();
+    let urdf = exbody::assets::find_g1_urdf(None).expect("G1 URDF (run ./dev setup)");
+    let urdf_hash = exbody::recording::fnv1a64(std::fs::read_to_string(&urdf).expect("urdf").as_bytes());
+    let header = exbody::recording::RecordingHeader {
+        format_version: exbody::recording::FORMAT_VERSION,
+        schema_version: exbody_schema::SCHEMA_VERSION,
+        exbody_version: "test".into(),
+        session_id: "sess".into(),
+        started_unix_secs: 0.0,
+        twin_config_toml: cfg_text,
+        urdf_hash,
+        controllers: vec![exbody::recording::ControllerInfo {
+            name: "reference_pd".into(),
+            hash: {
+                let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+                ReferencePd::new(cfg.reference_gains(), cfg.default_pose()).content_hash()
+            },
+            manifest: None,
+        }],
+        initial_source: "builtin".into(),
+        control_hz: 50.0,
+        physics_hz: 500.0,
+        host: "test".into(),
+        trimmed_from: None,
+        clip_from_tick: None,
+    };
+    let written: Arc<Mutex<Vec<PathBuf>>> = Arc::default();
+    let w2 = Arc::clone(&written);
+    let q = SinkQueue::new("recorder", 1000);
+    let recorder = exbody::recording::spawn_recorder(&path, &header, q.receiver(), || 0, Some(Arc::new(move |p| w2.lock().expect("lock").push(p))))
+        .expect("recorder");
+    let inputs = Arc::new(Inputs::default());
+    let mut lp = make_loop(Arc::clone(&inputs), vec![q]);
+    let stop = AtomicBool::new(false);
+    lp.run(&mut SimClock::default(), &stop, Some(20));
+    inputs.push_control(control(0, ControlCommand::StartRecording));
+    lp.run(&mut SimClock::default(), &stop, Some(40));
+    inputs.push_control(control(1, ControlCommand::StopRecording));
+    lp.run(&mut SimClock::default(), &stop, Some(40));
+    drop(lp);
+    assert_eq!(recorder.join().expect("recorder thread").expect("recorder"), 100);
+    let clip_path = exbody::recording::clip_path(&path, "sess", 1);
+    assert_eq!(*written.lock().expect("lock"), vec![clip_path.clone()]);
+    let clip = exbody::recording::read_recording(&clip_path).expect("clip");
+    assert_eq!(clip.header.clip_from_tick, Some(20));
+    assert_eq!(clip.ticks.len(), 60);
+    let full = exbody::recording::read_recording(&path).expect("full");
+    assert_eq!(full.ticks.len(), 100);
+    assert_eq!(clip.ticks[..], full.ticks[..60], "the clip is the session's first 60 ticks");
+    let (outcome, replayed) = exbody::replay::replay_headless(&clip, None, None, None).expect("replay");
+    assert_eq!(outcome.first_divergence, None);
+    assert_eq!(replayed.len(), 60);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Seeks on the committed sample: forward steps unseen, backward replays from the start, and
+/// the state shown is the recorded one at the requested tick, bit for bit.
+#[test]
+fn seeking_a_replay_shows_the_recorded_state_at_the_tick() {
+    let sample = repo_root().join("recordings/samples/demo.exrec");
+    let mut rec = exbody::recording::read_recording(&sample).expect("sample");
+    let setup = exbody::replay::ReplaySetup::new(&rec, None, None).expect("setup");
+    let sink = SinkQueue::new("shown", 100);
+    let rx = sink.receiver();
+    let mut sc = setup.scrubber(&rec, None, vec![sink]).expect("scrubber");
+    let total = rec.ticks.len() as u64;
+    for (target, expect_shown, rebuilds) in [(300, 300, 0), (120, 120, 1), (121, 121, 1), (u64::MAX, total - 1, 1), (0, 0, 2)] {
+        assert_eq!(sc.seek(target).expect("seek"), expect_shown);
+        assert_eq!(sc.rebuilds(), rebuilds, "seek {target}");
+        let shown: Vec<_> = rx.try_iter().collect();
+        assert_eq!(shown.len(), 1, "only the target reaches the sinks (seek {target})");
+        assert_eq!(shown[0].tick, expect_shown);
+        assert_eq!(shown[0].twin_state(), rec.ticks[expect_shown as usize].state, "state at {expect_shown}");
+        assert_eq!(sc.first_divergence(), None);
+    }
+    // Seeking to the tick shown re-sends it without stepping.
+    assert_eq!(sc.seek(0).expect("seek"), 0);
+    assert_eq!(rx.try_iter().map(|r| r.tick).collect::<Vec<_>>(), vec![0]);
+    let (replayed, divergence) = sc.finish();
+    assert_eq!(divergence, None);
+    assert_eq!(replayed.len() as u64, total, "every tick stepped once in order");
+
+    // A clip cannot be sought before its start.
+    rec.header.clip_from_tick = Some(200);
+    let mut sc = setup.scrubber(&rec, None, vec![]).expect("scrubber");
+    assert_eq!(sc.first_tick(), 200);
+    assert_eq!(sc.seek(50).expect("seek"), 200);
+    assert_eq!(sc.last().map(|r| r.twin_state()), Some(rec.ticks[200].state.clone()));
+}

@@ -1,0 +1,131 @@
+#!/usr/bin/env python3
+"""Loop tick time with and without browser viewers attached (issue 5).
+
+    .venv/bin/python tests/bench/viewers.py [--seconds 30] [--viewers 5] [--pin] [--rate-hz 25]
+
+Runs `exbody serve --no-viewer` (real time, built-in motion, reference PD) twice: once alone,
+and once with the viser app (`python -m web.exbody_viser`) and N headless Chromium pages
+(separate browser processes, WebGL through SwiftShader) open on it. The loop measures each
+tick's compute time itself (`TickRecord.compute_us`: controls, reference, controller, 10
+physics steps, record; not the sleep); this reads it back from the session's `.exrec` over
+the same window length in both runs (the first `--warmup` seconds, and in the viewer run
+everything before all pages show the twin, are left out) and prints p50/p99/max and the
+ratio of the p99s. `--pin` puts the server on CPU 0 and everything else (the viewer, the
+browsers, this script) on the other CPUs. Nothing here is asserted: it is a measurement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tests"))
+
+import exrec  # noqa: E402
+from web_harness import M, BusWatch, Proc, Viewer, exbody_bin, free_port, hud, wait_until, zenoh_session  # noqa: E402
+
+
+def serve(zport: int, prefix: str, rec_dir: Path, pin: bool) -> Proc:
+    argv = [str(exbody_bin()), "serve", "--listen", f"tcp/127.0.0.1:{zport}", "--prefix", prefix,
+            "--recordings-dir", str(rec_dir), "--no-viewer"]
+    if pin:
+        argv = ["taskset", "-c", "0", *argv]
+    p = Proc("exbody serve", argv)
+    p.wait_line("Ctrl-C to stop", 60)
+    return p
+
+
+def window_stats(rec_dir: Path, first_tick: int, n: int) -> dict:
+    path = next(rec_dir.glob("*.exrec"))
+    rec = exrec.read(path)
+    c = np.array(rec.compute_us()[first_tick:first_tick + n])
+    if len(c) < n:
+        raise SystemExit(f"{path}: only {len(c)} of {n} ticks after tick {first_tick}")
+    return {"ticks": len(c), "p50": float(np.percentile(c, 50)), "p99": float(np.percentile(c, 99)),
+            "max": float(c.max()), "mean": float(c.mean())}
+
+
+def run(args, viewers: int, tmp: Path) -> dict:
+    zport, prefix = free_port(), f"bench{os.getpid()}v{viewers}"
+    rec_dir = tmp / f"rec{viewers}"
+    procs, drivers = [], []
+    session = watch = None
+    try:
+        server = serve(zport, prefix, rec_dir, args.pin)
+        procs.append(server)
+        session = zenoh_session(zport)
+        watch = BusWatch(session, M.Keys(prefix))
+        watch.wait_state(lambda s: s.tick > 0, 30, "the server's states")
+        if viewers:
+            from browser import open_browser
+            from selenium.webdriver.common.by import By  # noqa: F401  (selenium present)
+
+            viewer = Viewer(zport, prefix, free_port(), "--rate-hz", str(args.rate_hz))
+            procs.append(viewer)
+            for _ in range(viewers):
+                d = open_browser(960, 700)
+                drivers.append(d)
+                d.set_page_load_timeout(120)
+                d.get(viewer.url)
+            for d in drivers:
+                wait_until(lambda: hud(d, "server") == "connected", 120, "a page connected", period=0.5)
+        t0 = watch.latest().tick + int(args.warmup * 50)
+        end = t0 + int(args.seconds * 50)
+        watch.wait_state(lambda s: s.tick >= end, args.seconds + args.warmup + 60, "the measured window")
+        server.stop()
+        line = next((l for l in server.lines if "late ticks" in l), "")
+        stats = window_stats(rec_dir, t0, int(args.seconds * 50))
+        stats["server"] = line.strip()
+        return stats
+    finally:
+        for d in drivers:
+            try:
+                d.quit()
+            except Exception:  # noqa: BLE001
+                pass
+        if watch is not None:
+            watch.close()
+        if session is not None:
+            session.close()
+        for p in reversed(procs):
+            p.stop(signal.SIGINT)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=30.0, help="measured window per run (s)")
+    ap.add_argument("--warmup", type=float, default=5.0, help="left out before the window (s)")
+    ap.add_argument("--viewers", type=int, default=5, help="headless Chromium pages on the viser app")
+    ap.add_argument("--rate-hz", type=float, default=25.0, help="the viser app's scene update rate")
+    ap.add_argument("--pin", action="store_true", help="server on CPU 0, everything else elsewhere")
+    args = ap.parse_args()
+    if args.pin:
+        others = set(range(os.cpu_count() or 1)) - {0}
+        if not others:
+            raise SystemExit("--pin needs two CPUs")
+        os.sched_setaffinity(0, others)  # children (viewer, chromedriver, chromium) inherit it
+    with tempfile.TemporaryDirectory(prefix="exbody-bench-viewers-") as tmp:
+        base = run(args, 0, Path(tmp))
+        loaded = run(args, args.viewers, Path(tmp))
+    print(f"\nloop tick compute time, {args.seconds:g} s windows, {os.cpu_count()} CPUs"
+          f"{', server pinned to CPU 0' if args.pin else ''}:")
+    print("| run | ticks | p50 µs | p99 µs | max µs | mean µs |")
+    print("|---|---|---|---|---|---|")
+    for name, st in (("no viewer", base), (f"{args.viewers} viser pages (headless Chromium)", loaded)):
+        print(f"| {name} | {st['ticks']} | {st['p50']:.0f} | {st['p99']:.0f} | {st['max']:.0f} | {st['mean']:.0f} |")
+    print(f"\np99 ratio (viewers / none): {loaded['p99'] / base['p99']:.2f}; p50 ratio {loaded['p50'] / base['p50']:.2f}")
+    for name, st in (("no viewer", base), ("viewers", loaded)):
+        print(f"{name}: {st['server']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
