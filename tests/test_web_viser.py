@@ -389,11 +389,13 @@ def test_viewer_waits_for_a_restarted_server(live):
     senders = [hud(d, "sender") for d in (a, b)]
     live.server.stop()
     # Every control from both pages is in the stopped session's recording.
-    rec = next((live.tmp / "recordings").glob("*.exrec"))
+    rec = next(p for p in (live.tmp / "recordings").glob("*.exrec") if "-clip" not in p.name)
     info = subprocess.run([str(exbody_bin()), "recordings", "inspect", str(rec)], capture_output=True, text=True, timeout=60)
     assert info.returncode == 0, info.stderr
     recorded = next(l for l in info.stdout.splitlines() if l.startswith("senders")).split(":", 1)[1]
     assert all(s in recorded for s in senders), (senders, info.stdout)
+    # The clip marked from page A is listed in the session's full recording.
+    assert "clips marked: [" in info.stdout, info.stdout
     for d in (a, b):
         wait_hud(d, "server", lambda v: "waiting for server" in v, 15, "the viewer notices the server is gone")
         assert labelled_input(d, "Source").get_attribute("disabled") is not None

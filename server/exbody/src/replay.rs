@@ -722,7 +722,7 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
                     to.saturating_sub(from) as f64 / hz
                 );
             }
-            if !s.clips.is_empty() {
+            if !s.clips.is_empty() && h.clip_from_tick.is_none() {
                 let list: Vec<String> = s.clips.iter().map(|(a, b)| format!("[{a}, {b}) = {:.2}-{:.2} s", *a as f64 / hz, *b as f64 / hz)).collect();
                 println!("clips marked: {}", list.join(", "));
             }
