@@ -106,6 +106,7 @@ def main() -> int:
     ap.add_argument("--viewers", type=int, default=5, help="headless Chromium pages on the viser app")
     ap.add_argument("--rate-hz", type=float, default=25.0, help="the viser app's scene update rate")
     ap.add_argument("--pin", action="store_true", help="server on CPU 0, everything else elsewhere")
+    ap.add_argument("--settle", type=float, default=20.0, help="idle seconds before each run (s)")
     args = ap.parse_args()
     if args.pin:
         others = set(range(os.cpu_count() or 1)) - {0}
@@ -113,9 +114,12 @@ def main() -> int:
             raise SystemExit("--pin needs two CPUs")
         os.sched_setaffinity(0, others)  # children (viewer, chromedriver, chromium) inherit it
     with tempfile.TemporaryDirectory(prefix="exbody-bench-viewers-") as tmp:
+        time.sleep(args.settle)
         base = run(args, 0, Path(tmp))
+        time.sleep(args.settle)
         loaded = run(args, args.viewers, Path(tmp))
-    print(f"\nloop tick compute time, {args.seconds:g} s windows, {os.cpu_count()} CPUs"
+    print(f"\nloop tick compute time, {args.seconds:g} s windows, {os.cpu_count()} CPUs, load average "
+          f"{os.getloadavg()[0]:.1f} at the end"
           f"{', server pinned to CPU 0' if args.pin else ''}:")
     print("| run | ticks | p50 µs | p99 µs | max µs | mean µs |")
     print("|---|---|---|---|---|---|")
