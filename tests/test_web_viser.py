@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from web_harness import (  # noqa: E402
     ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, button_enabled, choose, click_button, exbody_bin,
-    free_port, hud, labelled_input, scene_crop, type_number, wait_hud, wait_until, zenoh_session,
+    free_port, hud, labelled_input, scene_crop, slider_key, type_number, wait_hud, wait_until, zenoh_session,
 )
 import exrec  # noqa: E402
 
@@ -459,10 +459,21 @@ def test_replay_is_scrubbed_from_a_page_and_shows_the_recorded_states(live):
         info = M.decode(bytes(replies[0].ok.payload.to_bytes()), M.SessionInfo)
         assert info.replay.tick == target and info.replay.paused and info.replay.total_ticks == len(recorded.ticks)
         assert info.replay.first_tick == 0
-    # Speed and play from page B: the replay runs on from the last seek, 4x faster.
+    # The slider, from the keyboard on page B: End shows the last tick.
+    from selenium.webdriver.common.keys import Keys
+
+    last = len(recorded.ticks) - 1
+    slider_key(b, "Tick", Keys.END)
+    live.watch.wait_control(lambda c: c.command.op == "seek" and c.command.tick == last, 10, "a slider seek to the end")
+    st = live.watch.wait_state(lambda s: s.tick == last, 30, "the replay's last state")
+    assert M.encode(st) == M.encode(recorded.state(last))
+    # Speed and play from page B: at the end, play starts again from the first tick, 4x faster.
     choose(b, "Speed", "4x")
     live.watch.wait_control(lambda c: c.command.op == "set_speed" and c.command.factor == 4.0, 10, "4x from page B")
+    with live.watch.lock:
+        live.watch.states.clear()  # from here on, only states sent after Play
     click_button(b, "Play")
+    live.watch.wait_state(lambda s: s.tick < 100, 15, "the replay playing again from the start")
     live.watch.wait_state(lambda s: s.tick > forward + 20, 15, "the replay playing on")
     wait_hud(a, "replay", lambda v: "4x, playing" in v, 15, "page A shows 4x, playing")
     st = live.watch.wait_state(lambda s: s.tick > forward + 20, 5, "a later state")

@@ -256,6 +256,21 @@ def type_number(driver, label: str, value: int, timeout: float = 20.0) -> None:
     wait_until(put, timeout, f"`{value}` typed into `{label}`", period=0.5)
 
 
+def slider_key(driver, label: str, key: str, timeout: float = 20.0) -> None:
+    """Presses ``key`` (a selenium ``Keys`` value) on the thumb of the viser slider labelled
+    ``label``, as a keyboard user does (Home/End/arrows move it)."""
+    from selenium.webdriver.common.by import By
+
+    def press():
+        thumb = driver.find_element(By.XPATH, f"//label[normalize-space()='{label}']/following::*[@role='slider'][1]")
+        if thumb.get_attribute("aria-disabled") == "true" or thumb.get_attribute("data-disabled") is not None:
+            return False
+        thumb.send_keys(key)
+        return True
+
+    wait_until(press, timeout, f"the `{label}` slider", period=0.5)
+
+
 def button_enabled(driver, text: str) -> bool:
     from selenium.webdriver.common.by import By
 
