@@ -61,8 +61,15 @@ pub fn site_packages() -> Option<PathBuf> {
 /// repository root, e.g. `../shared/...` or `policies/test_models/...`) or a file inside an
 /// installed package.
 pub fn load_policy(manifest_path: &Path) -> Result<exbody_policy::OnnxPolicy> {
+    load_policy_with(manifest_path, |_| {})
+}
+
+/// [`load_policy`] with a change to the manifest before the model is checked against it
+/// (e.g. the fidelity harness lifting the command clip).
+pub fn load_policy_with(manifest_path: &Path, change: impl FnOnce(&mut exbody_policy::Manifest)) -> Result<exbody_policy::OnnxPolicy> {
     let text = read_text(manifest_path)?;
-    let manifest = exbody_policy::Manifest::from_toml(&text).with_context(|| format!("policy manifest {}", manifest_path.display()))?;
+    let mut manifest = exbody_policy::Manifest::from_toml(&text).with_context(|| format!("policy manifest {}", manifest_path.display()))?;
+    change(&mut manifest);
     let onnx = match &manifest.model.location {
         exbody_policy::ModelLocation::Repo { path } => {
             // Paths are relative to the repository root: the manifest's nearest ancestor
@@ -78,4 +85,13 @@ pub fn load_policy(manifest_path: &Path) -> Result<exbody_policy::OnnxPolicy> {
     };
     let bytes = std::fs::read(&onnx).with_context(|| format!("reading policy {}", onnx.display()))?;
     exbody_policy::OnnxPolicy::load(&bytes, manifest).map_err(|e| anyhow::anyhow!("{}: {e}", manifest_path.display()))
+}
+
+/// A file of this repository (a helper script, the venv's Python), looked up from the current
+/// folder upwards, then in the source tree the binary was built from.
+pub fn repo_file(rel: &str) -> PathBuf {
+    let from_cwd = std::env::current_dir()
+        .ok()
+        .and_then(|d| d.ancestors().map(|a| a.join(rel)).find(|p| p.exists()));
+    from_cwd.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(rel))
 }

@@ -38,8 +38,8 @@ pub struct BenchArgs {
 fn loop_ticks(cfg: &TwinConfig, controller: &str, policies: &[PathBuf], seconds: f64) -> Result<(f64, f64, f64)> {
     use crate::rt::{Inputs, LiveInputs, RtLoop, SimClock, SinkQueue};
     let (model, _, _) = crate::session::load_model(cfg, None)?;
+    let (ctrls, _) = crate::session::controllers(cfg, &model, policies)?;
     let twin = Twin::new(model, cfg.clone())?;
-    let (ctrls, _) = crate::session::controllers(cfg, policies)?;
     let builtin = exbody_motion::BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m)?;
     let ticks = (seconds * cfg.control_hz()).round() as u64;
     let q = SinkQueue::new("bench", ticks as usize + 1);

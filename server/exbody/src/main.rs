@@ -1,6 +1,6 @@
 //! `exbody`: the teleoperation and visualization server for the Unitree G1.
 
-use exbody::{bench, cli, motion_cli, replay, session};
+use exbody::{bench, cli, fidelity, motion_cli, replay, session};
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -23,6 +23,8 @@ enum Command {
     Recordings(replay::RecordingsCommand),
     /// Benchmark the twin against MuJoCo on the same G1 (prints a markdown table).
     Bench(bench::BenchArgs),
+    /// Run a policy in the twin and in MuJoCo on the same scenarios (prints a markdown table).
+    Fidelity(fidelity::FidelityArgs),
     /// Motion files: import, retarget onto the G1 (motion library), inspect in rerun.
     #[command(subcommand)]
     Motion(motion_cli::MotionCommand),
@@ -40,6 +42,7 @@ fn main() -> std::process::ExitCode {
     let result = match &cli.command {
         Command::Serve(args) => session::serve(&cli.zenoh, args),
         Command::Bench(args) => bench::bench(args),
+        Command::Fidelity(args) => fidelity::fidelity(args),
         Command::Replay(args) => replay::replay(&cli.zenoh, args),
         Command::Recordings(cmd) => replay::recordings(cmd),
         Command::Motion(cmd) => motion_cli::run(cmd),

@@ -150,7 +150,7 @@ fn run_replay(
     }
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
     let recorded_policies: Vec<PathBuf> = rec.header.controllers.iter().filter_map(|c| c.manifest.as_ref().map(PathBuf::from)).collect();
-    let (ctrls, _) = controllers(&config, &recorded_policies)?;
+    let (ctrls, _) = controllers(&config, &model, &recorded_policies)?;
     for (c, info) in ctrls.iter().zip(&rec.header.controllers) {
         if c.content_hash() != info.hash {
             tracing::warn!(controller = c.name(), "controller differs from the recorded one ({} vs {})", c.content_hash(), info.hash);

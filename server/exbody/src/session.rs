@@ -103,12 +103,21 @@ pub fn load_model(config: &TwinConfig, urdf: Option<&std::path::Path>) -> Result
 }
 
 /// The controllers a session offers: the reference PD first (the default and the fallback),
-/// then one ONNX policy per manifest. Also returns each controller's manifest path.
-pub fn controllers(config: &TwinConfig, policy_manifests: &[PathBuf]) -> Result<(Vec<Box<dyn Controller>>, Vec<Option<String>>)> {
+/// then one ONNX policy per manifest. Also returns each controller's manifest path. Policies
+/// that observe the robot's key bodies get forward kinematics of `model` wired in.
+pub fn controllers(
+    config: &TwinConfig,
+    model: &Arc<exbody_twin::G1Model>,
+    policy_manifests: &[PathBuf],
+) -> Result<(Vec<Box<dyn Controller>>, Vec<Option<String>>)> {
     let mut out: Vec<Box<dyn Controller>> = vec![Box::new(ReferencePd::new(config.reference_gains(), config.default_pose()))];
     let mut manifests = vec![None];
     for path in policy_manifests {
-        let policy = assets::load_policy(path)?;
+        let mut policy = assets::load_policy(path)?;
+        if policy.manifest().obs.iter().any(|t| t.kind == exbody_policy::TermKind::KeybodyDiff) {
+            let mut fk = exbody_twin::KeypointFk::new(Arc::clone(model))?;
+            policy.set_keypoint_provider(Box::new(move |s, out| fk.compute(s, out)));
+        }
         tracing::info!(policy = policy.name(), manifest = %path.display(), "policy loaded");
         out.push(Box::new(policy));
         manifests.push(Some(path.display().to_string()));
@@ -136,7 +145,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let control_hz = config.control_hz();
     let physics_hz = 1.0 / config.sim.dt_secs;
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
-    let (controllers, manifests) = controllers(&config, &args.policies)?;
+    let (controllers, manifests) = controllers(&config, &model, &args.policies)?;
     let builtin = BuiltinProgram::embedded(config.default_pose(), config.sim.spawn_height_m)?;
 
     let keys = Keys::new(z.prefix.clone());

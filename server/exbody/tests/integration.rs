@@ -241,9 +241,9 @@ fn shipped_zenoh_config_parses() {
 fn failing_policy_falls_back_to_the_standing_controller() {
     let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
     let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
-    let twin = Twin::new(model, cfg.clone()).expect("twin");
+    let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
     let (controllers, manifests) =
-        exbody::session::controllers(&cfg, &[repo_root().join("policies/test_models/nan_policy.toml")]).expect("controllers");
+        exbody::session::controllers(&cfg, &model, &[repo_root().join("policies/test_models/nan_policy.toml")]).expect("controllers");
     assert_eq!(manifests.len(), 2);
     let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
     let inputs = Arc::new(Inputs::default());
@@ -276,4 +276,76 @@ fn a_policy_that_does_not_match_its_manifest_is_refused_by_name() {
     std::fs::write(&path, text).expect("write");
     let err = exbody::assets::load_policy(&path).err().expect("refused").to_string();
     assert!(err.contains("9") && err.contains("6"), "{err}");
+}
+
+// ---- fidelity harness ------------------------------------------------------------------------
+
+use exbody::fidelity::{self, MujocoSim, RapierSim, RunMetrics, Sim};
+
+#[test]
+fn fidelity_command_clip_section_and_verdict() {
+    let text = std::fs::read_to_string(repo_root().join("policies/unitree_rl_lab_g1_29dof_velocity.toml")).expect("manifest");
+    let m = exbody_policy::Manifest::from_toml(&text).expect("parses");
+    // deploy.yaml's joystick ranges: vx [-0.5, 1], vy ±0.3, wz ±0.2.
+    assert_eq!(fidelity::effective_command(&m, [0.0, 0.0, 0.5]), [0.0, 0.0, 0.2]);
+    assert_eq!(fidelity::effective_command(&m, [2.0, -1.0, -0.1]), [1.0, -0.3, -0.1]);
+
+    let run = |fell: bool, lin: f64, r: Option<f64>| RunMetrics {
+        survived_secs: if fell { 3.0 } else { 20.0 },
+        fell,
+        lin_vel_err: lin,
+        ref_joint_err: r,
+        ..Default::default()
+    };
+    assert!(fidelity::verdict(&run(false, 0.12, None), &run(false, 0.10, None)).0);
+    assert!(!fidelity::verdict(&run(false, 0.16, None), &run(false, 0.10, None)).0, "1.6x is beyond 1.5x");
+    assert!(!fidelity::verdict(&run(true, 0.05, None), &run(false, 0.10, None)).0, "falls where MuJoCo survives");
+    assert!(fidelity::verdict(&run(true, 0.50, None), &run(true, 0.40, None)).0, "both fall: not the twin's fault");
+    assert!(fidelity::verdict(&run(false, 0.001, None), &run(false, 0.0001, None)).0, "both track perfectly");
+    // Tracking policies are judged on the reference joint error, not the velocity.
+    assert!(fidelity::verdict(&run(false, 0.9, Some(0.08)), &run(false, 0.1, Some(0.07))).0);
+    assert!(!fidelity::verdict(&run(false, 0.1, Some(0.2)), &run(false, 0.1, Some(0.1))).0);
+
+    let dir = std::env::temp_dir().join(format!("exbody-fid-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let md = dir.join("F.md");
+    std::fs::write(&md, "# Title\n\nhand-written notes\n").expect("write");
+    let section = |body: &str| format!("<!-- fidelity:p -->\n{body}\n<!-- /fidelity:p -->\n");
+    fidelity::write_section(&md, "p", &section("first")).expect("append");
+    fidelity::write_section(&md, "q", "<!-- fidelity:q -->\nother\n<!-- /fidelity:q -->\n").expect("append q");
+    fidelity::write_section(&md, "p", &section("second")).expect("replace");
+    let text = std::fs::read_to_string(&md).expect("read");
+    assert!(text.starts_with("# Title\n\nhand-written notes\n"), "{text}");
+    assert!(text.contains("second") && !text.contains("first"), "{text}");
+    assert!(text.find("fidelity:p").unwrap() < text.find("fidelity:q").unwrap(), "replaced in place: {text}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The same stand scenario in the twin and in MuJoCo: both stand with the stiff reference PD,
+/// the harness measures what it should (no motion: tiny velocity error; samples after the
+/// settle time only).
+#[test]
+fn fidelity_scenario_runs_in_both_simulators() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let mut pd = ReferencePd::new(cfg.reference_gains(), cfg.default_pose());
+    let initial = cfg.default_pose();
+    let mut rapier = RapierSim::new(Arc::clone(&model), cfg.clone());
+    let r = fidelity::run_scenario(&mut rapier, &mut pd, &initial, [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("rapier");
+    assert!(!r.fell, "{r:?}");
+    assert_eq!(r.samples, 100, "3 s at 50 Hz minus the 1 s settle time");
+    assert!(r.lin_vel_err < 0.05 && r.yaw_rate_err < 0.05, "standing still: {r:?}");
+    assert!(r.tau_mean > 1.0 && r.tau_peak >= r.tau_mean, "PD holds the robot up: {r:?}");
+
+    let mut mj = MujocoSim::spawn(&python(), None, Some("implicitfast"), cfg.clone()).expect("the MuJoCo peer starts");
+    let m = fidelity::run_scenario(&mut mj, &mut pd, &initial, [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("mujoco");
+    assert!(!m.fell, "{m:?}");
+    assert!(m.lin_vel_err < 0.05, "{m:?}");
+    // Same robot, same PD: the mean torques agree within a factor 2.
+    assert!((0.5..2.0).contains(&(r.tau_mean / m.tau_mean)), "rapier {} vs MuJoCo {}", r.tau_mean, m.tau_mean);
+    // A second scenario on the same peer starts from a fresh reset.
+    let m2 = fidelity::run_scenario(&mut mj, &mut pd, &initial, [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("mujoco again");
+    assert_eq!(m2.samples, m.samples);
+    assert!((m2.tau_mean - m.tau_mean).abs() < 1e-9, "MuJoCo is deterministic from a reset");
+    assert_eq!(mj.label(), "MuJoCo");
 }

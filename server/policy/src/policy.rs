@@ -462,6 +462,19 @@ impl Controller for OnnxPolicy {
         g
     }
 
+    /// The model's own reference (ONNX with a motion clip), on the twin's joints; locked
+    /// joints keep their default.
+    fn tracked_joint_pos(&self) -> Option<[f64; ACTION_DIM]> {
+        let r = self.model_ref.as_ref()?;
+        let mut out = self.fallback_targets;
+        for (t, v) in out.iter_mut().enumerate() {
+            if let Some(x) = self.map.policy_of(t).and_then(|p| r.joint_pos_rad.get(p)) {
+                *v = *x;
+            }
+        }
+        Some(out)
+    }
+
     fn act(&mut self, input: &ControlInput<'_>) -> [f64; ACTION_DIM] {
         self.health.ticks.fetch_add(1, Ordering::Relaxed);
         if self.health.status.load(Ordering::Relaxed) != STATUS_HEALTHY {

@@ -58,6 +58,16 @@ pub struct ContactConfig {
     pub foot_collider: FootCollider,
     pub foot_links: Vec<String>,
     pub self_collision: bool,
+    /// Softness of the feet-floor contact: natural frequency (Hz) and damping ratio of the
+    /// position correction. Absent: rapier's defaults for contacts with a fixed body (60 Hz, 10).
+    #[serde(default)]
+    pub softness_hz: Option<f64>,
+    #[serde(default)]
+    pub softness_damping_ratio: Option<f64>,
+    /// Rapier's contact recycling (keep last step's contact points while a pair barely
+    /// moved). Absent: rapier's default (on).
+    #[serde(default)]
+    pub recycling: Option<bool>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -76,6 +86,9 @@ pub struct JointConfig {
     pub kp: f64,
     pub kd: f64,
     pub effort_nm: f64,
+    /// Reflected rotor inertia of this joint (kg m^2); `[sim] armature` when absent.
+    #[serde(default)]
+    pub armature: Option<f64>,
 }
 
 /// Per-actuated-joint PD gains, in the ExBody2 order.
@@ -112,6 +125,9 @@ impl TwinConfig {
             if !(j.kp >= 0.0 && j.kd >= 0.0 && j.effort_nm > 0.0 && j.default_rad.is_finite()) {
                 return Err(TwinError::Config(format!("[joints.{name}]: kp, kd ≥ 0 and effort_nm > 0 required")));
             }
+            if let Some(a) = j.armature.filter(|a| !(a.is_finite() && *a >= 0.0)) {
+                return Err(TwinError::Config(format!("[joints.{name}]: armature = {a} must be ≥ 0")));
+            }
         }
         Ok(())
     }
@@ -127,6 +143,11 @@ impl TwinConfig {
 
     pub fn default_pose(&self) -> [f64; 23] {
         self.per_joint(|j| j.default_rad)
+    }
+
+    /// Per-joint armature: the joint's own value, else `[sim] armature`.
+    pub fn armatures(&self) -> [f64; 23] {
+        self.per_joint(|j| j.armature.unwrap_or(self.sim.armature))
     }
 
     pub fn effort_limits(&self) -> [f64; 23] {

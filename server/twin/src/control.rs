@@ -30,6 +30,11 @@ pub trait Controller: Send {
     fn needs_fallback(&self) -> bool {
         false
     }
+    /// The joint positions the controller is tracking right now, when it has its own
+    /// reference (a policy with a motion clip inside its model), twin order.
+    fn tracked_joint_pos(&self) -> Option<[f64; ACTION_DIM]> {
+        None
+    }
     /// A hash of what defines the controller (policy weights, gains), for recordings.
     fn content_hash(&self) -> String {
         let g = self.gains();

@@ -36,3 +36,48 @@ impl<'m> Kinematics<'m> {
         Some(self.world_from_body[*body] * body_from_link)
     }
 }
+
+/// The robot's own key-body positions in the layout of a reference frame's keypoints: each of
+/// [`exbody_schema::KEY_BODIES`] relative to the base, in the heading (yaw-only) frame, from the
+/// measured joint angles and base pose. Feeds the policies' key-body terms.
+pub struct KeypointFk {
+    model: std::sync::Arc<G1Model>,
+    /// Model joint index of each ExBody2 joint.
+    joint_of_action: Vec<Option<usize>>,
+    q: Vec<f64>,
+}
+
+impl KeypointFk {
+    /// Fails when a key body is not a link of the model.
+    pub fn new(model: std::sync::Arc<G1Model>) -> Result<Self, crate::TwinError> {
+        if let Some(missing) = exbody_schema::KEY_BODIES.iter().find(|k| !model.frames.contains_key(**k)) {
+            return Err(crate::TwinError::Model(format!("key body `{missing}` is not a link of the model")));
+        }
+        let joint_of_action = exbody_schema::EXBODY2_JOINTS.iter().map(|n| model.joint_index(n)).collect();
+        let q = vec![0.0; model.joints.len()];
+        Ok(Self { model, joint_of_action, q })
+    }
+
+    /// Writes the 12 × 3 local key-body positions (m) for the state in `sensors`.
+    pub fn compute(&mut self, sensors: &crate::Sensors, out: &mut [f64; 3 * exbody_schema::NUM_KEY_BODIES]) {
+        self.q.fill(0.0);
+        for (i, j) in self.joint_of_action.iter().enumerate() {
+            if let Some(j) = j {
+                self.q[*j] = sensors.joint_pos_rad[i];
+            }
+        }
+        let [w, x, y, z] = sensors.base_quat_wxyz;
+        let rot = UnitQuaternion::new_normalize(nalgebra::Quaternion::new(w, x, y, z));
+        let p = sensors.base_pos_m;
+        let base = Isometry3::from_parts(nalgebra::Translation3::new(p[0], p[1], p[2]), rot);
+        let mut fk = Kinematics::new(&self.model);
+        fk.update(&base, &self.q);
+        let fwd = rot * nalgebra::Vector3::x();
+        let heading_inv = UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), fwd.y.atan2(fwd.x)).inverse();
+        for (k, name) in exbody_schema::KEY_BODIES.iter().enumerate() {
+            let world = fk.frame(name).map_or(base.translation.vector, |f| f.translation.vector);
+            let local = heading_inv * (world - base.translation.vector);
+            out[3 * k..3 * k + 3].copy_from_slice(local.as_slice());
+        }
+    }
+}

@@ -84,6 +84,20 @@ impl Twin {
         world.gravity = Vector::new(0.0, 0.0, config.sim.gravity_mps2 as Real);
         world.integration_parameters.dt = config.sim.dt_secs as Real;
         world.integration_parameters.num_solver_iterations = config.sim.solver_iterations;
+        {
+            let ip = &mut world.integration_parameters;
+            if let Some(hz) = config.contact.softness_hz {
+                ip.static_contact_softness.natural_frequency = hz as Real;
+                ip.contact_softness.natural_frequency = hz as Real;
+            }
+            if let Some(z) = config.contact.softness_damping_ratio {
+                ip.static_contact_softness.damping_ratio = z as Real;
+                ip.contact_softness.damping_ratio = z as Real;
+            }
+            if let Some(on) = config.contact.recycling {
+                ip.contact_recycling = on;
+            }
+        }
 
         let ground = world.colliders.insert(
             ColliderBuilder::new(SharedShape::halfspace(Vector::Z))
@@ -223,13 +237,14 @@ impl Twin {
     }
 
     fn apply_joint_parameters(&mut self) {
+        let armature = self.config.armatures();
         let Some(mb) = self.world.multibody_joints.get_multibody_mut(self.multibody) else { return };
         // Rapier gives every angular DoF (the floating base's too) a small default damping;
         // the twin's damping is exactly the PD's kd plus the configured joint damping.
         mb.damping_mut().fill(0.0);
         for (i, a) in self.actuators.iter().enumerate() {
             mb.damping_mut()[a.dof] = (self.gains.kd[i] + self.config.sim.joint_damping) as Real;
-            mb.armature_mut()[a.dof] = self.config.sim.armature as Real;
+            mb.armature_mut()[a.dof] = armature[i] as Real;
         }
     }
 
@@ -373,27 +388,69 @@ impl Twin {
             .first()
             .and_then(|h| self.world.bodies.get(*h))
             .map_or(([0.0; 3], [0.0; 3]), |rb| (v3(rb.linvel()), v3(rb.angvel())));
-        let r_inv = base.rotation.inverse();
-        let ang_body = r_inv * Vector3::from(ang);
-        let gravity = r_inv * Vector3::new(0.0, 0.0, -1.0);
-        let (roll, pitch, yaw) = base.rotation.euler_angles();
-        let q = base.rotation.quaternion();
+        let ang_body = base.rotation.inverse() * Vector3::from(ang);
         let (jq, jqd) = self.joint_state();
-        let tilt = (gravity.z / -1.0).clamp(-1.0, 1.0).acos();
-        let height = base.translation.z;
+        let q = base.rotation.quaternion();
+        Sensors::from_state(
+            &RawState {
+                sim_time_secs: self.sim_time_secs,
+                base_pos_m: [base.translation.x, base.translation.y, base.translation.z],
+                base_quat_wxyz: [q.w, q.i, q.j, q.k],
+                base_lin_vel_world_mps: lin,
+                base_ang_vel_body_radps: [ang_body.x, ang_body.y, ang_body.z],
+                joint_pos_rad: jq,
+                joint_vel_radps: jqd,
+                joint_torque_nm: self.last_torque,
+                foot_contact: [self.foot_in_contact(0), self.foot_in_contact(1)],
+            },
+            &self.config,
+        )
+    }
+}
+
+/// The measured state of a G1 from any simulator (the twin, or a reference simulator in the
+/// fidelity harness), from which [`Sensors`] derives everything else the same way.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawState {
+    pub sim_time_secs: f64,
+    pub base_pos_m: [f64; 3],
+    pub base_quat_wxyz: [f64; 4],
+    pub base_lin_vel_world_mps: [f64; 3],
+    pub base_ang_vel_body_radps: [f64; 3],
+    pub joint_pos_rad: [f64; ACTION_DIM],
+    pub joint_vel_radps: [f64; ACTION_DIM],
+    pub joint_torque_nm: [f64; ACTION_DIM],
+    pub foot_contact: [bool; 2],
+}
+
+impl Sensors {
+    /// Derived sensors (roll/pitch/yaw, projected gravity, fall flag) from a raw state; the
+    /// fall thresholds come from `config`.
+    pub fn from_state(s: &RawState, config: &TwinConfig) -> Self {
+        let [w, x, y, z] = s.base_quat_wxyz;
+        // Unit quaternions in (the twin's and MuJoCo's are); not renormalised, so the twin's
+        // sensors stay bit-identical to its pose.
+        let rot = UnitQuaternion::new_unchecked(Quaternion::new(w, x, y, z));
+        let gravity = rot.inverse() * Vector3::new(0.0, 0.0, -1.0);
+        let (roll, pitch, yaw) = rot.euler_angles();
+        let q = rot.quaternion();
+        let tilt = (-gravity.z).clamp(-1.0, 1.0).acos();
+        let height = s.base_pos_m[2];
         Sensors {
-            sim_time_secs: self.sim_time_secs,
-            base_pos_m: [base.translation.x, base.translation.y, base.translation.z],
+            sim_time_secs: s.sim_time_secs,
+            base_pos_m: s.base_pos_m,
             base_quat_wxyz: [q.w, q.i, q.j, q.k],
-            base_lin_vel_mps: lin,
-            base_ang_vel_radps: [ang_body.x, ang_body.y, ang_body.z],
+            base_lin_vel_mps: s.base_lin_vel_world_mps,
+            base_ang_vel_radps: s.base_ang_vel_body_radps,
             roll_pitch_yaw_rad: [roll, pitch, yaw],
             projected_gravity: [gravity.x, gravity.y, gravity.z],
-            joint_pos_rad: jq,
-            joint_vel_radps: jqd,
-            joint_torque_nm: self.last_torque,
-            foot_contact: [self.foot_in_contact(0), self.foot_in_contact(1)],
-            fallen: height < self.config.sim.fallen_height_m || tilt > self.config.sim.fallen_tilt_rad,
+            joint_pos_rad: s.joint_pos_rad,
+            joint_vel_radps: s.joint_vel_radps,
+            joint_torque_nm: s.joint_torque_nm,
+            foot_contact: s.foot_contact,
+            fallen: !height.is_finite()
+                || height < config.sim.fallen_height_m
+                || !(tilt <= config.sim.fallen_tilt_rad),
         }
     }
 }

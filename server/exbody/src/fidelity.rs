@@ -1,0 +1,689 @@
+//! `exbody fidelity <policy>`: the same policy, the same commands and the same initial state in
+//! the rapier twin and in MuJoCo, side by side.
+//!
+//! The policy runs here, in the server's own runtime (manifest, observation engine, action
+//! sanitising) for both simulators; the MuJoCo side (`policies/tools/mujoco_peer.py`) only
+//! simulates: it receives PD targets over stdio and answers raw states, from which the same
+//! [`Sensors::from_state`] derives what the policy sees. So the simulators are the only
+//! difference between the two columns.
+
+use std::fmt::Write as _;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use exbody_policy::{PolicyKind, TermKind};
+use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS};
+use exbody_twin::{ControlInput, Controller, Gains, G1Model, RawState, Sensors, Twin, TwinConfig};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use serde_json::{Value, json};
+
+use crate::assets;
+use crate::session::{load_model, load_twin_config};
+
+#[derive(Debug, Clone, Args)]
+pub struct FidelityArgs {
+    /// The policy manifest (TOML).
+    pub policy: PathBuf,
+    /// Simulated seconds per scenario.
+    #[arg(long, default_value_t = 20.0)]
+    pub seconds: f64,
+    /// Scenarios to run (default: stand, walk_forward, walk_sideways, turn for locomotion
+    /// policies; track_clip for whole-body tracking policies).
+    #[arg(long = "scenario")]
+    pub scenarios: Vec<String>,
+    /// Twin config (TOML). Default: the shipped server/config/g1_twin.toml.
+    #[arg(long)]
+    pub twin_config: Option<PathBuf>,
+    #[arg(long)]
+    pub g1_urdf: Option<PathBuf>,
+    /// Python with mujoco installed (default: the project venv).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// MuJoCo integrator: `implicitfast` (default) integrates the PD's damping implicitly, as
+    /// the twin and Isaac Lab's PhysX drives do; `euler` is the scene as shipped (explicit
+    /// actuator damping; see policies/FIDELITY.md for what it changes).
+    #[arg(long, default_value = "implicitfast")]
+    pub mujoco_integrator: String,
+    /// Only the rapier twin (no MuJoCo column).
+    #[arg(long)]
+    pub no_mujoco: bool,
+    /// Also write the table into this markdown file, replacing this policy's section
+    /// (between `<!-- fidelity:NAME -->` markers) or appending it.
+    #[arg(long)]
+    pub write: Option<PathBuf>,
+    /// Seconds at the start of each scenario left out of the tracking errors (the start-up
+    /// transient: dropping onto the floor, accelerating to the command).
+    #[arg(long, default_value_t = 2.0)]
+    pub settle_secs: f64,
+    /// Give the policy the scenario's command as is, without the manifest's own
+    /// `velocity_command` clip (the deployment's joystick range).
+    #[arg(long)]
+    pub raw_commands: bool,
+    /// Tuning sweep: run the rapier side once per twin variant (armature, friction, feet,
+    /// solver iterations, dt) against one MuJoCo run, and print a summary table.
+    #[arg(long)]
+    pub sweep: bool,
+}
+
+/// The twin settings the sweep tries, each a change to the config in use.
+pub fn sweep_variants() -> Vec<(&'static str, fn(&mut TwinConfig))> {
+    fn mjcf_armature(c: &mut TwinConfig) {
+        // The MJCF's reflected rotor inertias (holosoma g1_29dof.xml classes).
+        for (name, j) in c.joints.iter_mut() {
+            let a = if name.contains("hip_roll") || name.contains("knee") {
+                0.025_101_925
+            } else if name.contains("hip") || name == "waist_yaw_joint" {
+                0.010_177_520_04
+            } else if name.contains("ankle") || name.starts_with("waist") {
+                0.007_219_45
+            } else {
+                0.003_609_725
+            };
+            j.armature = Some(a);
+        }
+    }
+    vec![
+        ("as configured", |_| {}),
+        ("armature as in the MJCF (per joint)", mjcf_armature),
+        ("armature 5e-5 on every joint", |c| {
+            c.joints.values_mut().for_each(|j| j.armature = None);
+            c.sim.armature = 5e-5;
+        }),
+        ("friction 0.8 (the MJCF's foot/floor pairs)", |c| c.contact.friction = 0.8),
+        ("URDF feet (7 cylinders each)", |c| c.contact.foot_collider = exbody_twin::config::FootCollider::Urdf),
+        ("solver iterations 4", |c| c.sim.solver_iterations = 4),
+        ("dt 1 ms (decimation 20)", |c| {
+            c.sim.dt_secs = 0.001;
+            c.sim.decimation = 20;
+        }),
+        ("joint damping 0.1 N m s/rad (stand-in for frictionloss)", |c| c.sim.joint_damping = 0.1),
+        ("solver iterations 2", |c| c.sim.solver_iterations = 2),
+        ("friction 0.5", |c| c.contact.friction = 0.5),
+        ("contact softness 16 Hz, damping ratio 1 (MuJoCo solref 0.01 1)", |c| {
+            c.contact.softness_hz = Some(16.0);
+            c.contact.softness_damping_ratio = Some(1.0);
+        }),
+        ("contact recycling off", |c| c.contact.recycling = Some(false)),
+    ]
+}
+
+/// One scenario: a constant velocity command (heading frame) for a fixed time.
+#[derive(Debug, Clone)]
+pub struct Scenario {
+    pub name: &'static str,
+    pub what: &'static str,
+    pub command: [f64; 3],
+}
+
+pub const SCENARIOS: &[Scenario] = &[
+    Scenario { name: "stand", what: "stand still", command: [0.0, 0.0, 0.0] },
+    Scenario { name: "walk_forward", what: "walk 0.5 m/s forward", command: [0.5, 0.0, 0.0] },
+    Scenario { name: "walk_sideways", what: "walk 0.3 m/s sideways (left)", command: [0.0, 0.3, 0.0] },
+    Scenario { name: "turn", what: "turn 0.5 rad/s (left)", command: [0.0, 0.0, 0.5] },
+    Scenario { name: "track_clip", what: "track the motion clip inside the model", command: [0.0, 0.0, 0.0] },
+];
+
+/// A simulator the harness can drive: reset to a pose, step one control period.
+pub trait Sim {
+    fn label(&self) -> String;
+    fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains) -> Result<Sensors>;
+    fn step(&mut self, targets: &[f64; ACTION_DIM]) -> Result<Sensors>;
+}
+
+/// The rapier twin, rebuilt for every scenario (no state carried over).
+pub struct RapierSim {
+    model: Arc<G1Model>,
+    config: TwinConfig,
+    twin: Option<Twin>,
+}
+
+impl RapierSim {
+    pub fn new(model: Arc<G1Model>, config: TwinConfig) -> Self {
+        Self { model, config, twin: None }
+    }
+}
+
+impl Sim for RapierSim {
+    fn label(&self) -> String {
+        "rapier twin".into()
+    }
+
+    fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains) -> Result<Sensors> {
+        let mut cfg = self.config.clone();
+        for (i, name) in EXBODY2_JOINTS.iter().enumerate() {
+            if let Some(j) = cfg.joints.get_mut(*name) {
+                j.default_rad = q[i];
+            }
+        }
+        let mut twin = Twin::new(Arc::clone(&self.model), cfg)?;
+        twin.set_gains(gains.clone());
+        let s = twin.sensors();
+        self.twin = Some(twin);
+        Ok(s)
+    }
+
+    fn step(&mut self, targets: &[f64; ACTION_DIM]) -> Result<Sensors> {
+        let twin = self.twin.as_mut().context("step before reset")?;
+        twin.step(targets);
+        Ok(twin.sensors())
+    }
+}
+
+/// MuJoCo in a child process (`policies/tools/mujoco_peer.py`).
+pub struct MujocoSim {
+    child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+    config: TwinConfig,
+    hello: Value,
+}
+
+impl MujocoSim {
+    pub fn spawn(python: &Path, twin_config: Option<&Path>, integrator: Option<&str>, config: TwinConfig) -> Result<Self> {
+        let mut cmd = Command::new(python);
+        cmd.arg(assets::repo_file("policies/tools/mujoco_peer.py"));
+        if let Some(i) = integrator {
+            cmd.args(["--integrator", i]);
+        }
+        if let Some(p) = twin_config {
+            cmd.arg("--twin-config").arg(p);
+        }
+        let mut child = cmd
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| format!("starting {} policies/tools/mujoco_peer.py", python.display()))?;
+        let stdin = child.stdin.take().context("peer stdin")?;
+        let stdout = BufReader::new(child.stdout.take().context("peer stdout")?);
+        let mut sim = Self { child, stdin, stdout, config, hello: Value::Null };
+        let hello = sim.read_line().context("the MuJoCo peer did not start (is mujoco installed? ./dev setup)")?;
+        if hello["ready"] != json!(true) {
+            bail!("unexpected greeting from the MuJoCo peer: {hello}");
+        }
+        let joints: Vec<&str> = hello["joints"].as_array().into_iter().flatten().filter_map(Value::as_str).collect();
+        if joints != EXBODY2_JOINTS {
+            bail!("the MuJoCo peer's joint order {joints:?} is not the ExBody2 order");
+        }
+        sim.hello = hello;
+        Ok(sim)
+    }
+
+    fn read_line(&mut self) -> Result<Value> {
+        let mut line = String::new();
+        if self.stdout.read_line(&mut line)? == 0 {
+            bail!("the MuJoCo peer exited");
+        }
+        let v: Value = serde_json::from_str(&line).with_context(|| format!("peer answered `{}`", line.trim()))?;
+        if let Some(e) = v.get("error") {
+            bail!("MuJoCo peer: {e}");
+        }
+        Ok(v)
+    }
+
+    fn request(&mut self, req: &Value) -> Result<Sensors> {
+        writeln!(self.stdin, "{req}")?;
+        self.stdin.flush()?;
+        let v = self.read_line()?;
+        let mut s = Sensors::from_state(&raw_state(&v)?, &self.config);
+        if v.get("diverged") == Some(&json!(true)) {
+            s.fallen = true;
+        }
+        Ok(s)
+    }
+
+    pub fn describe(&self) -> String {
+        format!(
+            "MuJoCo {} ({}, {} solver, {} iterations, {} integrator, dt {} s)",
+            self.hello["mujoco"].as_str().unwrap_or("?"),
+            self.hello["model"].as_str().unwrap_or("?"),
+            self.hello["solver"].as_str().unwrap_or("?"),
+            self.hello["iterations"],
+            self.hello["integrator"].as_str().unwrap_or("?"),
+            self.hello["dt"]
+        )
+    }
+}
+
+impl Drop for MujocoSim {
+    fn drop(&mut self) {
+        let _ = writeln!(self.stdin, "{}", json!({"op": "quit"}));
+        let _ = self.stdin.flush();
+        let _ = self.child.wait();
+    }
+}
+
+fn array<const N: usize>(v: &Value, key: &str) -> Result<[f64; N]> {
+    let a = v[key].as_array().with_context(|| format!("peer state lacks `{key}`"))?;
+    if a.len() != N {
+        bail!("peer `{key}` has {} values, expected {N}", a.len());
+    }
+    let mut out = [0.0; N];
+    for (o, x) in out.iter_mut().zip(a) {
+        *o = x.as_f64().with_context(|| format!("peer `{key}` holds a non-number"))?;
+    }
+    Ok(out)
+}
+
+fn raw_state(v: &Value) -> Result<RawState> {
+    let contact = v["contact"].as_array().context("peer state lacks `contact`")?;
+    let c = |i: usize| contact.get(i).and_then(Value::as_bool).unwrap_or(false);
+    Ok(RawState {
+        sim_time_secs: v["t"].as_f64().context("peer state lacks `t`")?,
+        base_pos_m: array(v, "base_pos")?,
+        base_quat_wxyz: array(v, "quat")?,
+        base_lin_vel_world_mps: array(v, "lin_vel")?,
+        base_ang_vel_body_radps: array(v, "ang_vel")?,
+        joint_pos_rad: array(v, "q")?,
+        joint_vel_radps: array(v, "qd")?,
+        joint_torque_nm: array(v, "tau")?,
+        foot_contact: [c(0), c(1)],
+    })
+}
+
+impl Sim for MujocoSim {
+    fn label(&self) -> String {
+        "MuJoCo".into()
+    }
+
+    fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains) -> Result<Sensors> {
+        let req = json!({
+            "op": "reset",
+            "q": q.to_vec(),
+            "base_pos": [0.0, 0.0, self.config.sim.spawn_height_m],
+            "kp": gains.kp.to_vec(),
+            "kd": gains.kd.to_vec(),
+        });
+        self.request(&req)
+    }
+
+    fn step(&mut self, targets: &[f64; ACTION_DIM]) -> Result<Sensors> {
+        let req = json!({"op": "step", "targets": targets.to_vec(), "n": self.config.sim.decimation});
+        self.request(&req)
+    }
+}
+
+/// What one scenario measured in one simulator.
+#[derive(Debug, Clone, Default)]
+pub struct RunMetrics {
+    pub seconds: f64,
+    /// Time until the fall (the full scenario when it never fell).
+    pub survived_secs: f64,
+    pub fell: bool,
+    /// Mean ‖(vx, vy) − command‖ in the heading frame, m/s (after the settle time).
+    pub lin_vel_err: f64,
+    /// Mean |yaw rate − command|, rad/s.
+    pub yaw_rate_err: f64,
+    /// Mean |target − q| over joints, rad.
+    pub joint_err: f64,
+    /// Mean |reference − q| over joints, rad, for controllers with their own reference
+    /// (whole-body tracking policies): the tracking error proper.
+    pub ref_joint_err: Option<f64>,
+    /// Mean |τ| over joints, N m.
+    pub tau_mean: f64,
+    pub tau_peak: f64,
+    /// Mean achieved (vx, vy, wz), heading frame.
+    pub mean_vel: [f64; 3],
+    /// The command the policy was given (after the manifest's own clip).
+    pub command: [f64; 3],
+    pub samples: usize,
+}
+
+impl RunMetrics {
+    /// One number for "velocity tracking": linear and yaw-rate errors added (m/s + rad/s,
+    /// the two terms Isaac Lab's velocity task rewards).
+    pub fn vel_err(&self) -> f64 {
+        self.lin_vel_err + self.yaw_rate_err
+    }
+}
+
+/// Heading-frame (vx, vy) and world yaw rate from the sensors.
+fn heading_velocity(s: &Sensors) -> [f64; 3] {
+    let [w, x, y, z] = s.base_quat_wxyz;
+    let rot = UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z));
+    let yaw = s.roll_pitch_yaw_rad[2];
+    let (sy, cy) = yaw.sin_cos();
+    let [vx, vy, _] = s.base_lin_vel_mps;
+    let wz = (rot * Vector3::from(s.base_ang_vel_radps)).z;
+    [cy * vx + sy * vy, -sy * vx + cy * vy, wz]
+}
+
+/// The velocity command after the policy's own `velocity_command` clip (what it is asked).
+pub fn effective_command(manifest: &exbody_policy::Manifest, cmd: [f64; 3]) -> [f64; 3] {
+    let Some(term) = manifest.obs.iter().find(|t| t.kind == TermKind::VelocityCommand) else { return cmd };
+    let Some(clip) = &term.clip else { return cmd };
+    let idx: Vec<usize> = term.indices.clone().unwrap_or_else(|| (0..3).collect());
+    let mut out = cmd;
+    for (k, &i) in idx.iter().enumerate() {
+        if let (Some((lo, hi)), Some(v)) = (clip.get(k), out.get_mut(i)) {
+            *v = v.clamp(*lo, *hi);
+        }
+    }
+    out
+}
+
+/// Runs one scenario: the controller at the control rate, the simulator in between.
+pub fn run_scenario(
+    sim: &mut dyn Sim,
+    controller: &mut dyn Controller,
+    initial: &[f64; ACTION_DIM],
+    command: [f64; 3],
+    effective: [f64; 3],
+    seconds: f64,
+    settle_secs: f64,
+    control_hz: f64,
+) -> Result<RunMetrics> {
+    controller.reset();
+    let mut s = sim.reset(initial, &controller.gains())?;
+    let ticks = (seconds * control_hz).round() as u64;
+    let settle = (settle_secs * control_hz).round() as u64;
+    let mut m = RunMetrics { seconds, survived_secs: seconds, command: effective, ..Default::default() };
+    let (mut lin, mut yaw, mut jerr, mut tau, mut rerr) = (0.0, 0.0, 0.0, 0.0, None::<f64>);
+    let mut mean_vel = [0.0; 3];
+    for tick in 0..ticks {
+        let targets = controller.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: command });
+        // The reference the policy was tracking at this tick, compared with where the joints
+        // end up after the step.
+        let tracked = controller.tracked_joint_pos();
+        s = sim.step(&targets)?;
+        if s.fallen {
+            m.fell = true;
+            m.survived_secs = (tick + 1) as f64 / control_hz;
+            break;
+        }
+        let j: f64 = (0..ACTION_DIM).map(|i| (targets[i] - s.joint_pos_rad[i]).abs()).sum::<f64>() / ACTION_DIM as f64;
+        let t_abs: f64 = s.joint_torque_nm.iter().map(|t| t.abs()).sum::<f64>() / ACTION_DIM as f64;
+        m.tau_peak = s.joint_torque_nm.iter().fold(m.tau_peak, |a, t| a.max(t.abs()));
+        if tick < settle {
+            continue;
+        }
+        let v = heading_velocity(&s);
+        lin += ((v[0] - effective[0]).powi(2) + (v[1] - effective[1]).powi(2)).sqrt();
+        yaw += (v[2] - effective[2]).abs();
+        jerr += j;
+        tau += t_abs;
+        if let Some(r) = tracked {
+            let e: f64 = (0..ACTION_DIM).map(|i| (r[i] - s.joint_pos_rad[i]).abs()).sum::<f64>() / ACTION_DIM as f64;
+            *rerr.get_or_insert(0.0) += e;
+        }
+        for k in 0..3 {
+            mean_vel[k] += v[k];
+        }
+        m.samples += 1;
+    }
+    let n = m.samples.max(1) as f64;
+    m.lin_vel_err = lin / n;
+    m.yaw_rate_err = yaw / n;
+    m.joint_err = jerr / n;
+    m.ref_joint_err = rerr.map(|e| e / n);
+    m.tau_mean = tau / n;
+    m.mean_vel = mean_vel.map(|v| v / n);
+    Ok(m)
+}
+
+/// The scenarios a policy kind is checked on.
+pub fn default_scenarios(kind: PolicyKind) -> Vec<&'static Scenario> {
+    let names: &[&str] = match kind {
+        PolicyKind::HolosomaWbt => &["track_clip"],
+        _ => &["stand", "walk_forward", "walk_sideways", "turn"],
+    };
+    SCENARIOS.iter().filter(|s| names.contains(&s.name)).collect()
+}
+
+struct Row {
+    scenario: &'static Scenario,
+    rapier: RunMetrics,
+    mujoco: Option<RunMetrics>,
+}
+
+fn fmt_run(scenario: &str, sim: &str, m: &RunMetrics) -> String {
+    format!(
+        "| {scenario} | {sim} | {:.1}{} | {:.3} | {:.3} | {:.3} | ({:+.2}, {:+.2}, {:+.2}) | {:.3} | {} | {:.1} | {:.1} |",
+        m.survived_secs,
+        if m.fell { " (fell)" } else { "" },
+        m.lin_vel_err,
+        m.yaw_rate_err,
+        m.vel_err(),
+        m.mean_vel[0],
+        m.mean_vel[1],
+        m.mean_vel[2],
+        m.joint_err,
+        m.ref_joint_err.map_or_else(|| "–".to_owned(), |e| format!("{e:.3}")),
+        m.tau_mean,
+        m.tau_peak
+    )
+}
+
+/// The verdict of one scenario against the bar: the twin survives wherever MuJoCo
+/// does, and its velocity error is within 1.5× of MuJoCo's.
+/// Tracking policies (their own reference) are judged on the reference joint error instead.
+pub fn verdict(rapier: &RunMetrics, mujoco: &RunMetrics) -> (bool, String) {
+    let (a, b, what) = match (rapier.ref_joint_err, mujoco.ref_joint_err) {
+        (Some(a), Some(b)) => (a, b, "ref joint err"),
+        _ => (rapier.vel_err(), mujoco.vel_err(), "vel err"),
+    };
+    // Below 1 cm/s (or 0.01 rad) both simulators track perfectly; a ratio means nothing there.
+    let ratio = if b < 0.01 && a < 0.01 { 1.0 } else { a / b.max(1e-9) };
+    let survive_ok = mujoco.fell || !rapier.fell;
+    let err_ok = ratio <= 1.5;
+    let ok = survive_ok && err_ok;
+    let why = match (survive_ok, err_ok) {
+        (true, true) => format!("pass: {what} twin {a:.3} / MuJoCo {b:.3} = {ratio:.2}"),
+        (false, _) => format!("FAIL: falls in the twin at {:.1} s, survives in MuJoCo", rapier.survived_secs),
+        (true, false) => format!("FAIL: {what} twin {a:.3} / MuJoCo {b:.3} = {ratio:.2} > 1.5"),
+    };
+    (ok, why)
+}
+
+fn table(name: &str, args: &FidelityArgs, rows: &[Row], mujoco: Option<&str>, cfg_label: &str) -> String {
+    let mut out = String::new();
+    let _ = writeln!(out, "<!-- fidelity:{name} -->");
+    let _ = writeln!(out, "### `{name}`\n");
+    let _ = writeln!(
+        out,
+        "`exbody fidelity {}{}{}{}` ({} s per scenario, errors from {} s on; twin config: {cfg_label}{})\n",
+        args.policy.display(),
+        if args.twin_config.is_some() { format!(" --twin-config {}", args.twin_config.as_ref().map(|p| p.display().to_string()).unwrap_or_default()) } else { String::new() },
+        if args.mujoco_integrator == "implicitfast" { String::new() } else { format!(" --mujoco-integrator {}", args.mujoco_integrator) },
+        if args.raw_commands { " --raw-commands" } else { "" },
+        args.seconds,
+        args.settle_secs,
+        mujoco.map(|m| format!("; reference: {m}")).unwrap_or_default()
+    );
+    let _ = writeln!(
+        out,
+        "| scenario (command given) | sim | survived s | lin vel err m/s | yaw rate err rad/s | vel err | mean (vx, vy, wz) | joint err rad | ref joint err rad | mean abs τ N m | peak abs τ N m |"
+    );
+    let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut all_ok = true;
+    let mut verdicts = Vec::new();
+    for r in rows {
+        let c = r.rapier.command;
+        let label = format!("{} ({:+.2}, {:+.2}, {:+.2})", r.scenario.name, c[0], c[1], c[2]);
+        let _ = writeln!(out, "{}", fmt_run(&label, "rapier", &r.rapier));
+        if let Some(mj) = &r.mujoco {
+            let _ = writeln!(out, "{}", fmt_run("", "MuJoCo", mj));
+            let (ok, why) = verdict(&r.rapier, mj);
+            all_ok &= ok;
+            verdicts.push(format!("{}: {why}", r.scenario.name));
+        }
+    }
+    if !verdicts.is_empty() {
+        let _ = writeln!(out, "\nTwin vs MuJoCo (survives wherever MuJoCo does, error ≤ 1.5× MuJoCo's): {}", if all_ok { "**pass**" } else { "**fail**" });
+        for v in verdicts {
+            let _ = writeln!(out, "- {v}");
+        }
+    }
+    let _ = writeln!(out, "<!-- /fidelity:{name} -->");
+    out
+}
+
+/// Replaces this policy's section in a markdown file (or appends it).
+pub fn write_section(path: &Path, name: &str, section: &str) -> Result<()> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let (open, close) = (format!("<!-- fidelity:{name} -->"), format!("<!-- /fidelity:{name} -->"));
+    let new = match (text.find(&open), text.find(&close)) {
+        (Some(a), Some(b)) if b > a => {
+            let end = b + close.len();
+            let end = if text[end..].starts_with('\n') { end + 1 } else { end };
+            format!("{}{}{}", &text[..a], section, &text[end..])
+        }
+        _ => {
+            let sep = if text.is_empty() || text.ends_with("\n\n") { "" } else if text.ends_with('\n') { "\n" } else { "\n\n" };
+            format!("{text}{sep}{section}")
+        }
+    };
+    std::fs::write(path, new).with_context(|| format!("writing {}", path.display()))
+}
+
+pub fn fidelity(args: &FidelityArgs) -> Result<()> {
+    let cfg = load_twin_config(args.twin_config.as_deref())?;
+    let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
+    let mut policy = if args.raw_commands {
+        assets::load_policy_with(&args.policy, |m| {
+            for t in m.obs.iter_mut().filter(|t| t.kind == TermKind::VelocityCommand) {
+                t.clip = None;
+            }
+        })?
+    } else {
+        assets::load_policy(&args.policy)?
+    };
+    let manifest = policy.manifest().clone();
+    let name = manifest.name.clone();
+    let initial = policy.fallback_targets();
+    let scenarios: Vec<&Scenario> = if args.scenarios.is_empty() {
+        default_scenarios(manifest.kind)
+    } else {
+        args.scenarios
+            .iter()
+            .map(|n| {
+                SCENARIOS.iter().find(|s| s.name == n).with_context(|| {
+                    format!("unknown scenario `{n}` (known: {})", SCENARIOS.iter().map(|s| s.name).collect::<Vec<_>>().join(", "))
+                })
+            })
+            .collect::<Result<_>>()?
+    };
+    if args.sweep {
+        return sweep(args, &cfg, &mut policy, &scenarios, &initial);
+    }
+    let mut rapier = RapierSim::new(model, cfg.clone());
+    let mut mujoco = if args.no_mujoco { None } else { Some(spawn_mujoco(args, &cfg)?) };
+    let mujoco_label = mujoco.as_ref().map(MujocoSim::describe);
+    let hz = cfg.control_hz();
+    let mut rows = Vec::new();
+    for sc in scenarios {
+        let eff = effective_command(&manifest, sc.command);
+        eprintln!("[fidelity] {name}: {} ({} s) in the rapier twin", sc.what, args.seconds);
+        let r = run_scenario(&mut rapier, &mut policy, &initial, sc.command, eff, args.seconds, args.settle_secs, hz)?;
+        let mj = match mujoco.as_mut() {
+            Some(sim) => {
+                eprintln!("[fidelity] {name}: {} ({} s) in MuJoCo", sc.what, args.seconds);
+                Some(run_scenario(sim, &mut policy, &initial, sc.command, eff, args.seconds, args.settle_secs, hz)?)
+            }
+            None => None,
+        };
+        rows.push(Row { scenario: sc, rapier: r, mujoco: mj });
+    }
+    let cfg_label = args.twin_config.as_ref().map_or_else(|| "shipped".to_owned(), |p| p.display().to_string());
+    // One section per policy and setting, so the variants sit side by side in one file.
+    let mut key = name.clone();
+    if args.raw_commands {
+        key.push_str(" (raw commands)");
+    }
+    if args.mujoco_integrator != "implicitfast" {
+        key.push_str(&format!(" (MuJoCo {})", args.mujoco_integrator));
+    }
+    let md = table(&key, args, &rows, mujoco_label.as_deref(), &cfg_label);
+    print!("{md}");
+    if let Some(path) = &args.write {
+        write_section(path, &key, &md)?;
+        eprintln!("[fidelity] wrote the `{key}` section of {}", path.display());
+    }
+    Ok(())
+}
+
+fn spawn_mujoco(args: &FidelityArgs, cfg: &TwinConfig) -> Result<MujocoSim> {
+    let python = args.python.clone().unwrap_or_else(|| assets::repo_file(".venv/bin/python"));
+    MujocoSim::spawn(&python, args.twin_config.as_deref(), Some(args.mujoco_integrator.as_str()), cfg.clone())
+}
+
+/// The tuning sweep: MuJoCo once, then the twin in every variant; one summary line each.
+fn sweep(
+    args: &FidelityArgs,
+    cfg: &TwinConfig,
+    policy: &mut exbody_policy::OnnxPolicy,
+    scenarios: &[&Scenario],
+    initial: &[f64; ACTION_DIM],
+) -> Result<()> {
+    let manifest = policy.manifest().clone();
+    let hz = cfg.control_hz();
+    let commands: Vec<[f64; 3]> = scenarios
+        .iter()
+        .map(|sc| if args.raw_commands { sc.command } else { effective_command(&manifest, sc.command) })
+        .collect();
+    let mut mj = spawn_mujoco(args, cfg)?;
+    let mut reference = Vec::new();
+    for (sc, eff) in scenarios.iter().zip(&commands) {
+        eprintln!("[fidelity] sweep: {} in MuJoCo", sc.name);
+        reference.push(run_scenario(&mut mj, policy, initial, sc.command, *eff, args.seconds, args.settle_secs, hz)?);
+    }
+    let key = format!("{} sweep{}", manifest.name, if args.raw_commands { " (raw commands)" } else { "" });
+    let mut out = String::new();
+    let _ = writeln!(out, "<!-- fidelity:{key} -->");
+    let _ = writeln!(
+        out,
+        "`exbody fidelity {} --sweep{}` ({} s per scenario, errors from {} s on; MuJoCo {})\n",
+        args.policy.display(),
+        if args.raw_commands { " --raw-commands" } else { "" },
+        args.seconds,
+        args.settle_secs,
+        args.mujoco_integrator
+    );
+    let head: Vec<String> = scenarios.iter().map(|s| format!("{} vel err (× MuJoCo) / mean (vx, vy, wz) / survived", s.name)).collect();
+    let _ = writeln!(out, "| twin variant | {} | mean joint err rad |", head.join(" | "));
+    let _ = writeln!(out, "|---|{}---|", "---|".repeat(scenarios.len()));
+    let cell = |m: &RunMetrics, ratio: Option<f64>| {
+        format!(
+            "{:.3}{} / ({:+.2}, {:+.2}, {:+.2}) / {:.1} s{}",
+            m.vel_err(),
+            ratio.map(|r| format!(" ({r:.2}×)")).unwrap_or_default(),
+            m.mean_vel[0],
+            m.mean_vel[1],
+            m.mean_vel[2],
+            m.survived_secs,
+            if m.fell { " fell" } else { "" }
+        )
+    };
+    let jmean = |ms: &[RunMetrics]| ms.iter().map(|m| m.joint_err).sum::<f64>() / ms.len().max(1) as f64;
+    let _ = writeln!(
+        out,
+        "| MuJoCo (reference) | {} | {:.3} |",
+        reference.iter().map(|m| cell(m, None)).collect::<Vec<_>>().join(" | "),
+        jmean(&reference)
+    );
+    for (label, change) in sweep_variants() {
+        let mut c = cfg.clone();
+        change(&mut c);
+        let (model, _, _) = load_model(&c, args.g1_urdf.as_deref())?;
+        let mut sim = RapierSim::new(model, c.clone());
+        let mut runs = Vec::new();
+        for (sc, eff) in scenarios.iter().zip(&commands) {
+            eprintln!("[fidelity] sweep: {} with {label}", sc.name);
+            runs.push(run_scenario(&mut sim, policy, initial, sc.command, *eff, args.seconds, args.settle_secs, c.control_hz())?);
+        }
+        let cells: Vec<String> =
+            runs.iter().zip(&reference).map(|(m, r)| cell(m, Some(m.vel_err() / r.vel_err().max(1e-9)))).collect();
+        let _ = writeln!(out, "| {label} | {} | {:.3} |", cells.join(" | "), jmean(&runs));
+    }
+    let _ = writeln!(out, "<!-- /fidelity:{key} -->");
+    print!("{out}");
+    if let Some(path) = &args.write {
+        write_section(path, &key, &out)?;
+        eprintln!("[fidelity] wrote the `{key}` section of {}", path.display());
+    }
+    Ok(())
+}
