@@ -149,3 +149,54 @@ fn reset_is_deterministic() {
     assert_eq!(a.base_pos_m, b.base_pos_m);
 }
 
+
+/// The key-body FK the policies read agrees with where the physics puts those links, in the
+/// heading frame relative to the base, after the robot moved (walk-like targets for a second).
+#[test]
+fn keypoint_fk_matches_the_simulated_links() {
+    let cfg = default_config();
+    let model = Arc::new(prepare_model(&g1_urdf(), &cfg).expect("model"));
+    let mut twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+    twin.set_gains(cfg.reference_gains());
+    let mut targets = cfg.default_pose();
+    targets[15] = -1.0; // left shoulder pitch: the arm swings forward
+    targets[18] = 1.2; // left elbow
+    targets[13] = 0.2; // waist roll: the base tilts
+    for _ in 0..50 {
+        twin.step(&targets);
+    }
+    let s = twin.sensors();
+    let mut fk = KeypointFk::new(Arc::clone(&model)).expect("key bodies exist");
+    let mut out = [0.0; 36];
+    fk.compute(&s, &mut out);
+
+    let base = twin.world_from_base();
+    let fwd = base.rotation * nalgebra::Vector3::x();
+    let heading_inv =
+        nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), fwd.y.atan2(fwd.x)).inverse();
+    let poses = twin.body_poses();
+    for (k, name) in exbody_schema::KEY_BODIES.iter().enumerate() {
+        let (body, body_from_link) = model.frames[*name];
+        let world = (poses[body] * body_from_link).translation.vector;
+        let want = heading_inv * (world - base.translation.vector);
+        let got = nalgebra::Vector3::new(out[3 * k], out[3 * k + 1], out[3 * k + 2]);
+        // f32 physics vs f64 FK of the f32 joint angles.
+        assert!((got - want).norm() < 1e-4, "{name}: fk {got:?} vs physics {want:?}");
+    }
+    // The raised left hand is ahead of and above the right one (a sign check of the frame).
+    assert!(out[3 * 5] > out[3 * 11] + 0.1 && out[3 * 5 + 2] > out[3 * 11 + 2] + 0.1, "{out:?}");
+}
+
+#[test]
+fn per_joint_armature_overrides_the_global_value() {
+    let text = DEFAULT_CONFIG_TOML.replace(
+        "[joints.left_knee_joint]\ndefault_rad = 0.8",
+        "[joints.left_knee_joint]\narmature = 0.025\ndefault_rad = 0.8",
+    );
+    let cfg = TwinConfig::from_toml(&text).expect("parses");
+    let a = cfg.armatures();
+    assert_eq!(a[3], 0.025);
+    assert_eq!(a[9], cfg.sim.armature, "right knee keeps [sim] armature");
+    let bad = DEFAULT_CONFIG_TOML.replace("[joints.left_knee_joint]\n", "[joints.left_knee_joint]\narmature = -1.0\n");
+    assert!(TwinConfig::from_toml(&bad).expect_err("negative").to_string().contains("armature"));
+}
