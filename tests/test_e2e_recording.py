@@ -205,3 +205,23 @@ def test_replay_publishes_to_viewers_in_real_time():
             proc.kill()
     assert proc.returncode == 0, out
     assert "bit-identical" in out, out
+
+
+def test_session_with_simulated_wrists_records_its_config_and_replays_bit_for_bit(tmp_path):
+    """`serve --wrists pd` with a 29-DoF policy driving the wrists: the recording carries the
+    config as used (wrists = "pd"), so the replay rebuilds the same twin and matches exactly."""
+    from test_e2e_serve import free_port
+
+    rec_dir = tmp_path / "rec"
+    out = run("--listen", f"tcp/127.0.0.1:{free_port()}", "--prefix", f"wrists{os.getpid()}",
+              "serve", "--no-viewer", "--fast", "--duration-secs", "4", "--wrists", "pd",
+              "--policy", "policies/holosoma_g1_29dof_loco_ppo.toml", "--controller", "holosoma_g1_29dof_loco_ppo",
+              "--recordings-dir", str(rec_dir))
+    assert out.returncode == 0, out.stderr[-3000:]
+    recs = sorted(rec_dir.glob("*.exrec"))
+    assert len(recs) == 1, recs
+    replay = run("replay", "--fast", str(recs[0]))
+    assert replay.returncode == 0, replay.stdout + replay.stderr
+    assert "bit-identical" in replay.stdout, replay.stdout
+    inspect = run("recordings", "inspect", str(recs[0]))
+    assert "holosoma_g1_29dof_loco_ppo" in inspect.stdout and "falls       : 0" in inspect.stdout, inspect.stdout

@@ -87,10 +87,15 @@ def check_walks(stdout: str, written: str, name: str) -> None:
     assert ROW.search(written), written
 
 
-def test_holosoma_locomotion_walks_in_both_simulators(tmp_path):
+@pytest.mark.parametrize("wrists", ["welded", "pd"])
+def test_holosoma_locomotion_walks_in_both_simulators(tmp_path, wrists):
+    """Welded wrists (23 DoF) and simulated wrists driven by the policy's 6 wrist actions."""
     pytest.importorskip("mujoco")
-    stdout, written = run_fidelity("policies/holosoma_g1_29dof_loco_ppo.toml", tmp_path)
-    check_walks(stdout, written, "holosoma_g1_29dof_loco_ppo")
+    extra = ("--wrists", "pd") if wrists == "pd" else ()
+    stdout, written = run_fidelity("policies/holosoma_g1_29dof_loco_ppo.toml", tmp_path, *extra)
+    name = "holosoma_g1_29dof_loco_ppo" + (" (wrists pd)" if wrists == "pd" else "")
+    check_walks(stdout, written, name)
+    assert ("wrists under PD" in stdout) == (wrists == "pd"), stdout[:600]
 
 
 def test_isaaclab_velocity_policy_walks_in_both_simulators(tmp_path):

@@ -17,6 +17,10 @@ Protocol: one JSON object per line each way. The peer first prints
 * ``{"op": "reset", "q": [23], "base_pos": [x, y, z], "kp": [23], "kd": [23]}``: the base at
   ``base_pos`` upright and at rest, joints at ``q`` (ExBody2 order), PD gains set, targets = q.
 * ``{"op": "step", "targets": [23], "n": 10}``: ``n`` physics steps of PD towards targets.
+
+With a twin config whose wrists are simulated (``[model] wrists = "pd"``) the six wrists stay
+joints with PD actuators: reset also takes ``wrist_q``, ``wrist_kp``, ``wrist_kd`` [6], step
+``wrist_targets``, ``wrist_kp``, ``wrist_kd``, and states carry ``wrist_q``, ``wrist_qd``.
 * ``{"op": "quit"}``.
 
 Each reset/step is answered with the raw state: ``t``, ``base_pos``, ``quat`` (w, x, y, z),
@@ -43,6 +47,9 @@ sys.path.insert(0, str(REPO_ROOT / "motion_sources"))
 import mujoco_g1  # noqa: E402
 from exbody_msgs import EXBODY2_JOINTS  # noqa: E402
 
+WRISTS = ["left_wrist_roll_joint", "left_wrist_pitch_joint", "left_wrist_yaw_joint",
+          "right_wrist_roll_joint", "right_wrist_pitch_joint", "right_wrist_yaw_joint"]
+
 
 class Peer:
     def __init__(self, cfg: dict, integrator: str | None = None):
@@ -67,7 +74,12 @@ class Peer:
         self.act = np.array([by_joint[n][0] for n in EXBODY2_JOINTS])
         self.qadr = np.array([by_joint[n][1] for n in EXBODY2_JOINTS])
         self.vadr = np.array([by_joint[n][2] for n in EXBODY2_JOINTS])
-        self.effort = np.array([self.table[n][3] for n in EXBODY2_JOINTS])
+        # The wrists, when the twin config simulates them (wrists = "pd").
+        self.wrists = mujoco_g1.wrists_pd(cfg)
+        if self.wrists:
+            self.w_act = np.array([by_joint[n][0] for n in WRISTS])
+            self.w_qadr = np.array([by_joint[n][1] for n in WRISTS])
+            self.w_vadr = np.array([by_joint[n][2] for n in WRISTS])
         self.floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
         feet = cfg["contact"]["foot_links"]
         self.foot_bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f) for f in feet[:2]]
@@ -80,8 +92,10 @@ class Peer:
         return {
             "ready": True,
             "mujoco": mujoco.__version__,
-            "model": "holosoma 0.0.3 g1_29dof.xml via scenes/scene_g1_29dof_wbt_plane.xml, wrists welded",
+            "model": "holosoma 0.0.3 g1_29dof.xml via scenes/scene_g1_29dof_wbt_plane.xml, wrists "
+                     + ("under PD" if self.wrists else "welded"),
             "joints": list(EXBODY2_JOINTS),
+            "wrists": WRISTS if self.wrists else [],
             "dt": float(m.opt.timestep),
             "integrator": mujoco.mjtIntegrator(m.opt.integrator).name,
             "solver": mujoco.mjtSolver(m.opt.solver).name,
@@ -110,6 +124,11 @@ class Peer:
         m.actuator_biasprm[self.act, 1] = -kp
         m.actuator_biasprm[self.act, 2] = -kd
         d.ctrl[self.act] = q
+        if self.wrists:
+            wq = self._vec(req, "wrist_q", len(WRISTS))
+            d.qpos[self.w_qadr] = wq
+            d.ctrl[self.w_act] = wq
+            self._wrist_gains(req)
         mujoco.mj_forward(m, d)
         self.tau_mean[:] = 0.0
         return self.state()
@@ -121,12 +140,21 @@ class Peer:
             raise ValueError("`n` must be in [1, 1000]")
         d = self.data
         d.ctrl[self.act] = targets
+        if self.wrists:
+            d.ctrl[self.w_act] = self._vec(req, "wrist_targets", len(WRISTS))
+            self._wrist_gains(req)
         tau = np.zeros(len(EXBODY2_JOINTS))
         for _ in range(steps):
             mujoco.mj_step(self.model, d)
             tau += d.actuator_force[self.act]
         self.tau_mean = tau / steps
         return self.state()
+
+    def _wrist_gains(self, req: dict) -> None:
+        kp, kd = self._vec(req, "wrist_kp", len(WRISTS)), self._vec(req, "wrist_kd", len(WRISTS))
+        self.model.actuator_gainprm[self.w_act, 0] = kp
+        self.model.actuator_biasprm[self.w_act, 1] = -kp
+        self.model.actuator_biasprm[self.w_act, 2] = -kd
 
     def _contacts(self) -> list[bool]:
         d, m = self.data, self.model
@@ -147,7 +175,7 @@ class Peer:
         fq, fv = self.free_q, self.free_v
         quat = d.qpos[fq + 3:fq + 7]
         quat = quat / max(float(np.linalg.norm(quat)), 1e-12)
-        return {
+        out = {
             "t": float(d.time),
             "base_pos": d.qpos[fq:fq + 3].tolist(),
             "quat": quat.tolist(),
@@ -159,6 +187,10 @@ class Peer:
             "tau": self.tau_mean.tolist(),
             "contact": self._contacts(),
         }
+        if self.wrists:
+            out["wrist_q"] = d.qpos[self.w_qadr].tolist()
+            out["wrist_qd"] = d.qvel[self.w_vadr].tolist()
+        return out
 
 
 def finite_or_flagged(reply: dict) -> dict:

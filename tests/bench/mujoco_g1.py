@@ -78,7 +78,8 @@ def holosoma_g1_dir() -> Path:
 
 
 def gains(cfg: dict) -> dict[str, tuple[float, float, float, float]]:
-    """joint -> (default_rad, kp, kd, effort_nm) with the reference controller's scales."""
+    """joint -> (default_rad, kp, kd, effort_nm) with the reference controller's scales; plus
+    the wrists' holding gains when the twin config simulates them (``wrists = "pd"``)."""
     rc = cfg["reference_controller"]
     out = {}
     for name in EXBODY2_JOINTS:
@@ -90,7 +91,14 @@ def gains(cfg: dict) -> dict[str, tuple[float, float, float, float]]:
         else:
             kp_s, kd_s = rc["arm_kp_scale"], rc.get("arm_kd_scale", 1.0)
         out[name] = (float(j["default_rad"]), j["kp"] * kp_s, j["kd"] * kd_s, float(j["effort_nm"]))
+    if wrists_pd(cfg):
+        for name, j in cfg["wrist_joints"].items():
+            out[name] = (float(j["default_rad"]), float(j["kp"]), float(j["kd"]), float(j["effort_nm"]))
     return out
+
+
+def wrists_pd(cfg: dict) -> bool:
+    return cfg["model"].get("wrists", "welded") == "pd"
 
 
 def _set_scalar(obj, attr: str, value: float) -> None:
@@ -121,10 +129,11 @@ def build(cfg: dict, twin_joint_params: bool, integrator: str | None = None):
     actuated = []
     for act in list(spec.actuators):
         if act.target not in table:
-            raise SystemExit(f"actuator {act.name} drives {act.target}, not an ExBody2 joint")
+            raise SystemExit(f"actuator {act.name} drives {act.target}, not an actuated twin joint")
         actuated.append(act.target)
-    if sorted(actuated) != sorted(EXBODY2_JOINTS):
-        raise SystemExit(f"actuated joints {actuated} != the 23 ExBody2 joints")
+    expected = list(EXBODY2_JOINTS) + (list(cfg["wrist_joints"]) if wrists_pd(cfg) else [])
+    if sorted(actuated) != sorted(expected):
+        raise SystemExit(f"actuated joints {actuated} != {expected}")
 
     for act in spec.actuators:
         _, kp, kd, effort = table[act.target]

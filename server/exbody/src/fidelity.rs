@@ -17,7 +17,8 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use exbody_policy::{PolicyKind, TermKind};
 use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS};
-use exbody_twin::{ControlInput, Controller, Gains, G1Model, RawState, Sensors, Twin, TwinConfig};
+use exbody_twin::config::WristMode;
+use exbody_twin::{ControlInput, Controller, G1Model, Gains, RawState, Sensors, Twin, TwinConfig, WristCommand, WristState};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde_json::{Value, json};
 
@@ -48,6 +49,10 @@ pub struct FidelityArgs {
     /// actuator damping; see policies/FIDELITY.md for what it changes).
     #[arg(long, default_value = "implicitfast")]
     pub mujoco_integrator: String,
+    /// The twin's wrists: `welded` (as the config says by default) or `pd` (simulated; a
+    /// policy with wrists = "actuated" then drives them).
+    #[arg(long)]
+    pub wrists: Option<WristMode>,
     /// Only the rapier twin (no MuJoCo column).
     #[arg(long)]
     pub no_mujoco: bool,
@@ -130,8 +135,12 @@ pub const SCENARIOS: &[Scenario] = &[
 /// A simulator the harness can drive: reset to a pose, step one control period.
 pub trait Sim {
     fn label(&self) -> String;
-    fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains) -> Result<Sensors>;
-    fn step(&mut self, targets: &[f64; ACTION_DIM]) -> Result<Sensors>;
+    /// At rest at the spawn height, joints at `q`, wrists (when simulated) at the command's
+    /// targets under its gains (`None`: the config's default).
+    fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains, wrists: Option<&WristCommand>) -> Result<Sensors>;
+    /// One control period towards `targets`; `wrists`: the controller's wrist command (used
+    /// when the simulator has wrists; `None` holds them at the config's default).
+    fn step(&mut self, targets: &[f64; ACTION_DIM], wrists: Option<&WristCommand>) -> Result<Sensors>;
 }
 
 /// The rapier twin, rebuilt for every scenario (no state carried over).
@@ -152,22 +161,31 @@ impl Sim for RapierSim {
         "rapier twin".into()
     }
 
-    fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains) -> Result<Sensors> {
+    fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains, wrists: Option<&WristCommand>) -> Result<Sensors> {
         let mut cfg = self.config.clone();
         for (i, name) in EXBODY2_JOINTS.iter().enumerate() {
             if let Some(j) = cfg.joints.get_mut(*name) {
                 j.default_rad = q[i];
             }
         }
+        if let Some(w) = wrists {
+            for (i, name) in exbody_schema::G1_WRIST_JOINTS.iter().enumerate() {
+                if let Some(j) = cfg.wrist_joints.get_mut(*name) {
+                    j.default_rad = w.targets_rad[i];
+                }
+            }
+        }
         let mut twin = Twin::new(Arc::clone(&self.model), cfg)?;
         twin.set_gains(gains.clone());
+        twin.set_wrist_command(wrists);
         let s = twin.sensors();
         self.twin = Some(twin);
         Ok(s)
     }
 
-    fn step(&mut self, targets: &[f64; ACTION_DIM]) -> Result<Sensors> {
+    fn step(&mut self, targets: &[f64; ACTION_DIM], wrists: Option<&WristCommand>) -> Result<Sensors> {
         let twin = self.twin.as_mut().context("step before reset")?;
+        twin.set_wrist_command(wrists);
         twin.step(targets);
         Ok(twin.sensors())
     }
@@ -183,15 +201,16 @@ pub struct MujocoSim {
 }
 
 impl MujocoSim {
-    pub fn spawn(python: &Path, twin_config: Option<&Path>, integrator: Option<&str>, config: TwinConfig) -> Result<Self> {
+    /// Starts the peer on exactly `config` (handed over as a TOML file).
+    pub fn spawn(python: &Path, integrator: Option<&str>, config: TwinConfig) -> Result<Self> {
+        let cfg_path = std::env::temp_dir().join(format!("exbody-fidelity-{}-{:p}.toml", std::process::id(), &config));
+        std::fs::write(&cfg_path, config.to_toml()?).with_context(|| format!("writing {}", cfg_path.display()))?;
         let mut cmd = Command::new(python);
         cmd.arg(assets::repo_file("policies/tools/mujoco_peer.py"));
         if let Some(i) = integrator {
             cmd.args(["--integrator", i]);
         }
-        if let Some(p) = twin_config {
-            cmd.arg("--twin-config").arg(p);
-        }
+        cmd.arg("--twin-config").arg(&cfg_path);
         let mut child = cmd
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
@@ -199,9 +218,11 @@ impl MujocoSim {
             .spawn()
             .with_context(|| format!("starting {} policies/tools/mujoco_peer.py", python.display()))?;
         let stdin = child.stdin.take().context("peer stdin")?;
+        let hello_guard = scopeguard_remove(cfg_path);
         let stdout = BufReader::new(child.stdout.take().context("peer stdout")?);
         let mut sim = Self { child, stdin, stdout, config, hello: Value::Null };
         let hello = sim.read_line().context("the MuJoCo peer did not start (is mujoco installed? ./dev setup)")?;
+        drop(hello_guard);
         if hello["ready"] != json!(true) {
             bail!("unexpected greeting from the MuJoCo peer: {hello}");
         }
@@ -257,6 +278,19 @@ impl Drop for MujocoSim {
     }
 }
 
+/// Removes a temporary file when dropped.
+struct RemoveOnDrop(PathBuf);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+fn scopeguard_remove(p: PathBuf) -> RemoveOnDrop {
+    RemoveOnDrop(p)
+}
+
 fn array<const N: usize>(v: &Value, key: &str) -> Result<[f64; N]> {
     let a = v[key].as_array().with_context(|| format!("peer state lacks `{key}`"))?;
     if a.len() != N {
@@ -282,6 +316,10 @@ fn raw_state(v: &Value) -> Result<RawState> {
         joint_vel_radps: array(v, "qd")?,
         joint_torque_nm: array(v, "tau")?,
         foot_contact: [c(0), c(1)],
+        wrists: match (v.get("wrist_q"), v.get("wrist_qd")) {
+            (Some(_), Some(_)) => Some(WristState { pos_rad: array(v, "wrist_q")?, vel_radps: array(v, "wrist_qd")? }),
+            _ => None,
+        },
     })
 }
 
@@ -290,7 +328,7 @@ impl Sim for MujocoSim {
         "MuJoCo".into()
     }
 
-    fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains) -> Result<Sensors> {
+    fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains, wrists: Option<&WristCommand>) -> Result<Sensors> {
         let req = json!({
             "op": "reset",
             "q": q.to_vec(),
@@ -298,11 +336,24 @@ impl Sim for MujocoSim {
             "kp": gains.kp.to_vec(),
             "kd": gains.kd.to_vec(),
         });
+        let mut req = req;
+        if self.config.model.wrists == WristMode::Pd {
+            let w = wrists.cloned().unwrap_or_else(|| self.config.wrist_hold());
+            req["wrist_q"] = json!(w.targets_rad.to_vec());
+            req["wrist_kp"] = json!(w.kp.to_vec());
+            req["wrist_kd"] = json!(w.kd.to_vec());
+        }
         self.request(&req)
     }
 
-    fn step(&mut self, targets: &[f64; ACTION_DIM]) -> Result<Sensors> {
-        let req = json!({"op": "step", "targets": targets.to_vec(), "n": self.config.sim.decimation});
+    fn step(&mut self, targets: &[f64; ACTION_DIM], wrists: Option<&WristCommand>) -> Result<Sensors> {
+        let mut req = json!({"op": "step", "targets": targets.to_vec(), "n": self.config.sim.decimation});
+        if self.config.model.wrists == WristMode::Pd {
+            let w = wrists.cloned().unwrap_or_else(|| self.config.wrist_hold());
+            req["wrist_targets"] = json!(w.targets_rad.to_vec());
+            req["wrist_kp"] = json!(w.kp.to_vec());
+            req["wrist_kd"] = json!(w.kd.to_vec());
+        }
         self.request(&req)
     }
 }
@@ -378,7 +429,7 @@ pub fn run_scenario(
     control_hz: f64,
 ) -> Result<RunMetrics> {
     controller.reset();
-    let mut s = sim.reset(initial, &controller.gains())?;
+    let mut s = sim.reset(initial, &controller.gains(), controller.wrist_command().as_ref())?;
     let ticks = (seconds * control_hz).round() as u64;
     let settle = (settle_secs * control_hz).round() as u64;
     let mut m = RunMetrics { seconds, survived_secs: seconds, command: effective, ..Default::default() };
@@ -386,10 +437,11 @@ pub fn run_scenario(
     let mut mean_vel = [0.0; 3];
     for tick in 0..ticks {
         let targets = controller.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: command });
+        let wrists = controller.wrist_command();
         // The reference the policy was tracking at this tick, compared with where the joints
         // end up after the step.
         let tracked = controller.tracked_joint_pos();
-        s = sim.step(&targets)?;
+        s = sim.step(&targets, wrists.as_ref())?;
         if s.fallen {
             m.fell = true;
             m.survived_secs = (tick + 1) as f64 / control_hz;
@@ -541,7 +593,7 @@ pub fn write_section(path: &Path, name: &str, section: &str) -> Result<()> {
 }
 
 pub fn fidelity(args: &FidelityArgs) -> Result<()> {
-    let cfg = load_twin_config(args.twin_config.as_deref())?;
+    let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, args.wrists)?;
     let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
     let mut policy = if args.raw_commands {
         assets::load_policy_with(&args.policy, |m| {
@@ -597,6 +649,9 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
     if args.mujoco_integrator != "implicitfast" {
         key.push_str(&format!(" (MuJoCo {})", args.mujoco_integrator));
     }
+    if cfg.model.wrists == WristMode::Pd {
+        key.push_str(" (wrists pd)");
+    }
     let md = table(&key, args, &rows, mujoco_label.as_deref(), &cfg_label);
     print!("{md}");
     if let Some(path) = &args.write {
@@ -608,7 +663,7 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
 
 fn spawn_mujoco(args: &FidelityArgs, cfg: &TwinConfig) -> Result<MujocoSim> {
     let python = args.python.clone().unwrap_or_else(|| assets::repo_file(".venv/bin/python"));
-    MujocoSim::spawn(&python, args.twin_config.as_deref(), Some(args.mujoco_integrator.as_str()), cfg.clone())
+    MujocoSim::spawn(&python, Some(args.mujoco_integrator.as_str()), cfg.clone())
 }
 
 /// The tuning sweep: MuJoCo once, then the twin in every variant; one summary line each.

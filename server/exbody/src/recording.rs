@@ -44,6 +44,9 @@ pub struct RecordingHeader {
     /// Controllers available, in order (the first is the default), with content hashes.
     pub controllers: Vec<ControllerInfo>,
     pub initial_source: String,
+    /// The controller selected at the start (`serve --controller`); `None`: the default.
+    #[serde(default)]
+    pub initial_controller: Option<String>,
     pub control_hz: f64,
     pub physics_hz: f64,
     /// What the recording machine was (replays are bit-exact on the same build and machine).

@@ -203,7 +203,8 @@ fn run_replay(
         None => None,
     };
     let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks)?;
-    if let Some(name) = controller {
+    // The counterfactual controller, else the one the session started with.
+    if let Some(name) = controller.or(rec.header.initial_controller.as_deref()) {
         rt.select_controller(name)?;
     }
     let stop = Arc::new(AtomicBool::new(false));

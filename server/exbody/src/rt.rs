@@ -526,6 +526,11 @@ impl RtLoop {
             targets = self.controllers[i].act(&input);
         }
         if !self.paused {
+            // Wrists the twin simulates follow the active controller (or hold their default).
+            if self.twin.has_wrists() {
+                let wrists = self.controllers[self.active_controller].wrist_command();
+                self.twin.set_wrist_command(wrists.as_ref());
+            }
             self.twin.step(&targets);
         }
         let sensors = self.twin.sensors();

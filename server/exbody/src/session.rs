@@ -53,6 +53,22 @@ pub struct ServeArgs {
     /// Run as fast as possible instead of in real time (headless work).
     #[arg(long)]
     pub fast: bool,
+    /// The twin's wrists: `welded` (23 DoF, the config's default) or `pd` (simulated under PD;
+    /// 29-DoF policies with wrists = "actuated" drive them).
+    #[arg(long)]
+    pub wrists: Option<exbody_twin::config::WristMode>,
+}
+
+/// The config with the wrist mode asked for on the command line.
+pub fn with_wrists(config: TwinConfig, wrists: Option<exbody_twin::config::WristMode>) -> Result<TwinConfig> {
+    use exbody_twin::config::WristMode;
+    Ok(match wrists {
+        Some(WristMode::Pd) if config.model.wrists != WristMode::Pd => config.with_wrists_pd()?,
+        Some(WristMode::Welded) if config.model.wrists != WristMode::Welded => {
+            anyhow::bail!("--wrists welded: this twin config simulates the wrists; use a config with wrists = \"welded\"")
+        }
+        _ => config,
+    })
 }
 
 fn session_id() -> String {
@@ -140,6 +156,14 @@ pub fn unix_now_secs() -> f64 {
 
 pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let (config_text, config) = load_twin_config_text(args.twin_config.as_deref())?;
+    // A config changed on the command line is recorded as it was used.
+    let (config_text, config) = match args.wrists {
+        None => (config_text, config),
+        w => {
+            let c = with_wrists(config, w)?;
+            (c.to_toml()?, c)
+        }
+    };
     let (model, mesh_dir, urdf_hash) = load_model(&config, args.g1_urdf.as_deref())?;
 
     let control_hz = config.control_hz();
@@ -183,6 +207,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
             .map(|(c, m)| recording::ControllerInfo { name: c.name().to_owned(), hash: c.content_hash(), manifest: m.clone() })
             .collect(),
         initial_source: args.source.clone(),
+        initial_controller: args.controller.clone(),
         control_hz,
         physics_hz,
         host: host_description(),

@@ -4,15 +4,7 @@ use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS};
 
 pub use exbody_schema::G1_JOINTS_29;
 
-/// The six wrist joints the 23-DoF twin welds in place.
-pub const G1_WRIST_JOINTS: [&str; 6] = [
-    "left_wrist_roll_joint",
-    "left_wrist_pitch_joint",
-    "left_wrist_yaw_joint",
-    "right_wrist_roll_joint",
-    "right_wrist_pitch_joint",
-    "right_wrist_yaw_joint",
-];
+pub use exbody_schema::G1_WRIST_JOINTS;
 
 /// Index of a joint in the twin's 23 (ExBody2 order), `None` for a joint the twin does not
 /// actuate (the wrists).

@@ -46,13 +46,21 @@ pub enum HistoryInit {
     Zeros,
 }
 
-/// What happens to a 29-DoF policy's wrist joints on the 23-DoF twin.
+/// What happens to a 29-DoF policy's wrist joints.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum WristHandling {
-    /// The twin welds the wrists at their default pose: wrist actions are ignored, wrist
-    /// observations are the default pose with zero velocity.
+    /// Treated as welded at the policy's default pose: wrist actions are ignored, wrist
+    /// observations are the default pose with zero velocity (whatever the twin does with
+    /// them: welded, or held by the twin's own PD).
     Locked,
+    /// On a twin that simulates the wrists (`wrists = "pd"`): held by PD at the policy's
+    /// default pose with the policy's gains; wrist actions are ignored, wrist observations
+    /// are measured. On a welded twin: as `locked`.
+    Held,
+    /// On a twin that simulates the wrists: driven by the policy's wrist actions like every
+    /// other joint, observations measured. On a welded twin: as `locked`.
+    Actuated,
 }
 
 /// Where the caller finds the ONNX file (the runtime itself reads nothing).
@@ -637,7 +645,7 @@ fn validate_joints(joints: &[JointSpec], wrists: Option<WristHandling>) -> Resul
     }
     let has_wrists = joints.iter().any(|j| G1_WRIST_JOINTS.contains(&j.name.as_str()));
     if has_wrists && wrists.is_none() {
-        return Err("the policy drives wrist joints: say how the 23-DoF twin handles them (wrists = \"locked\")".into());
+        return Err("the policy drives wrist joints: say how the twin handles them (wrists = \"locked\", \"held\" or \"actuated\")".into());
     }
     Ok(())
 }

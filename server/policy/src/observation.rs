@@ -129,6 +129,9 @@ pub struct ObservationBuilder {
     init: HistoryInit,
     map: JointMap,
     default_rad: Vec<f64>,
+    /// Wrist index ([`exbody_schema::G1_WRIST_JOINTS`]) of each policy joint, when the
+    /// manifest wants measured wrists (`held`/`actuated`).
+    wrist_of: Vec<Option<usize>>,
     phase_spec: Option<PhaseSpec>,
     phase_rad: Vec<f64>,
     phase_dt_rad: f64,
@@ -183,6 +186,15 @@ impl ObservationBuilder {
             init: manifest.history_init,
             map,
             default_rad: manifest.joints.iter().map(|j| j.default_rad).collect(),
+            wrist_of: names
+                .iter()
+                .map(|n| match manifest.wrists {
+                    Some(crate::WristHandling::Held | crate::WristHandling::Actuated) => {
+                        exbody_schema::G1_WRIST_JOINTS.iter().position(|w| w == n)
+                    }
+                    _ => None,
+                })
+                .collect(),
             phase_spec: manifest.phase.clone(),
             phase_rad: Vec::new(),
             phase_dt_rad,
@@ -255,10 +267,12 @@ impl ObservationBuilder {
         self.stats.builds += 1;
         let s = input.sensors;
         for p in 0..self.map.len() {
-            let (q, qd) = match self.map.twin_of(p) {
-                Some(t) => (s.joint_pos_rad[t], s.joint_vel_radps[t]),
-                // A locked wrist sits at its default pose.
-                None => (self.default_rad[p], 0.0),
+            let (q, qd) = match (self.map.twin_of(p), self.wrist_of[p], &s.wrists) {
+                (Some(t), _, _) => (s.joint_pos_rad[t], s.joint_vel_radps[t]),
+                // A simulated wrist the policy drives or holds: measured.
+                (None, Some(w), Some(ws)) => (ws.pos_rad[w], ws.vel_radps[w]),
+                // A locked (or welded) wrist sits at its default pose.
+                _ => (self.default_rad[p], 0.0),
             };
             self.q[p] = q;
             self.qd[p] = qd;

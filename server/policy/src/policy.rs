@@ -15,15 +15,15 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
 
-use exbody_schema::{ACTION_DIM, NUM_KEY_BODIES};
-use exbody_twin::{ControlInput, Controller, Gains, Sensors};
+use exbody_schema::{ACTION_DIM, G1_WRIST_JOINTS, NUM_KEY_BODIES, NUM_WRISTS};
+use exbody_twin::{ControlInput, Controller, Gains, Sensors, WristCommand};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::{bail, format_err};
 use tract_onnx::tract_hir::infer::{Factoid, GenericFactoid};
 
 use crate::PolicyError;
 use crate::joints::JointMap;
-use crate::manifest::{Manifest, ReferenceSource};
+use crate::manifest::{Manifest, ReferenceSource, WristHandling};
 use crate::metadata;
 use crate::observation::{ModelReference, ObservationBuilder, ObservationInput, ObservationStats, ReferenceInput};
 
@@ -460,6 +460,27 @@ impl Controller for OnnxPolicy {
             }
         }
         g
+    }
+
+    /// Held wrists: the policy's default pose; actuated: its wrist actions (the default pose
+    /// while failed). Both with the manifest's gains. Locked: none.
+    fn wrist_command(&self) -> Option<WristCommand> {
+        let actuated = match self.manifest.wrists {
+            Some(WristHandling::Held) => false,
+            Some(WristHandling::Actuated) => true,
+            _ => return None,
+        };
+        let healthy = self.health.status.load(Ordering::Relaxed) == STATUS_HEALTHY;
+        let mut cmd = WristCommand { targets_rad: [0.0; NUM_WRISTS], kp: [0.0; NUM_WRISTS], kd: [0.0; NUM_WRISTS] };
+        for (w, name) in G1_WRIST_JOINTS.iter().enumerate() {
+            let Some(p) = self.manifest.joints.iter().position(|j| j.name == *name) else { return None };
+            let j = &self.manifest.joints[p];
+            let a = if actuated && healthy { f64::from(self.last_action[p]) } else { 0.0 };
+            cmd.targets_rad[w] = j.default_rad + self.manifest.action.scale[p] * a;
+            cmd.kp[w] = j.kp;
+            cmd.kd[w] = j.kd;
+        }
+        Some(cmd)
     }
 
     /// The model's own reference (ONNX with a motion clip), on the twin's joints; locked

@@ -95,6 +95,7 @@ fn sensors(k: f64) -> Sensors {
         joint_torque_nm: [0.0; ACTION_DIM],
         foot_contact: [true, true],
         fallen: false,
+        wrists: None,
     }
 }
 
@@ -221,8 +222,11 @@ fn manifest_errors_name_the_problem() {
 #[test]
 fn a_29_dof_manifest_must_say_what_happens_to_the_wrists() {
     let text = read_text("policies/unitree_rl_lab_g1_29dof_velocity.toml");
-    let e = manifest_err(&text.replace("wrists = \"locked\"", ""));
-    assert!(e.contains("wrists = \"locked\""), "{e}");
+    assert!(text.contains("wrists = \"actuated\""));
+    let e = manifest_err(&text.replace("wrists = \"actuated\"", ""));
+    assert!(e.contains("wrists = \"locked\", \"held\" or \"actuated\""), "{e}");
+    let e = manifest_err(&text.replace("wrists = \"actuated\"", "wrists = \"loose\""));
+    assert!(e.contains("loose"), "{e}");
 }
 
 #[test]
@@ -340,9 +344,30 @@ fn isaaclab_term_major_history_5_after_two_steps() {
     // joint_pos_rel starts at 45; newest step at 45 + 4*29; policy joint 9 = left_knee = twin 3.
     let knee = obs[45 + 4 * 29 + 9];
     assert!((f64::from(knee) - (0.01 * 4.0 * 2.0 - 0.3)).abs() < 1e-6, "left knee rel: {knee}");
-    // Locked wrists: joint_pos_rel 0 and joint_vel 0.
+    // Welded wrists (no wrist sensors): joint_pos_rel 0 and joint_vel 0.
     assert_eq!(obs[45 + 4 * 29 + 23], 0.0);
     assert_eq!(obs[190 + 4 * 29 + 23], 0.0);
+
+    // Simulated wrists (`wrists = "actuated"` on a `wrists = "pd"` twin): measured.
+    let mut sw = sensors(2.0);
+    sw.wrists = Some(exbody_twin::WristState {
+        pos_rad: [0.35, 0.1, -0.2, -0.4, 0.0, 0.3],
+        vel_radps: [1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+    });
+    let mut bw = ObservationBuilder::new(&m);
+    let obs = bw.build(&ObservationInput { sensors: &sw, reference: ReferenceInput::None, velocity_cmd: cmd1, last_action: &a1, robot_keypoints_local_m: None }).to_vec();
+    // Policy joint 23 = left_wrist_roll (default 0.15), 24 = right_wrist_roll (default -0.15).
+    assert!((obs[45 + 4 * 29 + 23] - (0.35 - 0.15)).abs() < 1e-6, "{}", obs[45 + 4 * 29 + 23]);
+    assert!((obs[45 + 4 * 29 + 24] - (-0.4 + 0.15)).abs() < 1e-6);
+    assert!((obs[190 + 4 * 29 + 23] - 0.05).abs() < 1e-6, "0.05 x 1.0 rad/s");
+    assert!((obs[190 + 4 * 29 + 28] - 0.05 * 6.0).abs() < 1e-6, "right wrist yaw = G1 wrist 5");
+    // The same sensors for a `locked` manifest: still the default pose.
+    let mut locked = m.clone();
+    locked.wrists = Some(crate::WristHandling::Locked);
+    let obs = ObservationBuilder::new(&locked)
+        .build(&ObservationInput { sensors: &sw, reference: ReferenceInput::None, velocity_cmd: cmd1, last_action: &a1, robot_keypoints_local_m: None })
+        .to_vec();
+    assert_eq!(obs[45 + 4 * 29 + 23], 0.0);
 }
 
 fn student_proprio(s: &Sensors, a: &[f32], defaults: &[f64]) -> Vec<f64> {
@@ -729,6 +754,16 @@ fn isaaclab_velocity_policy_from_shared_builds_the_hand_computed_obs_and_acts() 
     }
     // target = default + 0.25 a on the twin: twin 3 (left knee) is policy joint 9.
     assert!((t[3] - (m.joints[9].default_rad + 0.25 * GOLDEN[9])).abs() < 1e-5);
+    // wrists = "actuated": the six wrist actions become the wrist command (G1 order: left
+    // roll, pitch, yaw, right roll, pitch, yaw = Isaac Lab joints 23, 25, 27, 24, 26, 28),
+    // with the manifest's gains (40 / 10).
+    let w = p.wrist_command().expect("actuated wrists give a command");
+    for (k, pi) in [23usize, 25, 27, 24, 26, 28].into_iter().enumerate() {
+        assert_eq!(m.joints[pi].name, exbody_schema::G1_WRIST_JOINTS[k]);
+        let want = m.joints[pi].default_rad + 0.25 * GOLDEN[pi];
+        assert!((w.targets_rad[k] - want).abs() < 1e-5, "wrist {k}: {} vs {want}", w.targets_rad[k]);
+        assert_eq!((w.kp[k], w.kd[k]), (40.0, 10.0));
+    }
     for i in 1..50 {
         let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.5, 0.0, 0.0] });
         assert!(t.iter().all(|v| v.is_finite()), "tick {i}");

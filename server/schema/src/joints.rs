@@ -53,6 +53,20 @@ pub const NUM_KEY_BODIES: usize = KEY_BODIES.len();
 /// The 29 joints of the G1 (29-DoF body) in the URDF and Unitree SDK motor order: left leg 6,
 /// right leg 6, waist yaw/roll/pitch, left arm 7 (shoulder pitch, roll, yaw, elbow, wrist roll,
 /// pitch, yaw), right arm 7.
+/// The six wrist joints of the 29-DoF G1 (welded in the ExBody2 23-DoF twin, or PD-driven
+/// beside the 23 actions when the twin config says `wrists = "pd"`).
+pub const G1_WRIST_JOINTS: [&str; 6] = [
+    "left_wrist_roll_joint",
+    "left_wrist_pitch_joint",
+    "left_wrist_yaw_joint",
+    "right_wrist_roll_joint",
+    "right_wrist_pitch_joint",
+    "right_wrist_yaw_joint",
+];
+
+/// Number of wrist joints.
+pub const NUM_WRISTS: usize = G1_WRIST_JOINTS.len();
+
 pub const G1_JOINTS_29: [&str; 29] = [
     "left_hip_pitch_joint",
     "left_hip_roll_joint",

@@ -18,7 +18,7 @@ pub mod viewer_to_server;
 
 use serde::{Serialize, de::DeserializeOwned};
 
-pub use joints::{ACTION_DIM, EXBODY2_JOINTS, G1_JOINTS_29, KEY_BODIES, NUM_KEY_BODIES};
+pub use joints::{ACTION_DIM, EXBODY2_JOINTS, G1_JOINTS_29, G1_WRIST_JOINTS, KEY_BODIES, NUM_KEY_BODIES, NUM_WRISTS};
 pub use server_to_viewer::{SessionInfo, TwinState};
 pub use source_to_server::{MotionFrame, VelocityCommand};
 pub use viewer_to_server::{Control, ControlCommand};

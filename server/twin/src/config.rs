@@ -3,13 +3,13 @@
 
 use std::collections::BTreeMap;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
-use exbody_schema::EXBODY2_JOINTS;
+use exbody_schema::{EXBODY2_JOINTS, G1_WRIST_JOINTS, NUM_WRISTS};
 
 use crate::TwinError;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TwinConfig {
     pub model: ModelConfig,
@@ -17,18 +17,47 @@ pub struct TwinConfig {
     pub contact: ContactConfig,
     pub reference_controller: ReferenceControllerConfig,
     pub joints: BTreeMap<String, JointConfig>,
+    /// The six wrist joints when `[model] wrists = "pd"`: default pose, the gains that hold
+    /// them while the controller gives no wrist command, torque limit.
+    #[serde(default)]
+    pub wrist_joints: BTreeMap<String, JointConfig>,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+/// What the twin does with the G1's wrists.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WristMode {
+    /// Welded in place (the ExBody2 23-DoF G1); they must be in `locked_joints`.
+    #[default]
+    Welded,
+    /// Simulated joints under PD beside the 23 actions (29-DoF policies drive or hold them).
+    Pd,
+}
+
+impl std::str::FromStr for WristMode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "welded" => Ok(Self::Welded),
+            "pd" => Ok(Self::Pd),
+            other => Err(format!("`{other}`: the wrists are `welded` or `pd`")),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
     pub package: String,
     pub urdf: String,
     pub locked_joints: Vec<String>,
     pub merge_fixed_links: bool,
+    #[serde(default)]
+    pub wrists: WristMode,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SimConfig {
     pub dt_secs: f64,
@@ -43,14 +72,14 @@ pub struct SimConfig {
     pub fallen_tilt_rad: f64,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FootCollider {
     Box,
     Urdf,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ContactConfig {
     pub friction: f64,
@@ -70,7 +99,7 @@ pub struct ContactConfig {
     pub recycling: Option<bool>,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReferenceControllerConfig {
     pub leg_kp_scale: f64,
@@ -79,7 +108,7 @@ pub struct ReferenceControllerConfig {
     pub arm_kp_scale: f64,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JointConfig {
     pub default_rad: f64,
@@ -114,6 +143,28 @@ impl TwinConfig {
         if let Some(extra) = self.joints.keys().find(|k| !EXBODY2_JOINTS.contains(&k.as_str())) {
             return Err(TwinError::Config(format!("[joints.{extra}] is not an actuated joint")));
         }
+        let wrists_locked: Vec<&str> =
+            G1_WRIST_JOINTS.iter().copied().filter(|w| self.model.locked_joints.iter().any(|l| l == w)).collect();
+        match self.model.wrists {
+            WristMode::Welded if wrists_locked.len() != G1_WRIST_JOINTS.len() => {
+                return Err(TwinError::Config(format!(
+                    "[model] wrists = \"welded\" but locked_joints lacks {:?}",
+                    G1_WRIST_JOINTS.iter().filter(|w| !wrists_locked.contains(w)).collect::<Vec<_>>()
+                )));
+            }
+            WristMode::Pd => {
+                if let Some(w) = wrists_locked.first() {
+                    return Err(TwinError::Config(format!("[model] wrists = \"pd\" but locked_joints welds `{w}`")));
+                }
+                if let Some(w) = G1_WRIST_JOINTS.iter().find(|w| !self.wrist_joints.contains_key(**w)) {
+                    return Err(TwinError::Config(format!("[model] wrists = \"pd\" needs [wrist_joints.{w}]")));
+                }
+            }
+            WristMode::Welded => {}
+        }
+        if let Some(extra) = self.wrist_joints.keys().find(|k| !G1_WRIST_JOINTS.contains(&k.as_str())) {
+            return Err(TwinError::Config(format!("[wrist_joints.{extra}] is not a wrist joint")));
+        }
         let s = &self.sim;
         if !(s.dt_secs > 0.0 && s.dt_secs <= 0.01) {
             return Err(TwinError::Config(format!("sim.dt_secs = {} must be in (0, 0.01]", s.dt_secs)));
@@ -121,7 +172,7 @@ impl TwinConfig {
         if s.decimation == 0 || s.solver_iterations == 0 {
             return Err(TwinError::Config("sim.decimation and sim.solver_iterations must be ≥ 1".into()));
         }
-        for (name, j) in &self.joints {
+        for (name, j) in self.joints.iter().chain(&self.wrist_joints) {
             if !(j.kp >= 0.0 && j.kd >= 0.0 && j.effort_nm > 0.0 && j.default_rad.is_finite()) {
                 return Err(TwinError::Config(format!("[joints.{name}]: kp, kd ≥ 0 and effort_nm > 0 required")));
             }
@@ -130,6 +181,32 @@ impl TwinConfig {
             }
         }
         Ok(())
+    }
+
+    /// The same config with the wrists simulated under PD instead of welded.
+    pub fn with_wrists_pd(&self) -> Result<Self, TwinError> {
+        let mut c = self.clone();
+        c.model.locked_joints.retain(|j| !G1_WRIST_JOINTS.contains(&j.as_str()));
+        c.model.wrists = WristMode::Pd;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The config as TOML (what a recording stores when the config was changed in memory).
+    pub fn to_toml(&self) -> Result<String, TwinError> {
+        toml::to_string(self).map_err(|e| TwinError::Config(e.to_string()))
+    }
+
+    /// Wrist defaults and holding gains, [`G1_WRIST_JOINTS`] order (zeros when absent).
+    pub fn wrist_hold(&self) -> crate::control::WristCommand {
+        let get = |f: &dyn Fn(&JointConfig) -> f64| -> [f64; NUM_WRISTS] {
+            std::array::from_fn(|i| self.wrist_joints.get(G1_WRIST_JOINTS[i]).map_or(0.0, f))
+        };
+        crate::control::WristCommand {
+            targets_rad: get(&|j| j.default_rad),
+            kp: get(&|j| j.kp),
+            kd: get(&|j| j.kd),
+        }
     }
 
     /// Control rate (Hz).

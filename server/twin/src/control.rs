@@ -1,7 +1,7 @@
 //! Controllers: what turns a reference and the sensors into PD targets, once per tick.
 //! The learned policies implement the same trait (policy runtime, later).
 
-use exbody_schema::{ACTION_DIM, MotionFrame};
+use exbody_schema::{ACTION_DIM, MotionFrame, NUM_WRISTS};
 
 use crate::config::Gains;
 use crate::twin::Sensors;
@@ -13,6 +13,15 @@ pub struct ControlInput<'a> {
     pub reference: Option<&'a MotionFrame>,
     /// Base velocity command (vx, vy, wz) in the heading frame.
     pub velocity_cmd: [f64; 3],
+}
+
+/// PD command for the six wrist joints ([`exbody_schema::G1_WRIST_JOINTS`] order), used when
+/// the twin simulates them (`wrists = "pd"`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WristCommand {
+    pub targets_rad: [f64; NUM_WRISTS],
+    pub kp: [f64; NUM_WRISTS],
+    pub kd: [f64; NUM_WRISTS],
 }
 
 /// A controller: called at the control rate, never blocks, cannot fail (a controller that
@@ -29,6 +38,11 @@ pub trait Controller: Send {
     /// actions, an inference error): the loop then switches to the standing controller.
     fn needs_fallback(&self) -> bool {
         false
+    }
+    /// Wrist targets and gains after [`Controller::act`], for a controller that drives or
+    /// holds the wrists (29-DoF policies); `None`: the twin holds them at its own default.
+    fn wrist_command(&self) -> Option<WristCommand> {
+        None
     }
     /// The joint positions the controller is tracking right now, when it has its own
     /// reference (a policy with a motion clip inside its model), twin order.

@@ -9,10 +9,10 @@ pub mod model;
 pub mod twin;
 
 pub use config::{Gains, TwinConfig};
-pub use control::{ControlInput, Controller, ReferencePd};
+pub use control::{ControlInput, Controller, ReferencePd, WristCommand};
 pub use kinematics::{Kinematics, KeypointFk};
 pub use model::G1Model;
-pub use twin::{RawState, Sensors, Twin};
+pub use twin::{RawState, Sensors, Twin, WristState};
 
 /// The default twin configuration shipped with the project.
 pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../config/g1_twin.toml");

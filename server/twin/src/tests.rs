@@ -3,6 +3,7 @@
 use std::sync::Arc;
 
 use super::*;
+use crate::control::WristCommand;
 
 /// The G1 URDF from the project's venv (setup installs it) or `EXBODY_G1_URDF`.
 fn g1_urdf() -> String {
@@ -199,4 +200,47 @@ fn per_joint_armature_overrides_the_global_value() {
     assert_eq!(a[9], cfg.sim.armature, "right knee keeps [sim] armature");
     let bad = DEFAULT_CONFIG_TOML.replace("[joints.left_knee_joint]\n", "[joints.left_knee_joint]\narmature = -1.0\n");
     assert!(TwinConfig::from_toml(&bad).expect_err("negative").to_string().contains("armature"));
+}
+
+/// `wrists = "pd"`: the six wrists are simulated joints that follow a PD command; welded
+/// (the default) they report nothing.
+#[test]
+fn wrists_pd_follow_their_command() {
+    let welded = default_config();
+    let model = Arc::new(prepare_model(&g1_urdf(), &welded).expect("model"));
+    let twin = Twin::new(Arc::clone(&model), welded.clone()).expect("twin");
+    assert!(!twin.has_wrists() && twin.sensors().wrists.is_none());
+    assert_eq!(model.joints.len(), 23);
+
+    let cfg = welded.with_wrists_pd().expect("pd config");
+    let text = cfg.to_toml().expect("serialises");
+    let back = TwinConfig::from_toml(&text).expect("round trip");
+    assert_eq!(back.model.wrists, crate::config::WristMode::Pd);
+    let model = Arc::new(prepare_model(&g1_urdf(), &cfg).expect("model"));
+    assert_eq!(model.joints.len(), 29);
+    let mut twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+    twin.set_gains(cfg.reference_gains());
+    let s = twin.sensors();
+    assert_eq!(s.wrists.expect("simulated").pos_rad, [0.0; 6], "starts at the config default");
+    let cmd = WristCommand { targets_rad: [0.5, -0.3, 0.2, -0.5, 0.3, -0.2], kp: [20.0; 6], kd: [1.0; 6] };
+    twin.set_wrist_command(Some(&cmd));
+    let pose = cfg.default_pose();
+    for _ in 0..50 {
+        twin.step(&pose);
+    }
+    let w = twin.sensors().wrists.expect("simulated");
+    for i in 0..6 {
+        assert!((w.pos_rad[i] - cmd.targets_rad[i]).abs() < 0.05, "wrist {i}: {} vs {}", w.pos_rad[i], cmd.targets_rad[i]);
+    }
+    assert!(!twin.sensors().fallen);
+    // Back to the default hold.
+    twin.set_wrist_command(None);
+    for _ in 0..50 {
+        twin.step(&pose);
+    }
+    assert!(twin.sensors().wrists.expect("simulated").pos_rad.iter().all(|q| q.abs() < 0.05));
+
+    let bad = DEFAULT_CONFIG_TOML.replace("wrists = \"welded\"", "wrists = \"pd\"");
+    let err = TwinConfig::from_toml(&bad).expect_err("pd with welded wrists").to_string();
+    assert!(err.contains("locked_joints welds"), "{err}");
 }

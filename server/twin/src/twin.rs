@@ -8,10 +8,11 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use rapier3d::prelude::*;
 use rapier3d_urdf::{UrdfLoaderOptions, UrdfMultibodyOptions, UrdfRobot};
 
-use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS};
+use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS, G1_WRIST_JOINTS, NUM_WRISTS};
 
 use crate::TwinError;
-use crate::config::{Gains, TwinConfig};
+use crate::config::{Gains, TwinConfig, WristMode};
+use crate::control::WristCommand;
 use crate::model::G1Model;
 
 /// Everything a controller or policy may read after a control tick.
@@ -34,6 +35,15 @@ pub struct Sensors {
     /// Left, right.
     pub foot_contact: [bool; 2],
     pub fallen: bool,
+    /// The wrists when the twin simulates them (`wrists = "pd"`); `None`: welded.
+    pub wrists: Option<WristState>,
+}
+
+/// Wrist joint state, [`G1_WRIST_JOINTS`] order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WristState {
+    pub pos_rad: [f64; NUM_WRISTS],
+    pub vel_radps: [f64; NUM_WRISTS],
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -58,6 +68,10 @@ pub struct Twin {
     ground: ColliderHandle,
     feet: [Vec<ColliderHandle>; 2],
     gains: Gains,
+    /// The simulated wrists (empty when welded) and their current PD command.
+    wrists: Vec<Actuator>,
+    wrist_cmd: WristCommand,
+    wrist_effort_nm: [f64; NUM_WRISTS],
     effort_nm: [f64; ACTION_DIM],
     default_pose: [f64; ACTION_DIM],
     sim_time_secs: f64,
@@ -154,8 +168,7 @@ impl Twin {
             .map(|l| l.multibody)
             .ok_or_else(|| TwinError::Model("the robot did not become one multibody".into()))?;
 
-        let mut actuators = Vec::with_capacity(ACTION_DIM);
-        for name in EXBODY2_JOINTS {
+        let find_actuator = |world: &PhysicsWorld, name: &str| -> Result<Actuator, TwinError> {
             let k = urdf_joint_names
                 .iter()
                 .position(|n| n == name)
@@ -173,14 +186,19 @@ impl Twin {
             if l.joint().ndofs() != 1 {
                 return Err(TwinError::Model(format!("joint `{name}` has {} DoF, expected 1", l.joint().ndofs())));
             }
-            actuators.push(Actuator {
+            Ok(Actuator {
                 link_id: link.id,
                 dof: l.assembly_id(),
                 parent: jh.link1,
                 child: jh.link2,
                 axis_in_child: l.joint().data.local_frame2.rotation * Vector::X,
-            });
-        }
+            })
+        };
+        let actuators = EXBODY2_JOINTS.iter().map(|n| find_actuator(&world, n)).collect::<Result<Vec<_>, _>>()?;
+        let wrists = match config.model.wrists {
+            WristMode::Welded => Vec::new(),
+            WristMode::Pd => G1_WRIST_JOINTS.iter().map(|n| find_actuator(&world, n)).collect::<Result<Vec<_>, _>>()?,
+        };
         let actuators: [Actuator; ACTION_DIM] = actuators
             .try_into()
             .map_err(|_| TwinError::Model("wrong number of actuators".into()))?;
@@ -194,6 +212,8 @@ impl Twin {
             feet[side] = handles.links[*body].colliders.iter().map(|c| c.handle).collect();
         }
 
+        let wrist_cmd = config.wrist_hold();
+        let wrist_effort_nm = std::array::from_fn(|i| config.wrist_joints.get(G1_WRIST_JOINTS[i]).map_or(0.0, |j| j.effort_nm));
         let mut twin = Self {
             config,
             model,
@@ -204,6 +224,9 @@ impl Twin {
             ground,
             feet,
             gains,
+            wrists,
+            wrist_cmd,
+            wrist_effort_nm,
             effort_nm,
             default_pose,
             sim_time_secs: 0.0,
@@ -216,6 +239,25 @@ impl Twin {
         let pose = twin.default_pose;
         twin.set_joint_positions(&pose);
         Ok(twin)
+    }
+
+    /// True when the wrists are simulated (PD) rather than welded.
+    pub fn has_wrists(&self) -> bool {
+        !self.wrists.is_empty()
+    }
+
+    /// The wrists' PD command from now on (`None`: hold the config's default pose with its
+    /// gains). Ignored when the wrists are welded.
+    pub fn set_wrist_command(&mut self, cmd: Option<&WristCommand>) {
+        if self.wrists.is_empty() {
+            return;
+        }
+        let cmd = cmd.cloned().unwrap_or_else(|| self.config.wrist_hold());
+        let kd_changed = cmd.kd != self.wrist_cmd.kd;
+        self.wrist_cmd = cmd;
+        if kd_changed {
+            self.apply_joint_parameters();
+        }
     }
 
     pub fn config(&self) -> &TwinConfig {
@@ -246,6 +288,11 @@ impl Twin {
             mb.damping_mut()[a.dof] = (self.gains.kd[i] + self.config.sim.joint_damping) as Real;
             mb.armature_mut()[a.dof] = armature[i] as Real;
         }
+        for (i, a) in self.wrists.iter().enumerate() {
+            mb.damping_mut()[a.dof] = (self.wrist_cmd.kd[i] + self.config.sim.joint_damping) as Real;
+            let arm = self.config.wrist_joints.get(G1_WRIST_JOINTS[i]).and_then(|j| j.armature);
+            mb.armature_mut()[a.dof] = arm.unwrap_or(self.config.sim.armature) as Real;
+        }
     }
 
     /// Teleports the joints (velocities zeroed), keeping the base where it is.
@@ -255,6 +302,11 @@ impl Twin {
         for (i, a) in self.actuators.iter().enumerate() {
             if let Some(link) = mb.link(a.link_id) {
                 disp[a.dof] = q[i] as Real - link.joint().coords()[3];
+            }
+        }
+        for (i, a) in self.wrists.iter().enumerate() {
+            if let Some(link) = mb.link(a.link_id) {
+                disp[a.dof] = self.wrist_cmd.targets_rad[i] as Real - link.joint().coords()[3];
             }
         }
         mb.apply_displacements(&disp);
@@ -293,21 +345,14 @@ impl Twin {
         for (i, a) in self.actuators.iter().enumerate() {
             let target = if targets_rad[i].is_finite() { targets_rad[i] } else { q[i] };
             let (kp, kd, cap) = (self.gains.kp[i], self.gains.kd[i], self.effort_nm[i]);
-            // Explicit PD with a torque cap. The damping part is integrated implicitly by the
-            // multibody (its damping vector holds kd), so the explicit torque adds kd·qd back:
-            // the net torque is the capped PD torque, and stiff damping stays stable.
-            let tau = (kp * (target - q[i]) - kd * qd[i]).clamp(-cap, cap);
-            self.torque_sum[i] += tau;
-            let explicit = (tau + kd * qd[i]) as Real;
-            let axis = match self.world.bodies.get(a.child) {
-                Some(rb) => *rb.rotation() * a.axis_in_child,
-                None => continue,
-            };
-            if let Some(rb) = self.world.bodies.get_mut(a.child) {
-                rb.add_torque(axis * explicit, false);
-            }
-            if let Some(rb) = self.world.bodies.get_mut(a.parent) {
-                rb.add_torque(-axis * explicit, false);
+            self.torque_sum[i] += apply_pd(&mut self.world.bodies, a, target, q[i], qd[i], kp, kd, cap);
+        }
+        if !self.wrists.is_empty() {
+            let (wq, wqd) = self.wrist_joint_state();
+            for (i, a) in self.wrists.iter().enumerate() {
+                let c = &self.wrist_cmd;
+                let target = if c.targets_rad[i].is_finite() { c.targets_rad[i] } else { wq[i] };
+                apply_pd(&mut self.world.bodies, a, target, wq[i], wqd[i], c.kp[i], c.kd[i], self.wrist_effort_nm[i]);
             }
         }
         self.torque_samples += 1;
@@ -322,6 +367,21 @@ impl Twin {
         let mut qd = [0.0; ACTION_DIM];
         if let Some(mb) = self.world.multibody_joints.get_multibody(self.multibody) {
             for (i, a) in self.actuators.iter().enumerate() {
+                if let Some(link) = mb.link(a.link_id) {
+                    q[i] = f64::from(link.joint().coords()[3]);
+                    qd[i] = f64::from(mb.generalized_velocity()[a.dof]);
+                }
+            }
+        }
+        (q, qd)
+    }
+
+    /// Wrist positions and velocities ([`G1_WRIST_JOINTS`] order; zeros when welded).
+    pub fn wrist_joint_state(&self) -> ([f64; NUM_WRISTS], [f64; NUM_WRISTS]) {
+        let mut q = [0.0; NUM_WRISTS];
+        let mut qd = [0.0; NUM_WRISTS];
+        if let Some(mb) = self.world.multibody_joints.get_multibody(self.multibody) {
+            for (i, a) in self.wrists.iter().enumerate() {
                 if let Some(link) = mb.link(a.link_id) {
                     q[i] = f64::from(link.joint().coords()[3]);
                     qd[i] = f64::from(mb.generalized_velocity()[a.dof]);
@@ -402,6 +462,10 @@ impl Twin {
                 joint_vel_radps: jqd,
                 joint_torque_nm: self.last_torque,
                 foot_contact: [self.foot_in_contact(0), self.foot_in_contact(1)],
+                wrists: self.has_wrists().then(|| {
+                    let (pos_rad, vel_radps) = self.wrist_joint_state();
+                    WristState { pos_rad, vel_radps }
+                }),
             },
             &self.config,
         )
@@ -421,6 +485,25 @@ pub struct RawState {
     pub joint_vel_radps: [f64; ACTION_DIM],
     pub joint_torque_nm: [f64; ACTION_DIM],
     pub foot_contact: [bool; 2],
+    pub wrists: Option<WristState>,
+}
+
+/// Explicit PD with a torque cap on one joint; returns the PD torque. The damping part is
+/// integrated implicitly by the multibody (its damping vector holds kd), so the explicit
+/// torque adds kd·qd back: the net torque is the capped PD torque, and stiff damping stays
+/// stable.
+#[allow(clippy::too_many_arguments)]
+fn apply_pd(bodies: &mut RigidBodySet, a: &Actuator, target: f64, q: f64, qd: f64, kp: f64, kd: f64, cap: f64) -> f64 {
+    let tau = (kp * (target - q) - kd * qd).clamp(-cap, cap);
+    let explicit = (tau + kd * qd) as Real;
+    let Some(axis) = bodies.get(a.child).map(|rb| *rb.rotation() * a.axis_in_child) else { return tau };
+    if let Some(rb) = bodies.get_mut(a.child) {
+        rb.add_torque(axis * explicit, false);
+    }
+    if let Some(rb) = bodies.get_mut(a.parent) {
+        rb.add_torque(-axis * explicit, false);
+    }
+    tau
 }
 
 impl Sensors {
@@ -448,6 +531,7 @@ impl Sensors {
             joint_vel_radps: s.joint_vel_radps,
             joint_torque_nm: s.joint_torque_nm,
             foot_contact: s.foot_contact,
+            wrists: s.wrists,
             fallen: !height.is_finite()
                 || height < config.sim.fallen_height_m
                 || !(tilt <= config.sim.fallen_tilt_rad),
