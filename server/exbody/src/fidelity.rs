@@ -541,7 +541,11 @@ fn table(name: &str, args: &FidelityArgs, rows: &[Row], mujoco: Option<&str>, cf
         args.policy.display(),
         if args.twin_config.is_some() { format!(" --twin-config {}", args.twin_config.as_ref().map(|p| p.display().to_string()).unwrap_or_default()) } else { String::new() },
         if args.mujoco_integrator == "implicitfast" { String::new() } else { format!(" --mujoco-integrator {}", args.mujoco_integrator) },
-        if args.raw_commands { " --raw-commands" } else { "" },
+        format!(
+            "{}{}",
+            if args.raw_commands { " --raw-commands" } else { "" },
+            if args.wrists == Some(WristMode::Pd) { " --wrists pd" } else { "" }
+        ),
         args.seconds,
         args.settle_secs,
         mujoco.map(|m| format!("; reference: {m}")).unwrap_or_default()
