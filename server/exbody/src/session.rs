@@ -130,15 +130,23 @@ pub fn controllers(
     let mut manifests = vec![None];
     for path in policy_manifests {
         let mut policy = assets::load_policy(path)?;
-        if policy.manifest().obs.iter().any(|t| t.kind == exbody_policy::TermKind::KeybodyDiff) {
-            let mut fk = exbody_twin::KeypointFk::new(Arc::clone(model))?;
-            policy.set_keypoint_provider(Box::new(move |s, out| fk.compute(s, out)));
-        }
+        wire_keypoints(&mut policy, model)?;
         tracing::info!(policy = policy.name(), manifest = %path.display(), "policy loaded");
         out.push(Box::new(policy));
         manifests.push(Some(path.display().to_string()));
     }
     Ok((out, manifests))
+}
+
+/// Gives a policy that observes the robot's key bodies (`keybody_diff`) forward kinematics
+/// of `model`; other policies are left alone.
+pub fn wire_keypoints(policy: &mut exbody_policy::OnnxPolicy, model: &Arc<exbody_twin::G1Model>) -> Result<bool> {
+    if !policy.manifest().obs.iter().any(|t| t.kind == exbody_policy::TermKind::KeybodyDiff) {
+        return Ok(false);
+    }
+    let mut fk = exbody_twin::KeypointFk::new(Arc::clone(model))?;
+    policy.set_keypoint_provider(Box::new(move |s, out| fk.compute(s, out)));
+    Ok(true)
 }
 
 pub fn host_description() -> String {

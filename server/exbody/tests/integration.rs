@@ -337,7 +337,7 @@ fn fidelity_scenario_runs_in_both_simulators() {
     assert!(r.lin_vel_err < 0.05 && r.yaw_rate_err < 0.05, "standing still: {r:?}");
     assert!(r.tau_mean > 1.0 && r.tau_peak >= r.tau_mean, "PD holds the robot up: {r:?}");
 
-    let mut mj = MujocoSim::spawn(&python(), None, Some("implicitfast"), cfg.clone()).expect("the MuJoCo peer starts");
+    let mut mj = MujocoSim::spawn(&python(), Some("implicitfast"), cfg.clone()).expect("the MuJoCo peer starts");
     let m = fidelity::run_scenario(&mut mj, &mut pd, &initial, [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("mujoco");
     assert!(!m.fell, "{m:?}");
     assert!(m.lin_vel_err < 0.05, "{m:?}");
@@ -348,4 +348,32 @@ fn fidelity_scenario_runs_in_both_simulators() {
     assert_eq!(m2.samples, m.samples);
     assert!((m2.tau_mean - m.tau_mean).abs() < 1e-9, "MuJoCo is deterministic from a reset");
     assert_eq!(mj.label(), "MuJoCo");
+}
+
+/// The ExBody2 teacher observes `keybody_diff`: the server wires the twin's key-body FK into
+/// it, so no observation is built without robot keypoints (the student has no such term).
+#[test]
+fn teacher_policy_gets_robot_keypoints_from_the_twin() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+    let s = twin.sensors();
+    let input = exbody_twin::ControlInput { sensors: &s, reference: None, velocity_cmd: [0.0; 3] };
+
+    let teacher = repo_root().join("policies/exbody2_teacher.toml");
+    let mut bare = exbody::assets::load_policy(&teacher).expect("teacher");
+    bare.act(&input);
+    assert_eq!(bare.observation_stats().missing_robot_keypoints, 1, "unwired: keypoints missing");
+
+    let mut wired = exbody::assets::load_policy(&teacher).expect("teacher");
+    assert!(exbody::session::wire_keypoints(&mut wired, &model).expect("wires"));
+    for _ in 0..3 {
+        wired.act(&input);
+    }
+    assert_eq!(wired.observation_stats().missing_robot_keypoints, 0);
+    // The keybody_diff block differs from the unwired one (robot keypoints are not zeros).
+    assert_ne!(wired.last_observation(), bare.last_observation());
+
+    let mut student = exbody::assets::load_policy(&repo_root().join("policies/exbody2_student.toml")).expect("student");
+    assert!(!exbody::session::wire_keypoints(&mut student, &model).expect("no-op"), "the student has no keybody term");
 }
