@@ -337,24 +337,26 @@ impl Sim for MujocoSim {
             "kd": gains.kd.to_vec(),
         });
         let mut req = req;
-        if self.config.model.wrists == WristMode::Pd {
-            let w = wrists.cloned().unwrap_or_else(|| self.config.wrist_hold());
-            req["wrist_q"] = json!(w.targets_rad.to_vec());
-            req["wrist_kp"] = json!(w.kp.to_vec());
-            req["wrist_kd"] = json!(w.kd.to_vec());
-        }
+        self.add_wrists(&mut req, "wrist_q", wrists);
         self.request(&req)
     }
 
     fn step(&mut self, targets: &[f64; ACTION_DIM], wrists: Option<&WristCommand>) -> Result<Sensors> {
         let mut req = json!({"op": "step", "targets": targets.to_vec(), "n": self.config.sim.decimation});
+        self.add_wrists(&mut req, "wrist_targets", wrists);
+        self.request(&req)
+    }
+}
+
+impl MujocoSim {
+    /// The wrist pose (under `key`) and gains of a request, when the wrists are simulated.
+    fn add_wrists(&self, req: &mut Value, key: &str, wrists: Option<&WristCommand>) {
         if self.config.model.wrists == WristMode::Pd {
             let w = wrists.cloned().unwrap_or_else(|| self.config.wrist_hold());
-            req["wrist_targets"] = json!(w.targets_rad.to_vec());
+            req[key] = json!(w.targets_rad.to_vec());
             req["wrist_kp"] = json!(w.kp.to_vec());
             req["wrist_kd"] = json!(w.kd.to_vec());
         }
-        self.request(&req)
     }
 }
 

@@ -363,25 +363,19 @@ impl Twin {
 
     /// Joint positions and velocities, ExBody2 order.
     pub fn joint_state(&self) -> ([f64; ACTION_DIM], [f64; ACTION_DIM]) {
-        let mut q = [0.0; ACTION_DIM];
-        let mut qd = [0.0; ACTION_DIM];
-        if let Some(mb) = self.world.multibody_joints.get_multibody(self.multibody) {
-            for (i, a) in self.actuators.iter().enumerate() {
-                if let Some(link) = mb.link(a.link_id) {
-                    q[i] = f64::from(link.joint().coords()[3]);
-                    qd[i] = f64::from(mb.generalized_velocity()[a.dof]);
-                }
-            }
-        }
-        (q, qd)
+        self.actuator_state(&self.actuators)
     }
 
     /// Wrist positions and velocities ([`G1_WRIST_JOINTS`] order; zeros when welded).
     pub fn wrist_joint_state(&self) -> ([f64; NUM_WRISTS], [f64; NUM_WRISTS]) {
-        let mut q = [0.0; NUM_WRISTS];
-        let mut qd = [0.0; NUM_WRISTS];
+        self.actuator_state(&self.wrists)
+    }
+
+    fn actuator_state<const N: usize>(&self, actuators: &[Actuator]) -> ([f64; N], [f64; N]) {
+        let mut q = [0.0; N];
+        let mut qd = [0.0; N];
         if let Some(mb) = self.world.multibody_joints.get_multibody(self.multibody) {
-            for (i, a) in self.wrists.iter().enumerate() {
+            for (i, a) in actuators.iter().enumerate().take(N) {
                 if let Some(link) = mb.link(a.link_id) {
                     q[i] = f64::from(link.joint().coords()[3]);
                     qd[i] = f64::from(mb.generalized_velocity()[a.dof]);
