@@ -377,3 +377,77 @@ fn teacher_policy_gets_robot_keypoints_from_the_twin() {
     let mut student = exbody::assets::load_policy(&repo_root().join("policies/exbody2_student.toml")).expect("student");
     assert!(!exbody::session::wire_keypoints(&mut student, &model).expect("no-op"), "the student has no keybody term");
 }
+
+/// Observation layouts built by the engine on a state recorded by the demo
+/// (`recordings/samples/demo.exrec`), against vectors computed here by hand from the same
+/// recorded numbers: the Isaac Lab velocity layout (480, term-major, 5-step history) and the
+/// ExBody2 student's proprioception (10 × 75, step-major) plus its reference joint block.
+#[test]
+fn observations_on_a_recorded_state_match_hand_computed_vectors() {
+    use exbody_policy::{Manifest, ObservationBuilder, ObservationInput, ReferenceInput};
+    use exbody_schema::{EXBODY2_JOINTS, G1_JOINTS_29};
+    let rec = exbody::recording::read_recording(&repo_root().join("recordings/samples/demo.exrec")).expect("sample");
+    let cfg = TwinConfig::from_toml(&rec.header.twin_config_toml).expect("recorded config");
+    let entry = &rec.ticks[200];
+    let st = &entry.state;
+    let arr = |v: &[f64]| -> [f64; 23] { std::array::from_fn(|i| v[i]) };
+    let raw = exbody_twin::RawState {
+        sim_time_secs: st.sim_time_secs,
+        base_pos_m: st.base_pos_m,
+        base_quat_wxyz: st.base_quat_wxyz,
+        base_lin_vel_world_mps: st.base_lin_vel_mps,
+        base_ang_vel_body_radps: st.base_ang_vel_radps,
+        joint_pos_rad: arr(&st.joint_pos_rad),
+        joint_vel_radps: arr(&st.joint_vel_radps),
+        joint_torque_nm: arr(&st.joint_torque_nm),
+        foot_contact: st.foot_contact,
+        wrists: None,
+    };
+    let s = exbody_twin::Sensors::from_state(&raw, &cfg);
+    // Gravity in the base frame by hand: -(third row of R)ᵀ for q = (w, x, y, z).
+    let [w, x, y, z] = st.base_quat_wxyz;
+    let g = [-2.0 * (x * z - w * y), -2.0 * (y * z + w * x), -(1.0 - 2.0 * (x * x + y * y))];
+    let close = |a: &[f32], b: &[f64], what: &str| {
+        assert_eq!(a.len(), b.len(), "{what}: length");
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((f64::from(*x) - y).abs() < 1e-5, "{what}[{i}]: engine {x} vs hand {y}");
+        }
+    };
+
+    // Isaac Lab: policy joint i is URDF joint joint_ids_map[i] (deploy.yaml).
+    let text = std::fs::read_to_string(repo_root().join("policies/unitree_rl_lab_g1_29dof_velocity.toml")).expect("manifest");
+    let m = Manifest::from_toml(&text).expect("parses");
+    const MAP: [usize; 29] = [0, 6, 12, 1, 7, 13, 2, 8, 14, 3, 9, 15, 22, 4, 10, 16, 23, 5, 11, 17, 24, 18, 25, 19, 26, 20, 27, 21, 28];
+    let twin = |name: &str| EXBODY2_JOINTS.iter().position(|n| *n == name);
+    let cmd = [entry.velocity_cmd[0].clamp(-0.5, 1.0), entry.velocity_cmd[1].clamp(-0.3, 0.3), entry.velocity_cmd[2].clamp(-0.2, 0.2)];
+    let mut want = Vec::new();
+    let mut push5 = |v: Vec<f64>| (0..5).for_each(|_| want.extend_from_slice(&v));
+    push5(st.base_ang_vel_radps.iter().map(|v| 0.2 * v).collect());
+    push5(g.to_vec());
+    push5(cmd.to_vec());
+    push5(MAP.iter().zip(&m.joints).map(|(u, j)| twin(G1_JOINTS_29[*u]).map_or(0.0, |t| st.joint_pos_rad[t] - j.default_rad)).collect());
+    push5(MAP.iter().map(|u| twin(G1_JOINTS_29[*u]).map_or(0.0, |t| 0.05 * st.joint_vel_radps[t])).collect());
+    push5(vec![0.0; 29]);
+    let mut b = ObservationBuilder::new(&m);
+    let a = vec![0.0f32; 29];
+    let input = ObservationInput { sensors: &s, reference: ReferenceInput::None, velocity_cmd: entry.velocity_cmd, last_action: &a, robot_keypoints_local_m: None };
+    close(b.build(&input), &want, "isaaclab on the recorded state");
+
+    // ExBody2 student: 10 identical proprio steps (first build), then the reference joints.
+    let text = std::fs::read_to_string(repo_root().join("policies/exbody2_student.toml")).expect("manifest");
+    let m = Manifest::from_toml(&text).expect("parses");
+    let reference = rec.ticks[..=200].iter().rev().find_map(|t| t.reference.clone()).expect("a reference by tick 200");
+    let (roll, pitch, yaw) = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)).euler_angles();
+    let mut step: Vec<f64> = (0..23).map(|i| st.joint_pos_rad[i] - m.joints[i].default_rad).collect();
+    step.extend((0..23).map(|i| 0.05 * st.joint_vel_radps[i]));
+    step.extend([0.0; 23]);
+    step.extend(st.base_ang_vel_radps.iter().map(|v| 0.25 * v));
+    step.extend([roll, pitch, yaw]);
+    let want: Vec<f64> = (0..10).flat_map(|_| step.clone()).chain(reference.joint_pos_rad.iter().copied()).collect();
+    let mut b = ObservationBuilder::new(&m);
+    let a = vec![0.0f32; 23];
+    let input = ObservationInput { sensors: &s, reference: ReferenceInput::Motion(&reference), velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None };
+    let obs = b.build(&input);
+    assert_eq!(obs.len(), 819);
+    close(&obs[..750 + 23], &want, "exbody2 student on the recorded state");
+}
