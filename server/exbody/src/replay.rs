@@ -165,7 +165,7 @@ impl ReplaySetup {
             tracing::warn!("the G1 description differs from the recording's ({} vs {}): states will differ", urdf_hash, rec.header.urdf_hash);
         }
         let recorded_policies: Vec<PathBuf> = rec.header.controllers.iter().filter_map(|c| c.manifest.as_ref().map(PathBuf::from)).collect();
-        let (ctrls, _) = controllers(&config, &recorded_policies)?;
+        let (ctrls, _) = controllers(&config, &model, &recorded_policies)?;
         for (c, info) in ctrls.iter().zip(&rec.header.controllers) {
             if c.content_hash() != info.hash {
                 tracing::warn!(controller = c.name(), "controller differs from the recorded one ({} vs {})", c.content_hash(), info.hash);
@@ -179,14 +179,15 @@ impl ReplaySetup {
     pub fn scrubber<'r>(&'r self, rec: &'r Recording, controller: Option<&'r str>, sinks: Vec<SinkQueue>) -> Result<Scrubber<'r>> {
         let build = move || -> Result<RtLoop> {
             let twin = Twin::new(Arc::clone(&self.model), self.config.clone())?;
-            let (ctrls, _) = controllers(&self.config, &self.recorded_policies)?;
+            let (ctrls, _) = controllers(&self.config, &self.model, &self.recorded_policies)?;
             let mut inputs = ReplayInputs::new(rec);
             if controller.is_some() {
                 // The counterfactual controller replaces the recorded policy choices.
                 inputs.drop_commands(|c| matches!(c, ControlCommand::SelectPolicy { .. }));
             }
             let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks.clone())?;
-            if let Some(name) = controller {
+            // The counterfactual controller, else the one the session started with.
+            if let Some(name) = controller.or(rec.header.initial_controller.as_deref()) {
                 rt.select_controller(name)?;
             }
             Ok(rt)

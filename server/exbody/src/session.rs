@@ -53,6 +53,22 @@ pub struct ServeArgs {
     /// Run as fast as possible instead of in real time (headless work).
     #[arg(long)]
     pub fast: bool,
+    /// The twin's wrists: `welded` (23 DoF, the config's default) or `pd` (simulated under PD;
+    /// 29-DoF policies with wrists = "actuated" drive them).
+    #[arg(long)]
+    pub wrists: Option<exbody_twin::config::WristMode>,
+}
+
+/// The config with the wrist mode asked for on the command line.
+pub fn with_wrists(config: TwinConfig, wrists: Option<exbody_twin::config::WristMode>) -> Result<TwinConfig> {
+    use exbody_twin::config::WristMode;
+    Ok(match wrists {
+        Some(WristMode::Pd) if config.model.wrists != WristMode::Pd => config.with_wrists_pd()?,
+        Some(WristMode::Welded) if config.model.wrists != WristMode::Welded => {
+            anyhow::bail!("--wrists welded: this twin config simulates the wrists; use a config with wrists = \"welded\"")
+        }
+        _ => config,
+    })
 }
 
 fn session_id() -> String {
@@ -103,17 +119,34 @@ pub fn load_model(config: &TwinConfig, urdf: Option<&std::path::Path>) -> Result
 }
 
 /// The controllers a session offers: the reference PD first (the default and the fallback),
-/// then one ONNX policy per manifest. Also returns each controller's manifest path.
-pub fn controllers(config: &TwinConfig, policy_manifests: &[PathBuf]) -> Result<(Vec<Box<dyn Controller>>, Vec<Option<String>>)> {
+/// then one ONNX policy per manifest. Also returns each controller's manifest path. Policies
+/// that observe the robot's key bodies get forward kinematics of `model` wired in.
+pub fn controllers(
+    config: &TwinConfig,
+    model: &Arc<exbody_twin::G1Model>,
+    policy_manifests: &[PathBuf],
+) -> Result<(Vec<Box<dyn Controller>>, Vec<Option<String>>)> {
     let mut out: Vec<Box<dyn Controller>> = vec![Box::new(ReferencePd::new(config.reference_gains(), config.default_pose()))];
     let mut manifests = vec![None];
     for path in policy_manifests {
-        let policy = assets::load_policy(path)?;
+        let mut policy = assets::load_policy(path)?;
+        wire_keypoints(&mut policy, model)?;
         tracing::info!(policy = policy.name(), manifest = %path.display(), "policy loaded");
         out.push(Box::new(policy));
         manifests.push(Some(path.display().to_string()));
     }
     Ok((out, manifests))
+}
+
+/// Gives a policy that observes the robot's key bodies (`keybody_diff`) forward kinematics
+/// of `model`; other policies are left alone.
+pub fn wire_keypoints(policy: &mut exbody_policy::OnnxPolicy, model: &Arc<exbody_twin::G1Model>) -> Result<bool> {
+    if !policy.manifest().obs.iter().any(|t| t.kind == exbody_policy::TermKind::KeybodyDiff) {
+        return Ok(false);
+    }
+    let mut fk = exbody_twin::KeypointFk::new(Arc::clone(model))?;
+    policy.set_keypoint_provider(Box::new(move |s, out| fk.compute(s, out)));
+    Ok(true)
 }
 
 pub fn host_description() -> String {
@@ -131,12 +164,20 @@ pub fn unix_now_secs() -> f64 {
 
 pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let (config_text, config) = load_twin_config_text(args.twin_config.as_deref())?;
+    // A config changed on the command line is recorded as it was used.
+    let (config_text, config) = match args.wrists {
+        None => (config_text, config),
+        w => {
+            let c = with_wrists(config, w)?;
+            (c.to_toml()?, c)
+        }
+    };
     let (model, mesh_dir, urdf_hash) = load_model(&config, args.g1_urdf.as_deref())?;
 
     let control_hz = config.control_hz();
     let physics_hz = 1.0 / config.sim.dt_secs;
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
-    let (controllers, manifests) = controllers(&config, &args.policies)?;
+    let (controllers, manifests) = controllers(&config, &model, &args.policies)?;
     let builtin = BuiltinProgram::embedded(config.default_pose(), config.sim.spawn_height_m)?;
 
     let keys = Keys::new(z.prefix.clone());
@@ -175,6 +216,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
             .map(|(c, m)| recording::ControllerInfo { name: c.name().to_owned(), hash: c.content_hash(), manifest: m.clone() })
             .collect(),
         initial_source: args.source.clone(),
+        initial_controller: args.controller.clone(),
         control_hz,
         physics_hz,
         host: host_description(),

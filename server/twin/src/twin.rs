@@ -8,10 +8,11 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use rapier3d::prelude::*;
 use rapier3d_urdf::{UrdfLoaderOptions, UrdfMultibodyOptions, UrdfRobot};
 
-use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS};
+use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS, G1_WRIST_JOINTS, NUM_WRISTS};
 
 use crate::TwinError;
-use crate::config::{Gains, TwinConfig};
+use crate::config::{Gains, TwinConfig, WristMode};
+use crate::control::WristCommand;
 use crate::model::G1Model;
 
 /// Everything a controller or policy may read after a control tick.
@@ -34,6 +35,15 @@ pub struct Sensors {
     /// Left, right.
     pub foot_contact: [bool; 2],
     pub fallen: bool,
+    /// The wrists when the twin simulates them (`wrists = "pd"`); `None`: welded.
+    pub wrists: Option<WristState>,
+}
+
+/// Wrist joint state, [`G1_WRIST_JOINTS`] order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WristState {
+    pub pos_rad: [f64; NUM_WRISTS],
+    pub vel_radps: [f64; NUM_WRISTS],
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -58,6 +68,10 @@ pub struct Twin {
     ground: ColliderHandle,
     feet: [Vec<ColliderHandle>; 2],
     gains: Gains,
+    /// The simulated wrists (empty when welded) and their current PD command.
+    wrists: Vec<Actuator>,
+    wrist_cmd: WristCommand,
+    wrist_effort_nm: [f64; NUM_WRISTS],
     effort_nm: [f64; ACTION_DIM],
     default_pose: [f64; ACTION_DIM],
     sim_time_secs: f64,
@@ -84,6 +98,20 @@ impl Twin {
         world.gravity = Vector::new(0.0, 0.0, config.sim.gravity_mps2 as Real);
         world.integration_parameters.dt = config.sim.dt_secs as Real;
         world.integration_parameters.num_solver_iterations = config.sim.solver_iterations;
+        {
+            let ip = &mut world.integration_parameters;
+            if let Some(hz) = config.contact.softness_hz {
+                ip.static_contact_softness.natural_frequency = hz as Real;
+                ip.contact_softness.natural_frequency = hz as Real;
+            }
+            if let Some(z) = config.contact.softness_damping_ratio {
+                ip.static_contact_softness.damping_ratio = z as Real;
+                ip.contact_softness.damping_ratio = z as Real;
+            }
+            if let Some(on) = config.contact.recycling {
+                ip.contact_recycling = on;
+            }
+        }
 
         let ground = world.colliders.insert(
             ColliderBuilder::new(SharedShape::halfspace(Vector::Z))
@@ -140,8 +168,7 @@ impl Twin {
             .map(|l| l.multibody)
             .ok_or_else(|| TwinError::Model("the robot did not become one multibody".into()))?;
 
-        let mut actuators = Vec::with_capacity(ACTION_DIM);
-        for name in EXBODY2_JOINTS {
+        let find_actuator = |world: &PhysicsWorld, name: &str| -> Result<Actuator, TwinError> {
             let k = urdf_joint_names
                 .iter()
                 .position(|n| n == name)
@@ -159,14 +186,19 @@ impl Twin {
             if l.joint().ndofs() != 1 {
                 return Err(TwinError::Model(format!("joint `{name}` has {} DoF, expected 1", l.joint().ndofs())));
             }
-            actuators.push(Actuator {
+            Ok(Actuator {
                 link_id: link.id,
                 dof: l.assembly_id(),
                 parent: jh.link1,
                 child: jh.link2,
                 axis_in_child: l.joint().data.local_frame2.rotation * Vector::X,
-            });
-        }
+            })
+        };
+        let actuators = EXBODY2_JOINTS.iter().map(|n| find_actuator(&world, n)).collect::<Result<Vec<_>, _>>()?;
+        let wrists = match config.model.wrists {
+            WristMode::Welded => Vec::new(),
+            WristMode::Pd => G1_WRIST_JOINTS.iter().map(|n| find_actuator(&world, n)).collect::<Result<Vec<_>, _>>()?,
+        };
         let actuators: [Actuator; ACTION_DIM] = actuators
             .try_into()
             .map_err(|_| TwinError::Model("wrong number of actuators".into()))?;
@@ -180,6 +212,8 @@ impl Twin {
             feet[side] = handles.links[*body].colliders.iter().map(|c| c.handle).collect();
         }
 
+        let wrist_cmd = config.wrist_hold();
+        let wrist_effort_nm = std::array::from_fn(|i| config.wrist_joints.get(G1_WRIST_JOINTS[i]).map_or(0.0, |j| j.effort_nm));
         let mut twin = Self {
             config,
             model,
@@ -190,6 +224,9 @@ impl Twin {
             ground,
             feet,
             gains,
+            wrists,
+            wrist_cmd,
+            wrist_effort_nm,
             effort_nm,
             default_pose,
             sim_time_secs: 0.0,
@@ -202,6 +239,25 @@ impl Twin {
         let pose = twin.default_pose;
         twin.set_joint_positions(&pose);
         Ok(twin)
+    }
+
+    /// True when the wrists are simulated (PD) rather than welded.
+    pub fn has_wrists(&self) -> bool {
+        !self.wrists.is_empty()
+    }
+
+    /// The wrists' PD command from now on (`None`: hold the config's default pose with its
+    /// gains). Ignored when the wrists are welded.
+    pub fn set_wrist_command(&mut self, cmd: Option<&WristCommand>) {
+        if self.wrists.is_empty() {
+            return;
+        }
+        let cmd = cmd.cloned().unwrap_or_else(|| self.config.wrist_hold());
+        let kd_changed = cmd.kd != self.wrist_cmd.kd;
+        self.wrist_cmd = cmd;
+        if kd_changed {
+            self.apply_joint_parameters();
+        }
     }
 
     pub fn config(&self) -> &TwinConfig {
@@ -223,13 +279,19 @@ impl Twin {
     }
 
     fn apply_joint_parameters(&mut self) {
+        let armature = self.config.armatures();
         let Some(mb) = self.world.multibody_joints.get_multibody_mut(self.multibody) else { return };
         // Rapier gives every angular DoF (the floating base's too) a small default damping;
         // the twin's damping is exactly the PD's kd plus the configured joint damping.
         mb.damping_mut().fill(0.0);
         for (i, a) in self.actuators.iter().enumerate() {
             mb.damping_mut()[a.dof] = (self.gains.kd[i] + self.config.sim.joint_damping) as Real;
-            mb.armature_mut()[a.dof] = self.config.sim.armature as Real;
+            mb.armature_mut()[a.dof] = armature[i] as Real;
+        }
+        for (i, a) in self.wrists.iter().enumerate() {
+            mb.damping_mut()[a.dof] = (self.wrist_cmd.kd[i] + self.config.sim.joint_damping) as Real;
+            let arm = self.config.wrist_joints.get(G1_WRIST_JOINTS[i]).and_then(|j| j.armature);
+            mb.armature_mut()[a.dof] = arm.unwrap_or(self.config.sim.armature) as Real;
         }
     }
 
@@ -240,6 +302,11 @@ impl Twin {
         for (i, a) in self.actuators.iter().enumerate() {
             if let Some(link) = mb.link(a.link_id) {
                 disp[a.dof] = q[i] as Real - link.joint().coords()[3];
+            }
+        }
+        for (i, a) in self.wrists.iter().enumerate() {
+            if let Some(link) = mb.link(a.link_id) {
+                disp[a.dof] = self.wrist_cmd.targets_rad[i] as Real - link.joint().coords()[3];
             }
         }
         mb.apply_displacements(&disp);
@@ -278,21 +345,14 @@ impl Twin {
         for (i, a) in self.actuators.iter().enumerate() {
             let target = if targets_rad[i].is_finite() { targets_rad[i] } else { q[i] };
             let (kp, kd, cap) = (self.gains.kp[i], self.gains.kd[i], self.effort_nm[i]);
-            // Explicit PD with a torque cap. The damping part is integrated implicitly by the
-            // multibody (its damping vector holds kd), so the explicit torque adds kd·qd back:
-            // the net torque is the capped PD torque, and stiff damping stays stable.
-            let tau = (kp * (target - q[i]) - kd * qd[i]).clamp(-cap, cap);
-            self.torque_sum[i] += tau;
-            let explicit = (tau + kd * qd[i]) as Real;
-            let axis = match self.world.bodies.get(a.child) {
-                Some(rb) => *rb.rotation() * a.axis_in_child,
-                None => continue,
-            };
-            if let Some(rb) = self.world.bodies.get_mut(a.child) {
-                rb.add_torque(axis * explicit, false);
-            }
-            if let Some(rb) = self.world.bodies.get_mut(a.parent) {
-                rb.add_torque(-axis * explicit, false);
+            self.torque_sum[i] += apply_pd(&mut self.world.bodies, a, target, q[i], qd[i], kp, kd, cap);
+        }
+        if !self.wrists.is_empty() {
+            let (wq, wqd) = self.wrist_joint_state();
+            for (i, a) in self.wrists.iter().enumerate() {
+                let c = &self.wrist_cmd;
+                let target = if c.targets_rad[i].is_finite() { c.targets_rad[i] } else { wq[i] };
+                apply_pd(&mut self.world.bodies, a, target, wq[i], wqd[i], c.kp[i], c.kd[i], self.wrist_effort_nm[i]);
             }
         }
         self.torque_samples += 1;
@@ -303,10 +363,19 @@ impl Twin {
 
     /// Joint positions and velocities, ExBody2 order.
     pub fn joint_state(&self) -> ([f64; ACTION_DIM], [f64; ACTION_DIM]) {
-        let mut q = [0.0; ACTION_DIM];
-        let mut qd = [0.0; ACTION_DIM];
+        self.actuator_state(&self.actuators)
+    }
+
+    /// Wrist positions and velocities ([`G1_WRIST_JOINTS`] order; zeros when welded).
+    pub fn wrist_joint_state(&self) -> ([f64; NUM_WRISTS], [f64; NUM_WRISTS]) {
+        self.actuator_state(&self.wrists)
+    }
+
+    fn actuator_state<const N: usize>(&self, actuators: &[Actuator]) -> ([f64; N], [f64; N]) {
+        let mut q = [0.0; N];
+        let mut qd = [0.0; N];
         if let Some(mb) = self.world.multibody_joints.get_multibody(self.multibody) {
-            for (i, a) in self.actuators.iter().enumerate() {
+            for (i, a) in actuators.iter().enumerate().take(N) {
                 if let Some(link) = mb.link(a.link_id) {
                     q[i] = f64::from(link.joint().coords()[3]);
                     qd[i] = f64::from(mb.generalized_velocity()[a.dof]);
@@ -373,27 +442,93 @@ impl Twin {
             .first()
             .and_then(|h| self.world.bodies.get(*h))
             .map_or(([0.0; 3], [0.0; 3]), |rb| (v3(rb.linvel()), v3(rb.angvel())));
-        let r_inv = base.rotation.inverse();
-        let ang_body = r_inv * Vector3::from(ang);
-        let gravity = r_inv * Vector3::new(0.0, 0.0, -1.0);
-        let (roll, pitch, yaw) = base.rotation.euler_angles();
-        let q = base.rotation.quaternion();
+        let ang_body = base.rotation.inverse() * Vector3::from(ang);
         let (jq, jqd) = self.joint_state();
-        let tilt = (gravity.z / -1.0).clamp(-1.0, 1.0).acos();
-        let height = base.translation.z;
+        let q = base.rotation.quaternion();
+        Sensors::from_state(
+            &RawState {
+                sim_time_secs: self.sim_time_secs,
+                base_pos_m: [base.translation.x, base.translation.y, base.translation.z],
+                base_quat_wxyz: [q.w, q.i, q.j, q.k],
+                base_lin_vel_world_mps: lin,
+                base_ang_vel_body_radps: [ang_body.x, ang_body.y, ang_body.z],
+                joint_pos_rad: jq,
+                joint_vel_radps: jqd,
+                joint_torque_nm: self.last_torque,
+                foot_contact: [self.foot_in_contact(0), self.foot_in_contact(1)],
+                wrists: self.has_wrists().then(|| {
+                    let (pos_rad, vel_radps) = self.wrist_joint_state();
+                    WristState { pos_rad, vel_radps }
+                }),
+            },
+            &self.config,
+        )
+    }
+}
+
+/// The measured state of a G1 from any simulator (the twin, or a reference simulator in the
+/// fidelity harness), from which [`Sensors`] derives everything else the same way.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawState {
+    pub sim_time_secs: f64,
+    pub base_pos_m: [f64; 3],
+    pub base_quat_wxyz: [f64; 4],
+    pub base_lin_vel_world_mps: [f64; 3],
+    pub base_ang_vel_body_radps: [f64; 3],
+    pub joint_pos_rad: [f64; ACTION_DIM],
+    pub joint_vel_radps: [f64; ACTION_DIM],
+    pub joint_torque_nm: [f64; ACTION_DIM],
+    pub foot_contact: [bool; 2],
+    pub wrists: Option<WristState>,
+}
+
+/// Explicit PD with a torque cap on one joint; returns the PD torque. The damping part is
+/// integrated implicitly by the multibody (its damping vector holds kd), so the explicit
+/// torque adds kd·qd back: the net torque is the capped PD torque, and stiff damping stays
+/// stable.
+#[allow(clippy::too_many_arguments)]
+fn apply_pd(bodies: &mut RigidBodySet, a: &Actuator, target: f64, q: f64, qd: f64, kp: f64, kd: f64, cap: f64) -> f64 {
+    let tau = (kp * (target - q) - kd * qd).clamp(-cap, cap);
+    let explicit = (tau + kd * qd) as Real;
+    let Some(axis) = bodies.get(a.child).map(|rb| *rb.rotation() * a.axis_in_child) else { return tau };
+    if let Some(rb) = bodies.get_mut(a.child) {
+        rb.add_torque(axis * explicit, false);
+    }
+    if let Some(rb) = bodies.get_mut(a.parent) {
+        rb.add_torque(-axis * explicit, false);
+    }
+    tau
+}
+
+impl Sensors {
+    /// Derived sensors (roll/pitch/yaw, projected gravity, fall flag) from a raw state; the
+    /// fall thresholds come from `config`.
+    pub fn from_state(s: &RawState, config: &TwinConfig) -> Self {
+        let [w, x, y, z] = s.base_quat_wxyz;
+        // Unit quaternions in (the twin's and MuJoCo's are); not renormalised, so the twin's
+        // sensors stay bit-identical to its pose.
+        let rot = UnitQuaternion::new_unchecked(Quaternion::new(w, x, y, z));
+        let gravity = rot.inverse() * Vector3::new(0.0, 0.0, -1.0);
+        let (roll, pitch, yaw) = rot.euler_angles();
+        let q = rot.quaternion();
+        let tilt = (-gravity.z).clamp(-1.0, 1.0).acos();
+        let height = s.base_pos_m[2];
         Sensors {
-            sim_time_secs: self.sim_time_secs,
-            base_pos_m: [base.translation.x, base.translation.y, base.translation.z],
+            sim_time_secs: s.sim_time_secs,
+            base_pos_m: s.base_pos_m,
             base_quat_wxyz: [q.w, q.i, q.j, q.k],
-            base_lin_vel_mps: lin,
-            base_ang_vel_radps: [ang_body.x, ang_body.y, ang_body.z],
+            base_lin_vel_mps: s.base_lin_vel_world_mps,
+            base_ang_vel_radps: s.base_ang_vel_body_radps,
             roll_pitch_yaw_rad: [roll, pitch, yaw],
             projected_gravity: [gravity.x, gravity.y, gravity.z],
-            joint_pos_rad: jq,
-            joint_vel_radps: jqd,
-            joint_torque_nm: self.last_torque,
-            foot_contact: [self.foot_in_contact(0), self.foot_in_contact(1)],
-            fallen: height < self.config.sim.fallen_height_m || tilt > self.config.sim.fallen_tilt_rad,
+            joint_pos_rad: s.joint_pos_rad,
+            joint_vel_radps: s.joint_vel_radps,
+            joint_torque_nm: s.joint_torque_nm,
+            foot_contact: s.foot_contact,
+            wrists: s.wrists,
+            fallen: !height.is_finite()
+                || height < config.sim.fallen_height_m
+                || !(tilt <= config.sim.fallen_tilt_rad),
         }
     }
 }
