@@ -61,6 +61,12 @@ EXBODY2_JOINTS: tuple[str, ...] = (
     "right_shoulder_yaw_joint",
     "right_elbow_joint",
 )
+
+# The six wrist joints (G1 URDF), in the order of ``TwinState.wrist_pos_rad``.
+G1_WRIST_JOINTS: tuple[str, ...] = (
+    "left_wrist_roll_joint", "left_wrist_pitch_joint", "left_wrist_yaw_joint",
+    "right_wrist_roll_joint", "right_wrist_pitch_joint", "right_wrist_yaw_joint",
+)
 ACTION_DIM = len(EXBODY2_JOINTS)
 
 KEY_BODIES: tuple[str, ...] = (
@@ -364,6 +370,7 @@ class TwinState:
         ("paused", ("bool",)),
         ("fallen", ("bool",)),
         ("rejected_msgs", ("u64",)),
+        ("wrist_pos_rad", ("opt_fvec",)),
     )
 
     tick: int
@@ -384,6 +391,8 @@ class TwinState:
     paused: bool
     fallen: bool
     rejected_msgs: int
+    #: The six wrist angles (G1 order) when the twin simulates them; None when welded.
+    wrist_pos_rad: list[float] | None = None
 
 
 @dataclass(kw_only=True)
@@ -521,6 +530,8 @@ def _validate_twin_state(t: TwinState) -> None:
     check_values("joint_torque_nm", t.joint_torque_nm, ACTION_DIM)
     check_values("joint_target_rad", t.joint_target_rad, ACTION_DIM)
     check_values("ref_joint_pos_rad", t.ref_joint_pos_rad, ACTION_DIM)
+    if t.wrist_pos_rad is not None:
+        check_values("wrist_pos_rad", t.wrist_pos_rad, len(G1_WRIST_JOINTS))
 
 
 def _validate_session_info(s: SessionInfo) -> None:
@@ -1055,6 +1066,7 @@ def sample_twin_state() -> TwinState:
         paused=False,
         fallen=False,
         rejected_msgs=3,
+        wrist_pos_rad=_ramp(len(G1_WRIST_JOINTS), 0.3),
     )
 
 

@@ -225,3 +225,10 @@ def test_session_with_simulated_wrists_records_its_config_and_replays_bit_for_bi
     assert "bit-identical" in replay.stdout, replay.stdout
     inspect = run("recordings", "inspect", str(recs[0]))
     assert "holosoma_g1_29dof_loco_ppo" in inspect.stdout and "falls       : 0" in inspect.stdout, inspect.stdout
+    # The states carry the simulated wrists (the viewers draw them): they move with the policy.
+    import exrec
+
+    rec = exrec.read(recs[0])
+    wrists = [rec.state(t).wrist_pos_rad for t in (0, 100, 199)]
+    assert all(w is not None and len(w) == 6 for w in wrists), wrists
+    assert any(abs(a - b) > 1e-3 for a, b in zip(wrists[0], wrists[2])), wrists

@@ -71,6 +71,28 @@ def test_welded_model_matches_mujoco_kinematics(model):
     assert model.body("left_elbow_link").faces.shape[0] > model.body("left_shoulder_yaw_link").faces.shape[0]
 
 
+def test_model_with_wrists_matches_mujoco_kinematics():
+    """The app's model (23 joints + the 6 wrists, drawn from TwinState.wrist_pos_rad when the
+    twin simulates them) against MuJoCo's forward kinematics, hands included."""
+    mujoco = pytest.importorskip("mujoco")
+    from web.exbody_viser.model import holosoma_urdf
+
+    names = M.EXBODY2_JOINTS + M.G1_WRIST_JOINTS
+    model = build_model(None, names)
+    assert len(model.bodies) == 30
+    mj = mujoco.MjModel.from_xml_path(str(holosoma_urdf()))
+    data = mujoco.MjData(mj)
+    q = np.random.default_rng(11).uniform(-0.6, 0.6, len(names))
+    for name, v in zip(names, q):
+        data.qpos[mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, name)]] = v
+    mujoco.mj_kinematics(mj, data)
+    poses = model.world_poses([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], q)
+    for hand in ("left_wrist_yaw_link", "right_wrist_yaw_link"):
+        bid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, hand)
+        np.testing.assert_allclose(poses[hand][0], data.xpos[bid], atol=1e-6, err_msg=hand)
+        assert abs(abs(float(np.dot(poses[hand][1], data.xquat[bid]))) - 1.0) < 1e-6, hand
+
+
 def test_mesh_thinning_keeps_the_shape(model):
     v, f = model.body("torso_link").vertices, model.body("torso_link").faces
     tv, tf = cluster_decimate(v, f, 0.004)

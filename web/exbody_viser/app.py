@@ -341,6 +341,14 @@ class ViewerApp:
         cam = self.server.initial_camera
         cam.position, cam.look_at = self._camera_pose()
 
+    def _full_q(self, q23: list[float], wrists: list[float] | None) -> list[float]:
+        """The state's 23 joints, plus the wrists when the model draws them (at 0 while the
+        twin welds them)."""
+        extra = len(self.model.joint_names) - len(q23)
+        if extra <= 0:
+            return list(q23)
+        return list(q23) + (list(wrists) if wrists is not None and len(wrists) == extra else [0.0] * extra)
+
     def _camera_pose(self) -> tuple[np.ndarray, np.ndarray]:
         centre = np.array([0.0, 0.0, 0.65]) + 0.5 * np.array([self.ghost_offset[0], self.ghost_offset[1], 0.0])
         centre[1] += 0.2  # the GUI panel covers the right of the view
@@ -384,11 +392,11 @@ class ViewerApp:
             quat = np.asarray(st.base_quat_wxyz, dtype=np.float64)
             self.twin.root.position = base
             self.twin.root.wxyz = quat
-            for h, q in zip(self.twin.joints, self.model.joint_quats(st.joint_pos_rad)):
+            for h, q in zip(self.twin.joints, self.model.joint_quats(self._full_q(st.joint_pos_rad, st.wrist_pos_rad))):
                 h.wxyz = q
             self.ghost.root.position = base + self.ghost_offset
             self.ghost.root.wxyz = quat
-            for h, q in zip(self.ghost.joints, self.model.joint_quats(st.ref_joint_pos_rad)):
+            for h, q in zip(self.ghost.joints, self.model.joint_quats(self._full_q(st.ref_joint_pos_rad, None))):
                 h.wxyz = q
             for i, handle in enumerate(self.contacts):
                 on = bool(st.foot_contact[i])

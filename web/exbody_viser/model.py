@@ -1,14 +1,14 @@
 """The G1 as the viewer draws it: bodies, joints and meshes from the URDF.
 
-The server's twin welds the wrists (ExBody2 drives 23 joints); this module does the same:
-every joint that is not one of ``EXBODY2_JOINTS`` is fixed at 0, every link hanging off a
-fixed joint is merged into its parent body, and each body's visual meshes are joined into
+The viewer drives the 23 ExBody2 joints and the six wrists (drawn at 0 while the twin welds
+them, at ``TwinState.wrist_pos_rad`` when it simulates them); every other joint is fixed at
+0, every link hanging off a fixed joint is merged into its parent body, and each body's visual meshes are joined into
 one triangle mesh in the body frame, which :meth:`RobotModel.meshes` thins by vertex
 clustering (the full meshes are ~400k triangles: too many for software rendering, and slow
 to send to every browser).
 
 A body's pose relative to its parent body is ``origin(joint) * rot(axis, q)``: the viewer
-builds a scene-graph node per body (nested under its parent) and sends only the 23 joint
+builds a scene-graph node per body (nested under its parent) and sends only the joint
 rotations and the base pose per frame.
 """
 

@@ -281,6 +281,7 @@ impl TickRecord {
             paused: self.paused,
             fallen: s.fallen,
             rejected_msgs: self.rejected_msgs,
+            wrist_pos_rad: s.wrists.map(|w| w.pos_rad.to_vec()),
         }
     }
 }

@@ -182,9 +182,19 @@ pub fn send_blueprint(rec: &rerun::RecordingStream) -> Result<()> {
 
 /// Joint angles in ExBody2 order → angles per model joint.
 pub(crate) fn model_q(model: &G1Model, q: &[f64]) -> Vec<f64> {
+    model_q_with_wrists(model, q, None)
+}
+
+/// [`model_q`] plus the wrist angles, for a model whose wrists are joints (`wrists = "pd"`).
+pub(crate) fn model_q_with_wrists(model: &G1Model, q: &[f64], wrists: Option<&[f64]>) -> Vec<f64> {
     let mut out = vec![0.0; model.joints.len()];
     for (i, name) in EXBODY2_JOINTS.iter().enumerate() {
         if let (Some(j), Some(v)) = (model.joint_index(name), q.get(i)) {
+            out[j] = *v;
+        }
+    }
+    for (i, name) in exbody_schema::G1_WRIST_JOINTS.iter().enumerate() {
+        if let (Some(j), Some(v)) = (model.joint_index(name), wrists.and_then(|w| w.get(i))) {
             out[j] = *v;
         }
     }
@@ -202,7 +212,7 @@ fn log_tick(rec: &rerun::RecordingStream, model: &G1Model, kin: &mut Kinematics<
     rec.set_time_sequence("tick", s.tick as i64);
     rec.set_duration_secs("sim_time", s.sim_time_secs);
     let base = iso(s.base_pos_m, s.base_quat_wxyz);
-    kin.update(&base, &model_q(model, &s.joint_pos_rad));
+    kin.update(&base, &model_q_with_wrists(model, &s.joint_pos_rad, s.wrist_pos_rad.as_deref()));
     for (b, pose) in kin.body_poses().iter().enumerate() {
         rec.log(body_path(model, b).as_str(), &transform(pose))?;
     }

@@ -67,6 +67,7 @@ pub fn twin_state() -> TwinState {
         paused: false,
         fallen: false,
         rejected_msgs: 3,
+        wrist_pos_rad: Some(ramp(crate::NUM_WRISTS, 0.3)),
     }
 }
 

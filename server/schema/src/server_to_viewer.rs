@@ -32,6 +32,10 @@ pub struct TwinState {
     pub fallen: bool,
     /// Payloads refused by the schema so far in this session.
     pub rejected_msgs: u64,
+    /// The six wrist angles ([`crate::G1_WRIST_JOINTS`] order) when the twin simulates them
+    /// (`wrists = "pd"`); `None` when they are welded.
+    #[serde(default)]
+    pub wrist_pos_rad: Option<Vec<f64>>,
 }
 
 impl Message for TwinState {
@@ -47,6 +51,9 @@ impl Message for TwinState {
         check_values("joint_torque_nm", &self.joint_torque_nm, Some(ACTION_DIM))?;
         check_values("joint_target_rad", &self.joint_target_rad, Some(ACTION_DIM))?;
         check_values("ref_joint_pos_rad", &self.ref_joint_pos_rad, Some(ACTION_DIM))?;
+        if let Some(w) = &self.wrist_pos_rad {
+            check_values("wrist_pos_rad", w, Some(crate::NUM_WRISTS))?;
+        }
         Ok(())
     }
 }
