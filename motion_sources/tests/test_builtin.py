@@ -87,12 +87,18 @@ def test_hand_computed_wave_crossfade(program):
 
 
 def test_hand_computed_squat_root(program):
-    # squat starts at 16 s; local t = 2: env = 1,
-    # root_z = 0.8 + (-0.06 + 0.06 sin(2 pi 0.25 2 + 1.5708)) = 0.8 - 0.12 (to ~1e-10)
-    f = program.frame_at(18.0)
+    # squat starts at 16 s; local t = 4: env = 1, the deepest point of the second squat:
+    # root_z = 0.8 + (-0.042 + 0.042 sin(2 pi 0.25 4 - 1.5708)) = 0.8 - 0.084 (to ~1e-10),
+    # knee = 0.8 + 0.35 + 0.35 sin(2 pi + 1.5708) = 0.8 + 0.7
+    f = program.frame_at(20.0)
     assert f.clip == "squat"
-    assert f.root_z == pytest.approx(0.68, abs=1e-9)
-    assert f.joint_pos_rad[J["left_knee_joint"]] == pytest.approx(0.8 + 0.5 + 0.5 * math.sin(math.pi + 1.5708), abs=1e-12)
+    assert f.root_z == pytest.approx(0.716, abs=1e-9)
+    assert f.joint_pos_rad[J["left_knee_joint"]] == pytest.approx(0.8 + 0.35 + 0.35 * math.sin(2 * math.pi + 1.5708), abs=1e-12)
+    assert f.joint_pos_rad[J["left_knee_joint"]] == pytest.approx(1.5, abs=1e-6)
+    # Between the two dips (local t = 2): joints at the default pose, root at the spawn height.
+    g = program.frame_at(18.0)
+    assert g.root_z == pytest.approx(0.8, abs=1e-9)
+    assert g.joint_pos_rad[J["left_knee_joint"]] == pytest.approx(0.8, abs=1e-6)
 
 
 def test_program_loops(program):

@@ -33,9 +33,13 @@ import exrec  # noqa: E402
 from web_harness import M, BusWatch, Proc, Viewer, exbody_bin, free_port, hud, wait_until, zenoh_session  # noqa: E402
 
 
-def serve(zport: int, prefix: str, rec_dir: Path, pin: bool) -> Proc:
+def serve(zport: int, prefix: str, rec_dir: Path, pin: bool, rt: bool = False) -> Proc:
     argv = [str(exbody_bin()), "serve", "--listen", f"tcp/127.0.0.1:{zport}", "--prefix", prefix,
             "--recordings-dir", str(rec_dir), "--no-viewer"]
+    if rt:
+        # Real-time scheduling for the server (a control loop's usual deployment): the
+        # browsers then only get the CPU time the loop leaves.
+        argv = ["chrt", "-f", "50", *argv]
     if pin:
         argv = ["taskset", "-c", "0", *argv]
     p = Proc("exbody serve", argv)
@@ -59,7 +63,7 @@ def run(args, viewers: int, tmp: Path) -> dict:
     procs, drivers = [], []
     session = watch = None
     try:
-        server = serve(zport, prefix, rec_dir, args.pin)
+        server = serve(zport, prefix, rec_dir, args.pin, args.rt)
         procs.append(server)
         session = zenoh_session(zport)
         watch = BusWatch(session, M.Keys(prefix))
@@ -107,27 +111,39 @@ def main() -> int:
     ap.add_argument("--rate-hz", type=float, default=25.0, help="the viser app's scene update rate")
     ap.add_argument("--pin", action="store_true", help="server on CPU 0, everything else elsewhere")
     ap.add_argument("--settle", type=float, default=20.0, help="idle seconds before each run (s)")
+    ap.add_argument("--rt", action="store_true", help="run the server with SCHED_FIFO priority 50 (chrt)")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="alternate no-viewer / viewer runs this many times (host noise shows as spread)")
     args = ap.parse_args()
     if args.pin:
         others = set(range(os.cpu_count() or 1)) - {0}
         if not others:
             raise SystemExit("--pin needs two CPUs")
         os.sched_setaffinity(0, others)  # children (viewer, chromedriver, chromium) inherit it
+    pairs = []
     with tempfile.TemporaryDirectory(prefix="exbody-bench-viewers-") as tmp:
-        time.sleep(args.settle)
-        base = run(args, 0, Path(tmp))
-        time.sleep(args.settle)
-        loaded = run(args, args.viewers, Path(tmp))
+        for k in range(max(1, args.repeats)):
+            time.sleep(args.settle)
+            base = run(args, 0, Path(tmp) / f"r{k}")
+            time.sleep(args.settle)
+            loaded = run(args, args.viewers, Path(tmp) / f"r{k}")
+            pairs.append((base, loaded))
+    setup = ", ".join(x for x in ("server pinned to CPU 0" if args.pin else "", "server SCHED_FIFO 50" if args.rt else "") if x)
     print(f"\nloop tick compute time, {args.seconds:g} s windows, {os.cpu_count()} CPUs, load average "
-          f"{os.getloadavg()[0]:.1f} at the end"
-          f"{', server pinned to CPU 0' if args.pin else ''}:")
-    print("| run | ticks | p50 µs | p99 µs | max µs | mean µs |")
-    print("|---|---|---|---|---|---|")
-    for name, st in (("no viewer", base), (f"{args.viewers} viser pages (headless Chromium)", loaded)):
-        print(f"| {name} | {st['ticks']} | {st['p50']:.0f} | {st['p99']:.0f} | {st['max']:.0f} | {st['mean']:.0f} |")
-    print(f"\np99 ratio (viewers / none): {loaded['p99'] / base['p99']:.2f}; p50 ratio {loaded['p50'] / base['p50']:.2f}")
-    for name, st in (("no viewer", base), ("viewers", loaded)):
-        print(f"{name}: {st['server']}")
+          f"{os.getloadavg()[0]:.1f} at the end{', ' + setup if setup else ''}:")
+    print("| repeat | run | ticks | p50 µs | p99 µs | max µs | mean µs |")
+    print("|---|---|---|---|---|---|---|")
+    for k, (base, loaded) in enumerate(pairs):
+        for name, st in (("no viewer", base), (f"{args.viewers} viser pages (headless Chromium)", loaded)):
+            print(f"| {k + 1} | {name} | {st['ticks']} | {st['p50']:.0f} | {st['p99']:.0f} | {st['max']:.0f} | {st['mean']:.0f} |")
+    for k, (base, loaded) in enumerate(pairs):
+        print(f"repeat {k + 1}: p99 ratio (viewers / none) {loaded['p99'] / base['p99']:.2f}; "
+              f"p50 ratio {loaded['p50'] / base['p50']:.2f}")
+        for name, st in (("no viewer", base), ("viewers", loaded)):
+            print(f"  {name}: {st['server']}")
+    if len(pairs) > 1:
+        ratios = sorted(lo["p99"] / b["p99"] for b, lo in pairs)
+        print(f"p99 ratio, median of {len(pairs)}: {ratios[len(ratios) // 2]:.2f} (range {ratios[0]:.2f}-{ratios[-1]:.2f})")
     return 0
 
 
