@@ -23,7 +23,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from web_harness import (  # noqa: E402
-    ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, button_enabled, choose, click_button, exbody_bin,
+    ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, button_enabled, choose, click_button, close_all, exbody_bin,
     free_port, hud, labelled_input, scene_crop, slider_key, type_number, wait_hud, wait_until, zenoh_session,
 )
 import exrec  # noqa: E402
@@ -247,17 +247,7 @@ def live(tmp_path_factory):
             s.pages.append(d)
         yield s
     finally:
-        for d in drivers:
-            try:
-                d.quit()
-            except Exception:  # noqa: BLE001
-                pass
-        if watch is not None:
-            watch.close()
-        if session is not None:
-            session.close()
-        for p in reversed(procs):
-            p.stop()
+        close_all(drivers, watch, session, procs)
 
 
 def _logs(live) -> str:

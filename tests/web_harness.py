@@ -287,3 +287,19 @@ def scene_crop(png: Path, out: Path, panel_px: int = 350, top_px: int = 170) -> 
     w, h = img.size
     img.crop((0, top_px, max(1, w - panel_px), h)).save(out)
     return out
+
+
+def close_all(drivers: list, watch, session, procs: list) -> None:
+    """Tears a test setup down, newest first: browsers, the bus watch, the zenoh session, then
+    the processes (SIGINT, so servers write their footers)."""
+    for d in drivers:
+        try:
+            d.quit()
+        except Exception:  # noqa: BLE001
+            pass
+    if watch is not None:
+        watch.close()
+    if session is not None:
+        session.close()
+    for p in reversed(procs):
+        p.stop()

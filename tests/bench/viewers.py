@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import tempfile
 import time
@@ -30,7 +29,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))
 
 import exrec  # noqa: E402
-from web_harness import M, BusWatch, Proc, Viewer, exbody_bin, free_port, hud, wait_until, zenoh_session  # noqa: E402
+from web_harness import M, BusWatch, Proc, Viewer, close_all, exbody_bin, free_port, hud, wait_until, zenoh_session  # noqa: E402
 
 
 def serve(zport: int, prefix: str, rec_dir: Path, pin: bool, rt: bool = False) -> Proc:
@@ -90,17 +89,7 @@ def run(args, viewers: int, tmp: Path) -> dict:
         stats["server"] = line.strip()
         return stats
     finally:
-        for d in drivers:
-            try:
-                d.quit()
-            except Exception:  # noqa: BLE001
-                pass
-        if watch is not None:
-            watch.close()
-        if session is not None:
-            session.close()
-        for p in reversed(procs):
-            p.stop(signal.SIGINT)
+        close_all(drivers, watch, session, procs)
 
 
 def main() -> int:
