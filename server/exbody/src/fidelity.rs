@@ -203,14 +203,16 @@ pub struct MujocoSim {
 impl MujocoSim {
     /// Starts the peer on exactly `config` (handed over as a TOML file).
     pub fn spawn(python: &Path, integrator: Option<&str>, config: TwinConfig) -> Result<Self> {
-        let cfg_path = std::env::temp_dir().join(format!("exbody-fidelity-{}-{:p}.toml", std::process::id(), &config));
-        std::fs::write(&cfg_path, config.to_toml()?).with_context(|| format!("writing {}", cfg_path.display()))?;
+        static PEERS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let n = PEERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let cfg_path = RemoveOnDrop(std::env::temp_dir().join(format!("exbody-fidelity-{}-{n}.toml", std::process::id())));
+        std::fs::write(&cfg_path.0, config.to_toml()?).with_context(|| format!("writing {}", cfg_path.0.display()))?;
         let mut cmd = Command::new(python);
         cmd.arg(assets::repo_file("policies/tools/mujoco_peer.py"));
         if let Some(i) = integrator {
             cmd.args(["--integrator", i]);
         }
-        cmd.arg("--twin-config").arg(&cfg_path);
+        cmd.arg("--twin-config").arg(&cfg_path.0);
         let mut child = cmd
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
@@ -218,11 +220,11 @@ impl MujocoSim {
             .spawn()
             .with_context(|| format!("starting {} policies/tools/mujoco_peer.py", python.display()))?;
         let stdin = child.stdin.take().context("peer stdin")?;
-        let hello_guard = scopeguard_remove(cfg_path);
         let stdout = BufReader::new(child.stdout.take().context("peer stdout")?);
         let mut sim = Self { child, stdin, stdout, config, hello: Value::Null };
+        // The peer has read its config once it greets.
         let hello = sim.read_line().context("the MuJoCo peer did not start (is mujoco installed? ./dev setup)")?;
-        drop(hello_guard);
+        drop(cfg_path);
         if hello["ready"] != json!(true) {
             bail!("unexpected greeting from the MuJoCo peer: {hello}");
         }
@@ -287,10 +289,6 @@ impl Drop for RemoveOnDrop {
     }
 }
 
-fn scopeguard_remove(p: PathBuf) -> RemoveOnDrop {
-    RemoveOnDrop(p)
-}
-
 fn array<const N: usize>(v: &Value, key: &str) -> Result<[f64; N]> {
     let a = v[key].as_array().with_context(|| format!("peer state lacks `{key}`"))?;
     if a.len() != N {
@@ -329,14 +327,13 @@ impl Sim for MujocoSim {
     }
 
     fn reset(&mut self, q: &[f64; ACTION_DIM], gains: &Gains, wrists: Option<&WristCommand>) -> Result<Sensors> {
-        let req = json!({
+        let mut req = json!({
             "op": "reset",
             "q": q.to_vec(),
             "base_pos": [0.0, 0.0, self.config.sim.spawn_height_m],
             "kp": gains.kp.to_vec(),
             "kd": gains.kd.to_vec(),
         });
-        let mut req = req;
         self.add_wrists(&mut req, "wrist_q", wrists);
         self.request(&req)
     }
@@ -408,12 +405,11 @@ fn heading_velocity(s: &Sensors) -> [f64; 3] {
 /// The velocity command after the policy's own `velocity_command` clip (what it is asked).
 pub fn effective_command(manifest: &exbody_policy::Manifest, cmd: [f64; 3]) -> [f64; 3] {
     let Some(term) = manifest.obs.iter().find(|t| t.kind == TermKind::VelocityCommand) else { return cmd };
-    let Some(clip) = &term.clip else { return cmd };
-    let idx: Vec<usize> = term.indices.clone().unwrap_or_else(|| (0..3).collect());
     let mut out = cmd;
-    for (k, &i) in idx.iter().enumerate() {
-        if let (Some((lo, hi)), Some(v)) = (clip.get(k), out.get_mut(i)) {
-            *v = v.clamp(*lo, *hi);
+    for k in 0..term.size {
+        let i = term.indices.as_ref().map_or(k, |ix| ix[k]);
+        if let Some(v) = out.get_mut(i) {
+            *v = term.bound(k, *v);
         }
     }
     out
@@ -449,12 +445,12 @@ pub fn run_scenario(
             m.survived_secs = (tick + 1) as f64 / control_hz;
             break;
         }
-        let j: f64 = (0..ACTION_DIM).map(|i| (targets[i] - s.joint_pos_rad[i]).abs()).sum::<f64>() / ACTION_DIM as f64;
-        let t_abs: f64 = s.joint_torque_nm.iter().map(|t| t.abs()).sum::<f64>() / ACTION_DIM as f64;
         m.tau_peak = s.joint_torque_nm.iter().fold(m.tau_peak, |a, t| a.max(t.abs()));
         if tick < settle {
             continue;
         }
+        let j: f64 = (0..ACTION_DIM).map(|i| (targets[i] - s.joint_pos_rad[i]).abs()).sum::<f64>() / ACTION_DIM as f64;
+        let t_abs: f64 = s.joint_torque_nm.iter().map(|t| t.abs()).sum::<f64>() / ACTION_DIM as f64;
         let v = heading_velocity(&s);
         lin += ((v[0] - effective[0]).powi(2) + (v[1] - effective[1]).powi(2)).sqrt();
         yaw += (v[2] - effective[2]).abs();
@@ -600,7 +596,6 @@ pub fn write_section(path: &Path, name: &str, section: &str) -> Result<()> {
 
 pub fn fidelity(args: &FidelityArgs) -> Result<()> {
     let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, args.wrists)?;
-    let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
     let mut policy = if args.raw_commands {
         assets::load_policy_with(&args.policy, |m| {
             for t in m.obs.iter_mut().filter(|t| t.kind == TermKind::VelocityCommand) {
@@ -628,6 +623,7 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
     if args.sweep {
         return sweep(args, &cfg, &mut policy, &scenarios, &initial);
     }
+    let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
     let mut rapier = RapierSim::new(model, cfg.clone());
     let mut mujoco = if args.no_mujoco { None } else { Some(spawn_mujoco(args, &cfg)?) };
     let mujoco_label = mujoco.as_ref().map(MujocoSim::describe);

@@ -256,6 +256,12 @@ impl<'r> Scrubber<'r> {
         }
         self.rt.set_muted(!show);
         let r = self.rt.step_once();
+        let first_pass = r.tick == self.replayed.len() as u64;
+        if self.first_divergence.is_some() && !first_pass {
+            // A tick seen before (a backward seek replays from the start): nothing to check or keep.
+            self.last = Some(r);
+            return true;
+        }
         let st = r.twin_state();
         if self.first_divergence.is_none() {
             let recorded = usize::try_from(r.tick).ok().and_then(|i| self.rec.ticks.get(i));
@@ -268,7 +274,7 @@ impl<'r> Scrubber<'r> {
                 None => self.first_divergence = Some((r.tick, "no such tick in the recording".into())),
             }
         }
-        if r.tick == self.replayed.len() as u64 {
+        if first_pass {
             self.replayed.push(st);
         }
         self.last = Some(r);

@@ -90,14 +90,7 @@ fn check_rate(name: &'static str, v: f64) -> Result<(), LibraryError> {
 
 /// Checks one frame's values (finite, within the schema's bound, unit quaternion).
 fn check_frame(i: usize, f: &RefFrame) -> Result<(), LibraryError> {
-    let groups: [(&'static str, &[f64]); 6] = [
-        ("root_pos_m", &f.root_pos_m),
-        ("root_quat_wxyz", &f.root_quat_wxyz),
-        ("joint_pos_rad", &f.joint_pos_rad),
-        ("keypoints_local_m", f.keypoints_local_m.as_flattened()),
-        ("root_lin_vel_local_mps", &f.root_lin_vel_local_mps),
-        ("root_ang_vel_local_radps", &f.root_ang_vel_local_radps),
-    ];
+    let groups = f.value_groups();
     for (name, values) in groups {
         if let Some(v) = values.iter().find(|v| !(v.is_finite() && v.abs() <= MAX_ABS_VALUE)) {
             return Err(LibraryError::Value { frame: i, field: name, msg: format!("holds {v}") });
@@ -120,15 +113,7 @@ pub fn encode(clip: &RetargetedClip) -> Result<Vec<u8>, LibraryError> {
     let mut data = Vec::with_capacity(clip.frames.len() * FRAME_BYTES);
     for (i, f) in clip.frames.iter().enumerate() {
         check_frame(i, f)?;
-        let floats = f
-            .root_pos_m
-            .iter()
-            .chain(&f.root_quat_wxyz)
-            .chain(&f.joint_pos_rad)
-            .chain(f.keypoints_local_m.as_flattened())
-            .chain(&f.root_lin_vel_local_mps)
-            .chain(&f.root_ang_vel_local_radps);
-        for v in floats {
+        for v in f.value_groups().iter().flat_map(|(_, g)| g.iter()) {
             data.extend_from_slice(&(*v as f32).to_le_bytes());
         }
         data.push(u8::from(f.contact[0]) | (u8::from(f.contact[1]) << 1));

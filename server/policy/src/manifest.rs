@@ -289,6 +289,16 @@ pub struct ObsTerm {
     pub size: usize,
 }
 
+impl ObsTerm {
+    /// Value `k` of this term after its clip (raw units, before `scale`).
+    pub fn bound(&self, k: usize, v: f64) -> f64 {
+        match self.clip.as_ref().and_then(|c| c.get(k)) {
+            Some((lo, hi)) => v.clamp(*lo, *hi),
+            None => v,
+        }
+    }
+}
+
 /// The gait clock read by `phase` terms: advanced once per tick before the observation is
 /// built; `phase_i = offset_i + 2π · ticks / (rate · period)`, wrapped to [-π, π).
 #[derive(Debug, Clone, PartialEq, Deserialize)]

@@ -305,9 +305,7 @@ impl ObservationBuilder {
                     self.stats.nonfinite_values += 1;
                     v = 0.0;
                 }
-                if let Some(c) = &term.clip {
-                    v = v.clamp(c[k].0, c[k].1);
-                }
+                v = term.bound(k, v);
                 self.frame.push((v * term.scale[k]) as f32);
             }
             let frame = std::mem::take(&mut self.frame);

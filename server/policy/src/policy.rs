@@ -150,6 +150,9 @@ pub struct OnnxPolicy {
     last_action: Vec<f32>,
     action: Vec<f32>,
     fallback_targets: [f64; ACTION_DIM],
+    /// Policy index of each G1 wrist joint, when the manifest drives or holds the wrists
+    /// (`held` / `actuated`) and lists all six.
+    wrist_joints: Option<[usize; NUM_WRISTS]>,
     model_ref: Option<ModelReference>,
     motion_step: u64,
     keypoints: Option<KeypointProvider>,
@@ -295,6 +298,14 @@ impl OnnxPolicy {
                 *target = manifest.joints[p].default_rad;
             }
         }
+        let wrist_joints = match manifest.wrists {
+            Some(WristHandling::Held | WristHandling::Actuated) => {
+                let idx: Option<Vec<usize>> =
+                    G1_WRIST_JOINTS.iter().map(|w| manifest.joints.iter().position(|j| j.name == *w)).collect();
+                idx.and_then(|v| <[usize; NUM_WRISTS]>::try_from(v).ok())
+            }
+            _ => None,
+        };
         let motion_step = match &manifest.reference {
             ReferenceSource::Model { start_step, .. } => *start_step,
             ReferenceSource::MotionFrame => 0,
@@ -308,6 +319,7 @@ impl OnnxPolicy {
             last_action: vec![0.0; n],
             action: vec![0.0; n],
             fallback_targets,
+            wrist_joints,
             model_ref: None,
             motion_step,
             keypoints: None,
@@ -465,17 +477,13 @@ impl Controller for OnnxPolicy {
     /// Held wrists: the policy's default pose; actuated: its wrist actions (the default pose
     /// while failed). Both with the manifest's gains. Locked: none.
     fn wrist_command(&self) -> Option<WristCommand> {
-        let actuated = match self.manifest.wrists {
-            Some(WristHandling::Held) => false,
-            Some(WristHandling::Actuated) => true,
-            _ => return None,
-        };
-        let healthy = self.health.status.load(Ordering::Relaxed) == STATUS_HEALTHY;
+        let idx = self.wrist_joints?;
+        let actuated = self.manifest.wrists == Some(WristHandling::Actuated)
+            && self.health.status.load(Ordering::Relaxed) == STATUS_HEALTHY;
         let mut cmd = WristCommand { targets_rad: [0.0; NUM_WRISTS], kp: [0.0; NUM_WRISTS], kd: [0.0; NUM_WRISTS] };
-        for (w, name) in G1_WRIST_JOINTS.iter().enumerate() {
-            let Some(p) = self.manifest.joints.iter().position(|j| j.name == *name) else { return None };
+        for (w, &p) in idx.iter().enumerate() {
             let j = &self.manifest.joints[p];
-            let a = if actuated && healthy { f64::from(self.last_action[p]) } else { 0.0 };
+            let a = if actuated { f64::from(self.last_action[p]) } else { 0.0 };
             cmd.targets_rad[w] = j.default_rad + self.manifest.action.scale[p] * a;
             cmd.kp[w] = j.kp;
             cmd.kd[w] = j.kd;

@@ -37,6 +37,19 @@ impl<'m> Kinematics<'m> {
     }
 }
 
+/// Yaw of a frame's x axis (its heading), radians. When x points straight up or down the z
+/// axis (pointing forward or back) gives the heading instead.
+pub fn heading_yaw(q: &UnitQuaternion<f64>) -> f64 {
+    let x = q * nalgebra::Vector3::x();
+    if x.x.hypot(x.y) > 1e-6 {
+        x.y.atan2(x.x)
+    } else {
+        let z = q * nalgebra::Vector3::z();
+        let s = if x.z > 0.0 { -1.0 } else { 1.0 };
+        (s * z.y).atan2(s * z.x)
+    }
+}
+
 /// The robot's own key-body positions in the layout of a reference frame's keypoints: each of
 /// [`exbody_schema::KEY_BODIES`] relative to the base, in the heading (yaw-only) frame, from the
 /// measured joint angles and base pose. Feeds the policies' key-body terms.
@@ -72,8 +85,7 @@ impl KeypointFk {
         let base = Isometry3::from_parts(nalgebra::Translation3::new(p[0], p[1], p[2]), rot);
         let mut fk = Kinematics::new(&self.model);
         fk.update(&base, &self.q);
-        let fwd = rot * nalgebra::Vector3::x();
-        let heading_inv = UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), fwd.y.atan2(fwd.x)).inverse();
+        let heading_inv = UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), heading_yaw(&rot)).inverse();
         for (k, name) in exbody_schema::KEY_BODIES.iter().enumerate() {
             let world = fk.frame(name).map_or(base.translation.vector, |f| f.translation.vector);
             let local = heading_inv * (world - base.translation.vector);

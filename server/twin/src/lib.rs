@@ -10,7 +10,7 @@ pub mod twin;
 
 pub use config::{Gains, TwinConfig};
 pub use control::{ControlInput, Controller, ReferencePd, WristCommand};
-pub use kinematics::{Kinematics, KeypointFk};
+pub use kinematics::{Kinematics, KeypointFk, heading_yaw};
 pub use model::G1Model;
 pub use twin::{RawState, Sensors, Twin, WristState};
 

@@ -71,6 +71,8 @@ pub struct Twin {
     /// The simulated wrists (empty when welded) and their current PD command.
     wrists: Vec<Actuator>,
     wrist_cmd: WristCommand,
+    /// The config's wrist hold (default pose, holding gains): the command when none is given.
+    wrist_hold: WristCommand,
     wrist_effort_nm: [f64; NUM_WRISTS],
     effort_nm: [f64; ACTION_DIM],
     default_pose: [f64; ACTION_DIM],
@@ -212,7 +214,7 @@ impl Twin {
             feet[side] = handles.links[*body].colliders.iter().map(|c| c.handle).collect();
         }
 
-        let wrist_cmd = config.wrist_hold();
+        let wrist_hold = config.wrist_hold();
         let wrist_effort_nm = std::array::from_fn(|i| config.wrist_joints.get(G1_WRIST_JOINTS[i]).map_or(0.0, |j| j.effort_nm));
         let mut twin = Self {
             config,
@@ -225,7 +227,8 @@ impl Twin {
             feet,
             gains,
             wrists,
-            wrist_cmd,
+            wrist_cmd: wrist_hold.clone(),
+            wrist_hold,
             wrist_effort_nm,
             effort_nm,
             default_pose,
@@ -252,7 +255,7 @@ impl Twin {
         if self.wrists.is_empty() {
             return;
         }
-        let cmd = cmd.cloned().unwrap_or_else(|| self.config.wrist_hold());
+        let cmd = cmd.unwrap_or(&self.wrist_hold).clone();
         let kd_changed = cmd.kd != self.wrist_cmd.kd;
         self.wrist_cmd = cmd;
         if kd_changed {

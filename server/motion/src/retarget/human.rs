@@ -127,18 +127,9 @@ pub(crate) fn torso_frame(p: &CanonPose) -> UnitQuaternion<f64> {
     frame_from_lateral_up(&lateral, &up)
 }
 
-/// Yaw of a frame's x axis (heading), radians.
-pub(crate) fn heading_yaw(q: &UnitQuaternion<f64>) -> f64 {
-    let x = q * Vector3::x();
-    if x.x.hypot(x.y) > 1e-6 {
-        x.y.atan2(x.x)
-    } else {
-        // x points straight up or down: use the z axis (pointing forward or back).
-        let z = q * Vector3::z();
-        let s = if x.z > 0.0 { -1.0 } else { 1.0 };
-        (s * z.y).atan2(s * z.x)
-    }
-}
+/// Yaw of a frame's x axis (heading), radians: the twin's definition, so reference and robot
+/// keypoints share one heading frame.
+pub(crate) use exbody_twin::kinematics::heading_yaw;
 
 /// The toe direction of foot `side` (0 left, 1 right): ankle → toe, when the source has toes.
 pub(crate) fn toe_vector(p: &CanonPose, side: usize) -> Option<Vector3<f64>> {

@@ -284,6 +284,18 @@ pub struct RefFrame {
 }
 
 impl RefFrame {
+    /// Every number of the frame, by field, in the motion library's frame layout order.
+    pub fn value_groups(&self) -> [(&'static str, &[f64]); 6] {
+        [
+            ("root_pos_m", &self.root_pos_m),
+            ("root_quat_wxyz", &self.root_quat_wxyz),
+            ("joint_pos_rad", &self.joint_pos_rad),
+            ("keypoints_local_m", self.keypoints_local_m.as_flattened()),
+            ("root_lin_vel_local_mps", &self.root_lin_vel_local_mps),
+            ("root_ang_vel_local_radps", &self.root_ang_vel_local_radps),
+        ]
+    }
+
     /// The world-from-pelvis pose.
     pub fn root_pose(&self) -> Isometry3<f64> {
         let [w, x, y, z] = self.root_quat_wxyz;

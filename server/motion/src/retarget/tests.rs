@@ -37,15 +37,7 @@ fn info(name: &str, label: Label) -> ClipInfo {
 fn check_clip(clip: &RetargetedClip, reference: &Reference) -> ClipMetrics {
     let model = g1_model();
     for (i, f) in clip.frames.iter().enumerate() {
-        let all = f
-            .root_pos_m
-            .iter()
-            .chain(&f.root_quat_wxyz)
-            .chain(&f.joint_pos_rad)
-            .chain(f.keypoints_local_m.as_flattened())
-            .chain(&f.root_lin_vel_local_mps)
-            .chain(&f.root_ang_vel_local_radps);
-        for v in all {
+        for v in f.value_groups().iter().flat_map(|(_, g)| g.iter()) {
             assert!(v.is_finite(), "{} frame {i}: {f:?}", clip.name);
         }
         for (q, (lo, hi)) in f.joint_pos_rad.iter().zip(model.limits()) {
