@@ -437,6 +437,7 @@ def test_replay_is_scrubbed_from_a_page_and_shows_the_recorded_states(live):
         wait_hud(d, "server", lambda v: "waiting for server" in v, 15, "the live server gone")
     sample = REPO / "recordings" / "samples" / "demo.exrec"
     recorded = exrec.read(sample)
+    live.watch.clear()  # from here on, only the replay's states and the controls sent to it
     live.replay = Proc("exbody replay", [str(exbody_bin()), "replay", str(sample), "--publish", "--hold", "--paused",
                                          "--listen", f"tcp/127.0.0.1:{live.zport}", "--prefix", live.prefix])
     live.procs.append(live.replay)
@@ -458,10 +459,11 @@ def test_replay_is_scrubbed_from_a_page_and_shows_the_recorded_states(live):
     forward = min(len(recorded.ticks) - 1, back + 237)
     assert back < paused_at and forward > back
     for target in (back, forward):
+        live.watch.clear()
+        # Typing seeks (the box's last value reaches the server even when the click overtakes it).
         type_number(a, "Seek to tick", target)
-        click_button(a, "Seek")
         live.watch.wait_control(lambda c: c.command.op == "seek" and c.command.tick == target, 10,
-                                f"seek {target} from page A")
+                                f"seek {target} typed on page A")
         st = live.watch.wait_state(lambda s: s.tick == target, 30, f"the replay's state at tick {target}")
         assert M.encode(st) == M.encode(recorded.state(target)), f"state at tick {target} differs from the recording"
         for d in (a, b):
@@ -471,9 +473,18 @@ def test_replay_is_scrubbed_from_a_page_and_shows_the_recorded_states(live):
         info = M.decode(bytes(replies[0].ok.payload.to_bytes()), M.SessionInfo)
         assert info.replay.tick == target and info.replay.paused and info.replay.total_ticks == len(recorded.ticks)
         assert info.replay.first_tick == 0
-    # The slider, from the keyboard on page B: End shows the last tick.
+    # The Seek button seeks the typed tick again: a seek back after a nudge of the slider.
     from selenium.webdriver.common.keys import Keys
 
+    slider_key(a, "Tick", Keys.HOME)
+    live.watch.wait_state(lambda s: s.tick == 0, 30, "the replay at tick 0 (slider Home)")
+    live.watch.clear()
+    click_button(a, "Seek")
+    live.watch.wait_control(lambda c: c.command.op == "seek" and c.command.tick == forward, 10,
+                            f"Seek (button) to {forward} from page A")
+    st = live.watch.wait_state(lambda s: s.tick == forward, 30, f"the replay back at tick {forward}")
+    assert M.encode(st) == M.encode(recorded.state(forward))
+    # The slider, from the keyboard on page B: End shows the last tick.
     last = len(recorded.ticks) - 1
     slider_key(b, "Tick", Keys.END)
     live.watch.wait_control(lambda c: c.command.op == "seek" and c.command.tick == last, 10, "a slider seek to the end")

@@ -157,6 +157,12 @@ class BusWatch:
         with self.lock:
             self.controls.append(c)
 
+    def clear(self) -> None:
+        """Forgets what was seen so far: later waits match only what arrives from now on."""
+        with self.lock:
+            self.states.clear()
+            self.controls.clear()
+
     def latest(self):
         with self.lock:
             return self.states[-1] if self.states else None

@@ -113,8 +113,8 @@ class ClientPanel:
         with self.replay_folder:
             self.slider = gui.add_slider("Tick", min=0, max=1, step=1, initial_value=0, disabled=True,
                                          hint="The replay's tick: drag to seek (seek)")
-            self.seek_to = gui.add_number("Seek to tick", 0, min=0, step=1, hint="A tick to show (seek)")
-            self.seek_button = gui.add_button("Seek", disabled=True, hint="Show the state at that tick (seek)")
+            self.seek_to = gui.add_number("Seek to tick", 0, min=0, step=1, hint="A tick to show: typing seeks there (seek)")
+            self.seek_button = gui.add_button("Seek", disabled=True, hint="Show the state at the typed tick again (seek)")
             self.play = gui.add_button("Play", disabled=True, hint="Play the replay (resume)")
             self.pause_replay = gui.add_button("Pause replay", disabled=True, hint="Hold the replay (pause)")
             self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x", disabled=True,
@@ -134,6 +134,7 @@ class ClientPanel:
         self.play.on_click(lambda e: self._send(e, M.ControlCommand.resume()))
         self.pause_replay.on_click(lambda e: self._send(e, M.ControlCommand.pause()))
         self.seek_button.on_click(self._on_seek_button)
+        self.seek_to.on_update(self._on_seek_typed)
         self.slider.on_update(self._on_slider)
         self.speed.on_update(self._on_speed)
         self.reset_camera.on_click(lambda _e: self.app.place_camera(self.client))
@@ -172,6 +173,19 @@ class ClientPanel:
         with self._lock:
             self._slider_target = (tick, time.monotonic(), True)
         self._send(event, M.ControlCommand.seek(tick))
+
+    def _on_seek_typed(self, event) -> None:
+        # A typed tick is sought like a slider drag (newest wins, at most every SEEK_PERIOD_S).
+        # The browser sends the box's value throttled, so a Seek click can overtake the last
+        # keystrokes; the typed value still arrives here and wins.
+        if event.client is None:
+            return
+        try:
+            tick = max(0, int(round(float(self.seek_to.value))))
+        except (TypeError, ValueError):
+            return
+        with self._lock:
+            self._slider_target = (tick, time.monotonic(), False)
 
     def _on_slider(self, event) -> None:
         if event.client is None:
