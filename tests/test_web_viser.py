@@ -14,6 +14,7 @@ import math
 import subprocess
 import os
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -24,7 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from web_harness import (  # noqa: E402
     ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, button_enabled, choose, click_button, close_all, exbody_bin,
-    free_port, hud, labelled_input, scene_crop, slider_key, type_number, wait_hud, wait_until, zenoh_session,
+    free_port, hud, labelled_input, scene_crop, slider_drag, slider_key, slider_thumb_value, type_number, wait_hud,
+    wait_until, zenoh_session,
 )
 import exrec  # noqa: E402
 
@@ -484,8 +486,30 @@ def test_replay_is_scrubbed_from_a_page_and_shows_the_recorded_states(live):
                             f"Seek (button) to {forward} from page A")
     st = live.watch.wait_state(lambda s: s.tick == forward, 30, f"the replay back at tick {forward}")
     assert M.encode(st) == M.encode(recorded.state(forward))
-    # The slider, from the keyboard on page B: End shows the last tick.
+    # The slider, dragged with the mouse on page A to 40% of its track: the drag is sent as
+    # (rate-limited) seeks, the last one where the mouse let go; the thumb stays there.
     last = len(recorded.ticks) - 1
+    live.watch.clear()
+    slider_drag(a, "Tick", 0.4)
+
+    def seeks():
+        with live.watch.lock:
+            return [c.command.tick for c in live.watch.controls if c.command.op == "seek"]
+
+    wait_until(seeks, 10, "seeks from the slider drag")
+    seen, quiet_since = len(seeks()), time.monotonic()
+    while time.monotonic() - quiet_since < 2.0:  # settled: no new seek for 2 s
+        time.sleep(0.1)
+        if len(seeks()) != seen:
+            seen, quiet_since = len(seeks()), time.monotonic()
+    final = seeks()[-1]
+    assert abs(final - 0.4 * last) <= 0.05 * last, f"drag to 40% of {last} ticks sought {seeks()}"
+    st = live.watch.wait_state(lambda s: s.tick == final, 30, f"the replay at the dragged-to tick {final}")
+    assert M.encode(st) == M.encode(recorded.state(final))
+    wait_hud(b, "replay", lambda v: v.startswith(f"tick {final} of"), 15, f"page B at the dragged-to tick {final}")
+    wait_until(lambda: slider_thumb_value(a, "Tick") == final, 10, f"page A's thumb at {final}")
+    # The slider, from the keyboard on page B: End shows the last tick.
+    live.watch.clear()
     slider_key(b, "Tick", Keys.END)
     live.watch.wait_control(lambda c: c.command.op == "seek" and c.command.tick == last, 10, "a slider seek to the end")
     st = live.watch.wait_state(lambda s: s.tick == last, 30, "the replay's last state")

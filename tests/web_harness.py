@@ -277,6 +277,42 @@ def slider_key(driver, label: str, key: str, timeout: float = 20.0) -> None:
     wait_until(press, timeout, f"the `{label}` slider", period=0.5)
 
 
+def slider_thumb_value(driver, label: str) -> int | None:
+    """The value the thumb of the viser slider labelled ``label`` shows (``aria-valuenow``)."""
+    from selenium.webdriver.common.by import By
+
+    thumb = driver.find_element(By.XPATH, f"//label[normalize-space()='{label}']/following::*[@role='slider'][1]")
+    v = thumb.get_attribute("aria-valuenow")
+    return int(float(v)) if v is not None else None
+
+
+def slider_drag(driver, label: str, fraction: float, timeout: float = 20.0) -> None:
+    """Drags the thumb of the viser slider labelled ``label`` with the mouse, in small steps,
+    to ``fraction`` (0..1) of its track's width, and lets go there."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+
+    def drag():
+        thumb = driver.find_element(By.XPATH, f"//label[normalize-space()='{label}']/following::*[@role='slider'][1]")
+        if thumb.get_attribute("aria-disabled") == "true" or thumb.get_attribute("data-disabled") is not None:
+            return False
+        root = thumb.find_element(By.XPATH, "ancestor::*[contains(@class,'mantine-Slider-root')][1]")
+        track = root.find_element(By.XPATH, ".//*[contains(@class,'mantine-Slider-track')]")
+        t, tr = thumb.rect, track.rect
+        x0 = t["x"] + t["width"] / 2
+        x1 = tr["x"] + fraction * tr["width"]
+        dx, steps, moved = round(x1 - x0), 12, 0
+        chain = ActionChains(driver, duration=50).move_to_element(thumb).click_and_hold()
+        for i in range(1, steps + 1):  # offsets are whole pixels; they add up to dx
+            step = round(dx * i / steps) - moved
+            moved += step
+            chain = chain.move_by_offset(step, 0)
+        chain.release().perform()
+        return True
+
+    wait_until(drag, timeout, f"the `{label}` slider to drag", period=0.5)
+
+
 def button_enabled(driver, text: str) -> bool:
     from selenium.webdriver.common.by import By
 
