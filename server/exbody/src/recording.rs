@@ -351,21 +351,23 @@ pub fn parse_recording(path: &Path, bytes: &[u8]) -> Result<Recording> {
     Ok(Recording { path: path.to_path_buf(), header, ticks, footer, truncated })
 }
 
-/// Replays a recording's inputs into the loop: a source with the recording's clock.
+/// Replays a recording's inputs into the loop: a source with the recording's clock. Copies
+/// (checkpoints) share the recorded ticks.
+#[derive(Clone)]
 pub struct ReplayInputs {
-    ticks: Vec<TickEntry>,
+    ticks: Arc<Vec<TickEntry>>,
     first_tick: u64,
     current: usize,
 }
 
 impl ReplayInputs {
     pub fn new(rec: &Recording) -> Self {
-        Self { first_tick: rec.ticks.first().map_or(0, |t| t.tick), ticks: rec.ticks.clone(), current: 0 }
+        Self { first_tick: rec.ticks.first().map_or(0, |t| t.tick), ticks: Arc::new(rec.ticks.clone()), current: 0 }
     }
 
     /// Removes recorded control requests matching `pred` (a counterfactual overrides them).
     pub fn drop_commands(&mut self, pred: impl Fn(&exbody_schema::ControlCommand) -> bool) {
-        for t in &mut self.ticks {
+        for t in Arc::make_mut(&mut self.ticks) {
             t.controls.retain(|c| !pred(&c.command));
         }
     }
@@ -400,5 +402,9 @@ impl InputSource for ReplayInputs {
 
     fn finished(&self, tick: u64) -> bool {
         self.entry(tick).is_none()
+    }
+
+    fn boxed_clone(&self) -> Option<Box<dyn InputSource>> {
+        Some(Box::new(self.clone()))
     }
 }

@@ -20,7 +20,7 @@ use crate::bus::{self, SessionMeta, SharedInfo};
 use crate::cli::ZenohArgs;
 use exbody_schema::keys::Keys;
 use crate::recording::{self, Recording, ReplayInputs};
-use crate::rt::{Inputs, RtLoop, SinkQueue, TickRecord};
+use crate::rt::{Inputs, LoopCheckpoint, RtLoop, SinkQueue, TickRecord};
 use crate::session::{self, controllers, load_model};
 use crate::viewer::{self, ViewerOptions};
 
@@ -60,6 +60,10 @@ pub struct ReplayArgs {
     pub report: Option<PathBuf>,
     #[arg(long)]
     pub g1_urdf: Option<PathBuf>,
+    /// Benchmark instead of replaying: N seeks to ticks spread over the recording, with the
+    /// scrubber's checkpoints and without them (a seek back then replays from the start).
+    #[arg(long, value_name = "N")]
+    pub bench_seeks: Option<usize>,
 }
 
 /// How a replay compared with its recording.
@@ -196,14 +200,27 @@ impl ReplaySetup {
     }
 }
 
-/// Steps a replay loop, compares every state it steps with the recorded one, and seeks: forward
-/// by stepping unseen (muted) up to the target, backward by building a fresh loop on the same
-/// recorded inputs and stepping from tick 0. The loop is deterministic, so the state shown
-/// after a seek is the recorded state at that tick, bit for bit.
+/// Ticks between the scrubber's checkpoints at first (5 s at 50 Hz): a seek steps at most
+/// about this many ticks unseen.
+pub const CHECKPOINT_EVERY: u64 = 250;
+/// Checkpoints kept at most; past it every other one goes and the spacing doubles, so a long
+/// recording costs a bounded amount of memory.
+pub const MAX_CHECKPOINTS: usize = 64;
+
+/// Steps a replay loop, compares every state it steps with the recorded one, and seeks. On its
+/// first pass it keeps a [`LoopCheckpoint`] every [`CHECKPOINT_EVERY`] ticks; a seek (back, or
+/// far forward) restores the last checkpoint at or before the target and steps unseen (muted)
+/// from there. Where the loop cannot be checkpointed (a controller without a copy), a seek back
+/// builds a fresh loop on the same recorded inputs and steps from tick 0. The loop is
+/// deterministic, so the state shown after a seek is the recorded state at that tick, bit for bit.
 pub struct Scrubber<'r> {
     rec: &'r Recording,
     build: Box<dyn FnMut() -> Result<RtLoop> + 'r>,
     rt: RtLoop,
+    /// First-pass checkpoints, by tick; `None` once the loop turned out not copyable.
+    checkpoints: Option<Vec<LoopCheckpoint>>,
+    checkpoint_every: u64,
+    restores: u32,
     /// Each tick's state the first time it was stepped, in order.
     replayed: Vec<TwinState>,
     first_divergence: Option<(u64, String)>,
@@ -214,7 +231,18 @@ pub struct Scrubber<'r> {
 impl<'r> Scrubber<'r> {
     pub fn new(rec: &'r Recording, mut build: Box<dyn FnMut() -> Result<RtLoop> + 'r>) -> Result<Self> {
         let rt = build()?;
-        Ok(Self { rec, build, rt, replayed: Vec::new(), first_divergence: None, last: None, rebuilds: 0 })
+        Ok(Self {
+            rec,
+            build,
+            rt,
+            checkpoints: Some(Vec::new()),
+            checkpoint_every: CHECKPOINT_EVERY,
+            restores: 0,
+            replayed: Vec::new(),
+            first_divergence: None,
+            last: None,
+            rebuilds: 0,
+        })
     }
 
     /// Ticks in the recording.
@@ -240,9 +268,47 @@ impl<'r> Scrubber<'r> {
         self.rt.finished()
     }
 
-    /// Loops built for backward seeks so far.
+    /// Loops built for backward seeks so far (only where the loop has no checkpoints).
     pub fn rebuilds(&self) -> u32 {
         self.rebuilds
+    }
+
+    /// Seeks started from a checkpoint so far.
+    pub fn restores(&self) -> u32 {
+        self.restores
+    }
+
+    /// Ticks of the checkpoints kept (empty when the loop cannot be checkpointed).
+    pub fn checkpoint_ticks(&self) -> Vec<u64> {
+        self.checkpoints.iter().flatten().map(LoopCheckpoint::tick).collect()
+    }
+
+    /// No checkpoints from here on (benchmarks: seeking back then replays from the start).
+    pub fn disable_checkpoints(&mut self) {
+        self.checkpoints = None;
+    }
+
+    /// On the first pass, every `checkpoint_every` ticks: a copy of the loop before it steps.
+    fn keep_checkpoint(&mut self) {
+        let tick = self.rt.tick();
+        let Some(cps) = &mut self.checkpoints else { return };
+        if tick != self.replayed.len() as u64 || tick % self.checkpoint_every != 0 || cps.last().is_some_and(|c| c.tick() >= tick) {
+            return;
+        }
+        match self.rt.checkpoint() {
+            Some(cp) => {
+                cps.push(cp);
+                if cps.len() > MAX_CHECKPOINTS {
+                    self.checkpoint_every *= 2;
+                    let every = self.checkpoint_every;
+                    cps.retain(|c| c.tick() % every == 0);
+                }
+            }
+            None => {
+                tracing::info!("this loop cannot be checkpointed: seeking back replays from the start");
+                self.checkpoints = None;
+            }
+        }
     }
 
     pub fn first_divergence(&self) -> Option<&(u64, String)> {
@@ -254,6 +320,7 @@ impl<'r> Scrubber<'r> {
         if self.rt.finished() {
             return false;
         }
+        self.keep_checkpoint();
         self.rt.set_muted(!show);
         let r = self.rt.step_once();
         let first_pass = r.tick == self.replayed.len() as u64;
@@ -291,10 +358,22 @@ impl<'r> Scrubber<'r> {
             }
             return Ok(target);
         }
-        if target < self.rt.tick() {
-            // Back: the twin cannot be restored mid-run, so replay the inputs from the start.
-            self.rt = (self.build)()?;
-            self.rebuilds += 1;
+        let now = self.rt.tick();
+        let from = self.checkpoints.as_ref().and_then(|cps| cps.iter().rev().find(|c| c.tick() <= target));
+        match from {
+            // Back, or ahead past a checkpoint: start from the nearest one at or before it.
+            Some(cp) if target < now || cp.tick() > now => {
+                if !self.rt.restore(cp) {
+                    anyhow::bail!("restoring the checkpoint at tick {} failed", cp.tick());
+                }
+                self.restores += 1;
+            }
+            _ if target < now => {
+                // Back without checkpoints: replay the inputs from the start.
+                self.rt = (self.build)()?;
+                self.rebuilds += 1;
+            }
+            _ => {}
         }
         while self.rt.tick() < target && self.step(false) {}
         self.step(true);
@@ -405,7 +484,7 @@ fn run_replay(
         let start_paused = start_paused && control_rx.is_some();
         play_real_time(&mut sc, control_rx.as_ref(), &dynamic, &stop, rec.header.control_hz, hold, start_paused)?;
     }
-    let rebuilds = sc.rebuilds();
+    let (rebuilds, restores) = (sc.rebuilds(), sc.restores());
     let (replayed, first_divergence) = sc.finish();
     drop(control_sub);
     if let Some(l) = logger {
@@ -418,6 +497,9 @@ fn run_replay(
     drop(viewer_handle);
     if rebuilds > 0 {
         tracing::info!(rebuilds, "replayed from the start for backward seeks");
+    }
+    if restores > 0 {
+        tracing::info!(restores, "seeks started from checkpoints");
     }
     let recorded: Vec<TwinState> = rec.ticks.iter().map(|t| t.state.clone()).collect();
     let first_divergence = first_divergence
@@ -547,12 +629,85 @@ fn report_markdown(rec: &Recording, outcome: &ReplayOutcome, what: &str) -> Stri
     s
 }
 
+/// Resident memory of this process (MiB), from `/proc/self/status`; `None` elsewhere.
+fn rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 = status.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// `exbody replay <rec> --bench-seeks N`: the same N seek targets (a fixed pseudo-random order
+/// over the whole recording) without checkpoints, then with them; every shown state is checked
+/// against the recording. Returns the markdown table.
+pub fn bench_seeks(rec: &Recording, twin_config: Option<TwinConfig>, controller: Option<&str>, urdf: Option<&Path>, n: usize) -> Result<String> {
+    let setup = ReplaySetup::new(rec, twin_config, urdf)?;
+    let total = rec.ticks.len() as u64;
+    let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+    let targets: Vec<u64> = (0..n)
+        .map(|_| {
+            x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            (x >> 33) % total
+        })
+        .collect();
+    let secs = total as f64 / rec.header.control_hz;
+    let mut s = String::new();
+    let _ = writeln!(s, "`{}`: {total} ticks ({secs:.0} s), {n} seeks; every shown state checked against the recording.\n", rec.path.display());
+    let _ = writeln!(s, "| mode | first pass (s) | RSS after it (MiB) | seek mean (ms) | p50 | max | checkpoints | restores | rebuilds |");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    let mut means = Vec::new();
+    for checkpoints in [false, true] {
+        let mode = if checkpoints { "checkpoints" } else { "replay from the start" };
+        eprintln!("[bench] seeks: {mode}");
+        let mut sc = setup.scrubber(rec, controller, vec![])?;
+        if !checkpoints {
+            sc.disable_checkpoints();
+        }
+        let t0 = Instant::now();
+        while sc.step(false) {}
+        let first_pass = t0.elapsed().as_secs_f64();
+        let rss = rss_mib();
+        let mut ms = Vec::with_capacity(n);
+        for (i, &t) in targets.iter().enumerate() {
+            let t0 = Instant::now();
+            let shown = sc.seek(t)?;
+            ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            let st = sc.last().map(|r| r.twin_state()).context("a state after the seek")?;
+            if let Some(d) = first_difference(&rec.ticks[shown as usize].state, &st) {
+                bail!("{mode}: seek {i} to tick {t} shows a state that differs from the recording: {d}");
+            }
+        }
+        let mut sorted = ms.clone();
+        sorted.sort_by(f64::total_cmp);
+        let mean = ms.iter().sum::<f64>() / n.max(1) as f64;
+        means.push(mean);
+        let _ = writeln!(
+            s,
+            "| {mode} | {first_pass:.1} | {} | {mean:.1} | {:.1} | {:.1} | {} | {} | {} |",
+            rss.map_or("-".into(), |r| format!("{r:.0}")),
+            sorted.get(n / 2).copied().unwrap_or(0.0),
+            sorted.last().copied().unwrap_or(0.0),
+            sc.checkpoint_ticks().len(),
+            sc.restores(),
+            sc.rebuilds()
+        );
+    }
+    if let [without, with] = means[..] {
+        let _ = writeln!(s, "\nMean seek with checkpoints / without: **{:.3}** ({:.0}× faster).", with / without, without / with.max(1e-9));
+    }
+    Ok(s)
+}
+
 pub fn replay(z: &ZenohArgs, args: &ReplayArgs) -> Result<()> {
     let rec = recording::read_recording(&args.recording)?;
     if let Some(why) = &rec.truncated {
         println!("note: the recording ends early ({why}); replaying the {} complete ticks", rec.ticks.len());
     }
     let config = args.twin_config.as_deref().map(|p| session::load_twin_config(Some(p))).transpose()?;
+    if let Some(n) = args.bench_seeks {
+        anyhow::ensure!(n > 0, "--bench-seeks needs at least one seek");
+        print!("{}", bench_seeks(&rec, config, args.controller.as_deref(), args.g1_urdf.as_deref(), n)?);
+        return Ok(());
+    }
     let counterfactual = config.is_some() || args.controller.is_some();
     let what = match (&args.controller, &args.twin_config) {
         (None, None) => "same inputs, same controller, same twin".to_owned(),

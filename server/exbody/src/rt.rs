@@ -129,6 +129,11 @@ pub trait InputSource: Send {
     fn finished(&self, _tick: u64) -> bool {
         false
     }
+    /// A copy at the same position, for loop checkpoints; `None`: live inputs (they cannot
+    /// be rewound).
+    fn boxed_clone(&self) -> Option<Box<dyn InputSource>> {
+        None
+    }
 }
 
 /// Live inputs: the bus slots and the in-process built-in program.
@@ -363,7 +368,88 @@ pub struct RtLoop {
     muted: bool,
 }
 
+/// Everything of a loop that stepping changes, copied after some tick: the twin's physics,
+/// every controller's histories, the inputs' position and the loop's own bookkeeping. A loop
+/// restored from it steps on bit for bit as the original did. The sinks are not part of it.
+pub struct LoopCheckpoint {
+    twin: Twin,
+    controllers: Vec<Box<dyn Controller>>,
+    inputs: Box<dyn InputSource>,
+    book: Bookkeeping,
+}
+
+/// The loop's own state in a checkpoint.
+#[derive(Clone)]
+struct Bookkeeping {
+    active_controller: usize,
+    active_source: Arc<str>,
+    controller_name: Arc<str>,
+    tick: u64,
+    paused: bool,
+    last_reference: Option<Arc<MotionFrame>>,
+    falls: u64,
+    fallen_ticks: u32,
+    late_ticks: u64,
+    shutdown_requested: bool,
+    clip_from: Option<u64>,
+}
+
+fn copy_parts(
+    twin: &Twin,
+    controllers: &[Box<dyn Controller>],
+    inputs: &dyn InputSource,
+    book: Bookkeeping,
+) -> Option<LoopCheckpoint> {
+    Some(LoopCheckpoint {
+        twin: twin.clone(),
+        controllers: controllers.iter().map(|c| c.boxed_clone()).collect::<Option<Vec<_>>>()?,
+        inputs: inputs.boxed_clone()?,
+        book,
+    })
+}
+
+impl LoopCheckpoint {
+    /// The next tick the restored loop steps.
+    pub fn tick(&self) -> u64 {
+        self.book.tick
+    }
+}
+
 impl RtLoop {
+    /// The loop's state now; `None` when a controller or the inputs cannot be copied (live
+    /// inputs, a third-party controller without [`Controller::boxed_clone`]).
+    pub fn checkpoint(&self) -> Option<LoopCheckpoint> {
+        let book = Bookkeeping {
+            active_controller: self.active_controller,
+            active_source: Arc::clone(&self.active_source),
+            controller_name: Arc::clone(&self.controller_name),
+            tick: self.tick,
+            paused: self.paused,
+            last_reference: self.last_reference.clone(),
+            falls: self.falls,
+            fallen_ticks: self.fallen_ticks,
+            late_ticks: self.late_ticks,
+            shutdown_requested: self.shutdown_requested,
+            clip_from: self.clip_from,
+        };
+        copy_parts(&self.twin, &self.controllers, self.inputs.as_ref(), book)
+    }
+
+    /// Puts the loop back to `cp` (which stays usable for later restores); the sinks and the
+    /// mute flag stay. False (nothing changed) when the copy fails.
+    pub fn restore(&mut self, cp: &LoopCheckpoint) -> bool {
+        let Some(c) = copy_parts(&cp.twin, &cp.controllers, cp.inputs.as_ref(), cp.book.clone()) else {
+            return false;
+        };
+        let b = c.book;
+        (self.twin, self.controllers, self.inputs) = (c.twin, c.controllers, c.inputs);
+        (self.active_controller, self.active_source, self.controller_name) = (b.active_controller, b.active_source, b.controller_name);
+        (self.tick, self.paused, self.last_reference) = (b.tick, b.paused, b.last_reference);
+        (self.falls, self.fallen_ticks, self.late_ticks) = (b.falls, b.fallen_ticks, b.late_ticks);
+        (self.shutdown_requested, self.clip_from) = (b.shutdown_requested, b.clip_from);
+        true
+    }
+
     pub fn new(
         twin: Twin,
         controllers: Vec<Box<dyn Controller>>,

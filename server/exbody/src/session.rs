@@ -144,8 +144,8 @@ pub fn wire_keypoints(policy: &mut exbody_policy::OnnxPolicy, model: &Arc<exbody
     if !policy.manifest().obs.iter().any(|t| t.kind == exbody_policy::TermKind::KeybodyDiff) {
         return Ok(false);
     }
-    let mut fk = exbody_twin::KeypointFk::new(Arc::clone(model))?;
-    policy.set_keypoint_provider(Box::new(move |s, out| fk.compute(s, out)));
+    let fk = exbody_twin::KeypointFk::new(Arc::clone(model))?;
+    policy.set_keypoint_provider(Arc::new(move |s, out| fk.compute(s, out)));
     Ok(true)
 }
 

@@ -550,7 +550,104 @@ fn stop_recording_writes_a_clip_that_replays_exactly() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Seeks on the committed sample: forward steps unseen, backward replays from the start, and
+/// A replay loop over the committed sample with the reference PD and the two ExBody2 fixture
+/// policies; the student takes over at tick 40 and the teacher (key-body FK) at tick 260.
+fn sample_loop_with_policies(rec: &exbody::recording::Recording, wrap: fn(Box<dyn Controller>) -> Box<dyn Controller>) -> RtLoop {
+    let config = TwinConfig::from_toml(&rec.header.twin_config_toml).expect("recorded config");
+    let (model, _, _) = exbody::session::load_model(&config, None).expect("model");
+    let manifests = [repo_root().join("policies/exbody2_student.toml"), repo_root().join("policies/exbody2_teacher.toml")];
+    let (ctrls, _) = exbody::session::controllers(&config, &model, &manifests).expect("controllers");
+    let twin = Twin::new(Arc::clone(&model), config).expect("twin");
+    let inputs = exbody::recording::ReplayInputs::new(rec);
+    let ctrls = ctrls.into_iter().map(wrap).collect();
+    RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), vec![]).expect("loop")
+}
+
+fn sample_with_policy_switches() -> exbody::recording::Recording {
+    let mut rec = exbody::recording::read_recording(&repo_root().join("recordings/samples/demo.exrec")).expect("sample");
+    rec.ticks[40].controls.push(control(900, ControlCommand::SelectPolicy { name: "exbody2_student".into() }));
+    rec.ticks[260].controls.push(control(901, ControlCommand::SelectPolicy { name: "exbody2_teacher".into() }));
+    rec
+}
+
+/// A controller that cannot be copied (a third-party one without `boxed_clone`).
+struct Opaque(Box<dyn Controller>);
+
+impl Controller for Opaque {
+    fn name(&self) -> &str {
+        self.0.name()
+    }
+    fn gains(&self) -> exbody_twin::Gains {
+        self.0.gains()
+    }
+    fn act(&mut self, input: &exbody_twin::ControlInput<'_>) -> [f64; exbody_schema::ACTION_DIM] {
+        self.0.act(input)
+    }
+    fn reset(&mut self) {
+        self.0.reset()
+    }
+}
+
+/// A loop checkpoint (twin physics with its contacts, ONNX policies' histories and last
+/// actions, the replay inputs' position, the loop's bookkeeping) restored into the same loop
+/// and into a fresh one steps on bit for bit; live inputs cannot be checkpointed.
+#[test]
+fn a_restored_loop_checkpoint_steps_on_bit_for_bit() {
+    let rec = sample_with_policy_switches();
+    let mut a = sample_loop_with_policies(&rec, |c| c);
+    let mut first = Vec::new();
+    let mut cp = None;
+    while a.tick() < 400 {
+        if a.tick() == 200 {
+            cp = a.checkpoint();
+        }
+        first.push(exbody_schema::encode(&a.step_once().twin_state()));
+    }
+    let cp = cp.expect("a replay loop with ONNX policies can be checkpointed");
+    assert_eq!(cp.tick(), 200);
+    let controller_at = |t: usize| exbody_schema::decode::<TwinState>(&first[t]).expect("decode").controller;
+    assert_eq!((controller_at(39), controller_at(40), controller_at(300)), ("reference_pd".into(), "exbody2_student".into(), "exbody2_teacher".into()));
+    let mut b = sample_loop_with_policies(&rec, |c| c);
+    for lp in [&mut a, &mut b] {
+        assert!(lp.restore(&cp));
+        assert_eq!(lp.tick(), 200);
+        for t in 200..400 {
+            let st = exbody_schema::encode(&lp.step_once().twin_state());
+            assert!(st == first[t], "tick {t} differs after the restore");
+        }
+    }
+    assert!(make_loop(Arc::new(Inputs::default()), vec![]).checkpoint().is_none(), "live inputs cannot be rewound");
+    assert!(sample_loop_with_policies(&rec, |c| Box::new(Opaque(c))).checkpoint().is_none());
+}
+
+/// Seeking with checkpoints and without (a controller that cannot be copied: back replays from
+/// the start): the same states, bit for bit, with policies switching on the way.
+#[test]
+fn seeks_restore_checkpoints_or_replay_from_the_start() {
+    use exbody::replay::{CHECKPOINT_EVERY, Scrubber};
+    let rec = sample_with_policy_switches();
+    let mut plain = sample_loop_with_policies(&rec, |c| c);
+    let truth: Vec<TwinState> = (0..rec.ticks.len()).map(|_| plain.step_once().twin_state()).collect();
+    let mut with_cp = Scrubber::new(&rec, Box::new(|| Ok(sample_loop_with_policies(&rec, |c| c)))).expect("scrubber");
+    let mut opaque = Scrubber::new(&rec, Box::new(|| Ok(sample_loop_with_policies(&rec, |c| Box::new(Opaque(c)))))).expect("scrubber");
+    let last = rec.ticks.len() as u64 - 1;
+    for target in [330, 30, 280, last, 251, 0, 499] {
+        for sc in [&mut with_cp, &mut opaque] {
+            assert_eq!(sc.seek(target).expect("seek"), target);
+            let shown = sc.last().expect("shown").twin_state();
+            assert_eq!(exbody_schema::encode(&shown), exbody_schema::encode(&truth[target as usize]), "seek {target}");
+        }
+    }
+    let every = CHECKPOINT_EVERY;
+    assert_eq!(with_cp.checkpoint_ticks(), (0..=last).step_by(every as usize).collect::<Vec<_>>());
+    // Restored: 30 (cp 0), 280 (cp 250), 251 (cp 250), 0 (cp 0), 499 (cp 250); 330 and the
+    // last tick step on from where the loop is.
+    assert_eq!((with_cp.restores(), with_cp.rebuilds()), (5, 0));
+    assert!(opaque.checkpoint_ticks().is_empty());
+    assert_eq!((opaque.restores(), opaque.rebuilds()), (0, 3), "back to 30, 251 and 0 replay from the start");
+}
+
+/// Seeks on the committed sample: forward steps unseen, backward restores a checkpoint, and
 /// the state shown is the recorded one at the requested tick, bit for bit.
 #[test]
 fn seeking_a_replay_shows_the_recorded_state_at_the_tick() {
@@ -561,9 +658,10 @@ fn seeking_a_replay_shows_the_recorded_state_at_the_tick() {
     let rx = sink.receiver();
     let mut sc = setup.scrubber(&rec, None, vec![sink]).expect("scrubber");
     let total = rec.ticks.len() as u64;
-    for (target, expect_shown, rebuilds) in [(300, 300, 0), (120, 120, 1), (121, 121, 1), (u64::MAX, total - 1, 1), (0, 0, 2)] {
+    // Checkpoints at 0, 250, 500 (first pass); 121 steps on from 120; the end restores 250.
+    for (target, expect_shown, restores) in [(300, 300, 0), (120, 120, 1), (121, 121, 1), (u64::MAX, total - 1, 2), (0, 0, 3)] {
         assert_eq!(sc.seek(target).expect("seek"), expect_shown);
-        assert_eq!(sc.rebuilds(), rebuilds, "seek {target}");
+        assert_eq!((sc.restores(), sc.rebuilds()), (restores, 0), "seek {target}");
         let shown: Vec<_> = rx.try_iter().collect();
         assert_eq!(shown.len(), 1, "only the target reaches the sinks (seek {target})");
         assert_eq!(shown[0].tick, expect_shown);

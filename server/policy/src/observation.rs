@@ -64,6 +64,7 @@ pub struct ObservationStats {
     pub missing_robot_keypoints: u64,
 }
 
+#[derive(Clone)]
 struct TermState {
     term: ObsTerm,
     /// `history` frames of `term.size` values.
@@ -101,6 +102,7 @@ impl TermState {
     }
 }
 
+#[derive(Clone)]
 struct Anchor {
     /// Per chain joint: twin index, policy index.
     joints: Vec<(Option<usize>, Option<usize>)>,
@@ -109,6 +111,7 @@ struct Anchor {
 }
 
 /// The reference of one build, policy joint order.
+#[derive(Clone)]
 struct RefScratch {
     joint_pos: Vec<f64>,
     joint_vel: Vec<f64>,
@@ -122,6 +125,7 @@ struct RefScratch {
 }
 
 /// Builds the flat observation of one policy, with its history buffers.
+#[derive(Clone)]
 pub struct ObservationBuilder {
     terms: Vec<TermState>,
     /// Emission plan: (term, frame index oldest-first).

@@ -91,6 +91,25 @@ struct HealthShared {
     failures: AtomicU64,
 }
 
+impl HealthShared {
+    /// The counters as they are now, in a new cell (a copied policy's own health).
+    fn copied(&self) -> Self {
+        let r = Ordering::Relaxed;
+        Self {
+            status: AtomicU8::new(self.status.load(r)),
+            ticks: AtomicU64::new(self.ticks.load(r)),
+            inferences: AtomicU64::new(self.inferences.load(r)),
+            inference_errors: AtomicU64::new(self.inference_errors.load(r)),
+            nonfinite_action_values: AtomicU64::new(self.nonfinite_action_values.load(r)),
+            nonfinite_action_ticks: AtomicU64::new(self.nonfinite_action_ticks.load(r)),
+            consecutive_nonfinite_ticks: AtomicU32::new(self.consecutive_nonfinite_ticks.load(r)),
+            clipped_action_values: AtomicU64::new(self.clipped_action_values.load(r)),
+            nonfinite_obs_values: AtomicU64::new(self.nonfinite_obs_values.load(r)),
+            failures: AtomicU64::new(self.failures.load(r)),
+        }
+    }
+}
+
 /// A cheap, lock-free handle on a policy's health, readable from the loop while the policy
 /// itself sits behind `Box<dyn Controller>`.
 #[derive(Debug, Clone)]
@@ -125,9 +144,11 @@ impl HealthMonitor {
 
 /// Robot key-body positions in its local frame for the `keybody_diff` term (the caller wires
 /// forward kinematics; the runtime has no model of the robot).
-pub type KeypointProvider = Box<dyn FnMut(&Sensors, &mut [f64; 3 * NUM_KEY_BODIES]) + Send>;
+/// Shared (an `Arc`), so a copied policy ([`Controller::boxed_clone`]) keeps it.
+pub type KeypointProvider = Arc<dyn Fn(&Sensors, &mut [f64; 3 * NUM_KEY_BODIES]) + Send + Sync>;
 
 /// Model tensors the policy feeds and reads, by position.
+#[derive(Clone)]
 struct ModelIo {
     num_inputs: usize,
     obs_input: usize,
@@ -509,7 +530,7 @@ impl Controller for OnnxPolicy {
         if self.health.status.load(Ordering::Relaxed) != STATUS_HEALTHY {
             return self.fallback_targets;
         }
-        let robot_keypoints = match &mut self.keypoints {
+        let robot_keypoints = match &self.keypoints {
             Some(f) => {
                 f(input.sensors, &mut self.keypoint_buf);
                 Some(&self.keypoint_buf[..])
@@ -587,6 +608,30 @@ impl Controller for OnnxPolicy {
     /// Identifies the weights and the manifest (gains, layout) in recordings.
     fn needs_fallback(&self) -> bool {
         self.health_monitor().needs_fallback()
+    }
+
+    /// The copy has its own health (the counters as they are now): a [`HealthMonitor`] taken
+    /// from this policy does not follow the copy.
+    fn boxed_clone(&self) -> Option<Box<dyn Controller>> {
+        Some(Box::new(Self {
+            manifest: self.manifest.clone(),
+            state: self.state.clone(),
+            io: self.io.clone(),
+            metadata: self.metadata.clone(),
+            builder: self.builder.clone(),
+            map: self.map.clone(),
+            last_action: self.last_action.clone(),
+            action: self.action.clone(),
+            fallback_targets: self.fallback_targets,
+            wrist_joints: self.wrist_joints,
+            model_ref: self.model_ref.clone(),
+            motion_step: self.motion_step,
+            keypoints: self.keypoints.clone(),
+            keypoint_buf: self.keypoint_buf,
+            health: Arc::new(self.health.copied()),
+            last_error: self.last_error.clone(),
+            content_hash: self.content_hash.clone(),
+        }))
     }
 
     fn content_hash(&self) -> String {

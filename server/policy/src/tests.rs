@@ -685,6 +685,33 @@ fn exbody2_fixtures_run_and_map_gains_to_the_twin() {
     }
 }
 
+/// A copy taken mid-history acts exactly as the original from then on (10-step histories,
+/// last action), and has its own health counters.
+#[test]
+fn a_copied_policy_acts_on_as_the_original() {
+    let mut p = load("policies/exbody2_student.toml").expect("fixture");
+    let f = frame();
+    let s_at = |k: usize| {
+        let mut s = sensors(1.0);
+        s.joint_pos_rad[3] += 0.02 * k as f64;
+        s.base_ang_vel_radps[1] = 0.1 * (k as f64).sin();
+        s
+    };
+    for k in 0..6 {
+        p.act(&ControlInput { sensors: &s_at(k), reference: Some(&f), velocity_cmd: [0.0; 3] });
+    }
+    let mut copy = p.boxed_clone().expect("an ONNX policy can be copied");
+    let mut fresh = load("policies/exbody2_student.toml").expect("fixture");
+    for k in 6..16 {
+        let input = ControlInput { sensors: &s_at(k), reference: Some(&f), velocity_cmd: [0.0; 3] };
+        let (a, b, c) = (p.act(&input), copy.act(&input), fresh.act(&input));
+        assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "step {k}");
+        assert!(a.iter().zip(&c).any(|(x, y)| x != y), "step {k}: the history matters (a fresh policy differs)");
+    }
+    assert_eq!(p.health().inferences, 16);
+    assert_eq!(p.health_monitor().snapshot().inferences, 16, "the copy's inferences are its own");
+}
+
 // ---- third-party policies -----------------------------------------------------------------
 
 /// `key: [a, b, ...]` (flow list, possibly over several lines) from a YAML text.

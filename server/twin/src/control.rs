@@ -49,6 +49,12 @@ pub trait Controller: Send {
     fn tracked_joint_pos(&self) -> Option<[f64; ACTION_DIM]> {
         None
     }
+    /// A copy in the same state (histories, last action), stepping on exactly as this one
+    /// will; `None`: the controller cannot be copied (a replay then seeks back by replaying
+    /// from the start).
+    fn boxed_clone(&self) -> Option<Box<dyn Controller>> {
+        None
+    }
     /// A hash of what defines the controller (policy weights, gains), for recordings.
     fn content_hash(&self) -> String {
         let g = self.gains();
@@ -65,6 +71,7 @@ pub trait Controller: Send {
 
 /// PD straight to the reference joints (default pose without a reference), with the stiffened
 /// reference gains: the stand-in until a balancing policy runs.
+#[derive(Clone)]
 pub struct ReferencePd {
     gains: Gains,
     default_pose: [f64; ACTION_DIM],
@@ -94,5 +101,9 @@ impl Controller for ReferencePd {
             }
             _ => self.default_pose,
         }
+    }
+
+    fn boxed_clone(&self) -> Option<Box<dyn Controller>> {
+        Some(Box::new(self.clone()))
     }
 }

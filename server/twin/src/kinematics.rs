@@ -57,7 +57,6 @@ pub struct KeypointFk {
     model: std::sync::Arc<G1Model>,
     /// Model joint index of each ExBody2 joint.
     joint_of_action: Vec<Option<usize>>,
-    q: Vec<f64>,
 }
 
 impl KeypointFk {
@@ -67,16 +66,15 @@ impl KeypointFk {
             return Err(crate::TwinError::Model(format!("key body `{missing}` is not a link of the model")));
         }
         let joint_of_action = exbody_schema::EXBODY2_JOINTS.iter().map(|n| model.joint_index(n)).collect();
-        let q = vec![0.0; model.joints.len()];
-        Ok(Self { model, joint_of_action, q })
+        Ok(Self { model, joint_of_action })
     }
 
     /// Writes the 12 × 3 local key-body positions (m) for the state in `sensors`.
-    pub fn compute(&mut self, sensors: &crate::Sensors, out: &mut [f64; 3 * exbody_schema::NUM_KEY_BODIES]) {
-        self.q.fill(0.0);
+    pub fn compute(&self, sensors: &crate::Sensors, out: &mut [f64; 3 * exbody_schema::NUM_KEY_BODIES]) {
+        let mut q = vec![0.0; self.model.joints.len()];
         for (i, j) in self.joint_of_action.iter().enumerate() {
             if let Some(j) = j {
-                self.q[*j] = sensors.joint_pos_rad[i];
+                q[*j] = sensors.joint_pos_rad[i];
             }
         }
         let [w, x, y, z] = sensors.base_quat_wxyz;
@@ -84,7 +82,7 @@ impl KeypointFk {
         let p = sensors.base_pos_m;
         let base = Isometry3::from_parts(nalgebra::Translation3::new(p[0], p[1], p[2]), rot);
         let mut fk = Kinematics::new(&self.model);
-        fk.update(&base, &self.q);
+        fk.update(&base, &q);
         let heading_inv = UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), heading_yaw(&rot)).inverse();
         for (k, name) in exbody_schema::KEY_BODIES.iter().enumerate() {
             let world = fk.frame(name).map_or(base.translation.vector, |f| f.translation.vector);

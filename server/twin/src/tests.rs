@@ -150,6 +150,35 @@ fn reset_is_deterministic() {
     assert_eq!(a.base_pos_m, b.base_pos_m);
 }
 
+/// A copy made mid-motion (feet in contact, contacts warm-started) steps on exactly as the
+/// original.
+#[test]
+fn a_cloned_twin_steps_on_bit_for_bit() {
+    let cfg = default_config();
+    let model = Arc::new(prepare_model(&g1_urdf(), &cfg).expect("model"));
+    let mut twin = Twin::new(model, cfg.clone()).expect("twin");
+    twin.set_gains(cfg.reference_gains());
+    let pose = *twin.default_pose();
+    let targets = |k: usize| {
+        let mut t = pose;
+        t[3] += 0.3 * (k as f64 * 0.05).sin(); // left knee
+        t[15] = -0.8 * (k as f64 * 0.03).sin(); // left shoulder pitch
+        t
+    };
+    for k in 0..150 {
+        twin.step(&targets(k));
+    }
+    assert!(twin.sensors().foot_contact.iter().any(|c| *c), "a foot on the ground");
+    let mut copy = twin.clone();
+    for k in 150..300 {
+        twin.step(&targets(k));
+        copy.step(&targets(k));
+        let (a, b) = (twin.sensors(), copy.sensors());
+        assert_eq!(format!("{a:?}"), format!("{b:?}"), "step {k}");
+        assert!(a.joint_pos_rad.iter().zip(&b.joint_pos_rad).all(|(x, y)| x.to_bits() == y.to_bits()));
+    }
+}
+
 
 /// The key-body FK the policies read agrees with where the physics puts those links, in the
 /// heading frame relative to the base, after the robot moved (walk-like targets for a second).
@@ -167,7 +196,7 @@ fn keypoint_fk_matches_the_simulated_links() {
         twin.step(&targets);
     }
     let s = twin.sensors();
-    let mut fk = KeypointFk::new(Arc::clone(&model)).expect("key bodies exist");
+    let fk = KeypointFk::new(Arc::clone(&model)).expect("key bodies exist");
     let mut out = [0.0; 36];
     fk.compute(&s, &mut out);
 

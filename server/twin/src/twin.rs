@@ -83,6 +83,52 @@ pub struct Twin {
     last_torque: [f64; ACTION_DIM],
 }
 
+/// A copy of the twin's whole physical state (bodies, colliders, joints, contacts with their
+/// warm-start impulses, islands, broad phase) with fresh solver workspaces: stepped with the
+/// same commands, the copy follows the original bit for bit. Replays seek from such copies.
+impl Clone for Twin {
+    fn clone(&self) -> Self {
+        let w = &self.world;
+        let world = PhysicsWorld {
+            gravity: w.gravity,
+            integration_parameters: w.integration_parameters,
+            physics_pipeline: PhysicsPipeline::new(),
+            collision_pipeline: CollisionPipeline::new(),
+            islands: w.islands.clone(),
+            broad_phase: w.broad_phase.clone(),
+            narrow_phase: w.narrow_phase.clone(),
+            bodies: w.bodies.clone(),
+            colliders: w.colliders.clone(),
+            impulse_joints: w.impulse_joints.clone(),
+            multibody_joints: w.multibody_joints.clone(),
+            soft_bodies: w.soft_bodies.clone(),
+            ccd_solver: CCDSolver::new(),
+        };
+        Self {
+            config: self.config.clone(),
+            model: Arc::clone(&self.model),
+            world,
+            bodies: self.bodies.clone(),
+            multibody: self.multibody,
+            actuators: self.actuators,
+            ground: self.ground,
+            feet: self.feet.clone(),
+            gains: self.gains.clone(),
+            wrists: self.wrists.clone(),
+            wrist_cmd: self.wrist_cmd.clone(),
+            wrist_hold: self.wrist_hold.clone(),
+            wrist_effort_nm: self.wrist_effort_nm,
+            effort_nm: self.effort_nm,
+            default_pose: self.default_pose,
+            sim_time_secs: self.sim_time_secs,
+            physics_steps: self.physics_steps,
+            torque_sum: self.torque_sum,
+            torque_samples: self.torque_samples,
+            last_torque: self.last_torque,
+        }
+    }
+}
+
 fn v3(v: Vector) -> [f64; 3] {
     [f64::from(v.x), f64::from(v.y), f64::from(v.z)]
 }
