@@ -11,7 +11,10 @@ physics steps, record; not the sleep); this reads it back from the session's `.e
 the same window length in both runs (the first `--warmup` seconds, and in the viewer run
 everything before all pages show the twin, are left out) and prints p50/p99/max and the
 ratio of the p99s. `--pin` puts the server on CPU 0 and everything else (the viewer, the
-browsers, this script) on the other CPUs. Nothing here is asserted: it is a measurement.
+browsers, this script) on the other CPUs. `--rt` runs the whole server under `chrt -f 50`;
+`--rt-loop` uses the server's own `--rt-priority 50` (only the loop thread; with `--pin`,
+`--loop-cpu 0` instead of pinning the whole server). Nothing here is asserted: it is a
+measurement.
 """
 
 from __future__ import annotations
@@ -32,9 +35,14 @@ import exrec  # noqa: E402
 from web_harness import M, BusWatch, Proc, Viewer, close_all, exbody_bin, free_port, hud, wait_until, zenoh_session  # noqa: E402
 
 
-def serve(zport: int, prefix: str, rec_dir: Path, pin: bool, rt: bool = False) -> Proc:
+def serve(zport: int, prefix: str, rec_dir: Path, pin: bool, rt: bool = False, rt_loop: bool = False) -> Proc:
     argv = [str(exbody_bin()), "serve", "--listen", f"tcp/127.0.0.1:{zport}", "--prefix", prefix,
             "--recordings-dir", str(rec_dir), "--no-viewer"]
+    if rt_loop:
+        # The server's own flags: only the control loop's thread is real-time (and on CPU 0
+        # with --pin); its zenoh, recorder and logger threads are scheduled normally.
+        argv += ["--rt-priority", "50"] + (["--loop-cpu", "0"] if pin else [])
+        pin = False
     if rt:
         # Real-time scheduling for the server (a control loop's usual deployment): the
         # browsers then only get the CPU time the loop leaves.
@@ -43,6 +51,8 @@ def serve(zport: int, prefix: str, rec_dir: Path, pin: bool, rt: bool = False) -
         argv = ["taskset", "-c", "0", *argv]
     p = Proc("exbody serve", argv)
     p.wait_line("Ctrl-C to stop", 60)
+    if rt_loop and not any("control loop at real-time priority" in line for line in p.lines):
+        raise SystemExit(f"--rt-loop: the server did not get real-time priority: {p.log(10)}")
     return p
 
 
@@ -62,7 +72,7 @@ def run(args, viewers: int, tmp: Path) -> dict:
     procs, drivers = [], []
     session = watch = None
     try:
-        server = serve(zport, prefix, rec_dir, args.pin, args.rt)
+        server = serve(zport, prefix, rec_dir, args.pin, args.rt, args.rt_loop)
         procs.append(server)
         session = zenoh_session(zport)
         watch = BusWatch(session, M.Keys(prefix))
@@ -101,6 +111,9 @@ def main() -> int:
     ap.add_argument("--pin", action="store_true", help="server on CPU 0, everything else elsewhere")
     ap.add_argument("--settle", type=float, default=20.0, help="idle seconds before each run (s)")
     ap.add_argument("--rt", action="store_true", help="run the server with SCHED_FIFO priority 50 (chrt)")
+    ap.add_argument("--rt-loop", action="store_true",
+                    help="only the server's loop thread at SCHED_FIFO 50 (exbody serve --rt-priority 50; "
+                         "with --pin also --loop-cpu 0)")
     ap.add_argument("--repeats", type=int, default=1,
                     help="alternate no-viewer / viewer runs this many times (host noise shows as spread)")
     args = ap.parse_args()
@@ -117,7 +130,10 @@ def main() -> int:
             time.sleep(args.settle)
             loaded = run(args, args.viewers, Path(tmp) / f"r{k}")
             pairs.append((base, loaded))
-    setup = ", ".join(x for x in ("server pinned to CPU 0" if args.pin else "", "server SCHED_FIFO 50" if args.rt else "") if x)
+    setup = ", ".join(x for x in (
+        ("loop thread pinned to CPU 0" if args.rt_loop else "server pinned to CPU 0") if args.pin else "",
+        "server SCHED_FIFO 50" if args.rt else "",
+        "loop thread SCHED_FIFO 50 (--rt-priority)" if args.rt_loop else "") if x)
     print(f"\nloop tick compute time, {args.seconds:g} s windows, {os.cpu_count()} CPUs, load average "
           f"{os.getloadavg()[0]:.1f} at the end{', ' + setup if setup else ''}:")
     print("| repeat | run | ticks | p50 µs | p99 µs | max µs | mean µs |")

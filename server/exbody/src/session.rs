@@ -57,6 +57,59 @@ pub struct ServeArgs {
     /// 29-DoF policies with wrists = "actuated" drive them).
     #[arg(long)]
     pub wrists: Option<exbody_twin::config::WristMode>,
+    /// Run the control loop's thread (only it) with real-time scheduling, SCHED_FIFO at this
+    /// priority (1-99; needs root or CAP_SYS_NICE, else a warning and normal scheduling).
+    /// Browsers and viewers on the same machine then cannot delay a tick.
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(i32).range(1..=99))]
+    pub rt_priority: Option<i32>,
+    /// Pin the control loop's thread to this CPU (with --rt-priority: keep other work off it).
+    #[arg(long, value_name = "CPU")]
+    pub loop_cpu: Option<usize>,
+}
+
+/// Real-time scheduling and CPU affinity for the calling thread (the control loop). Each
+/// request that the OS refuses is reported and skipped: the loop still runs.
+pub fn tune_loop_thread(rt_priority: Option<i32>, cpu: Option<usize>) -> Vec<String> {
+    let mut notes = Vec::new();
+    #[cfg(target_os = "linux")]
+    {
+        if let Some(cpu) = cpu {
+            // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET writes inside it (the
+            // index is checked against its size), and sched_setaffinity only reads it.
+            let ok = unsafe {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                if cpu < 8 * std::mem::size_of::<libc::cpu_set_t>() {
+                    libc::CPU_SET(cpu, &mut set);
+                    libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+                } else {
+                    false
+                }
+            };
+            notes.push(if ok {
+                format!("control loop pinned to CPU {cpu}")
+            } else {
+                format!("could not pin the control loop to CPU {cpu}: {}", std::io::Error::last_os_error())
+            });
+        }
+        if let Some(prio) = rt_priority {
+            let param = libc::sched_param { sched_priority: prio };
+            // SAFETY: pid 0 is the calling thread; `param` lives across the call.
+            let ok = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 };
+            notes.push(if ok {
+                format!("control loop at real-time priority SCHED_FIFO {prio}")
+            } else {
+                format!(
+                    "real-time priority refused ({}): the loop runs with normal scheduling (run as root or grant CAP_SYS_NICE)",
+                    std::io::Error::last_os_error()
+                )
+            });
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    if rt_priority.is_some() || cpu.is_some() {
+        notes.push("--rt-priority / --loop-cpu are Linux only: ignored".into());
+    }
+    notes
 }
 
 /// The config with the wrist mode asked for on the command line.
@@ -260,6 +313,11 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     println!("  recording     : {} (+ {})", rec_path.display(), rrd_path.display());
     if let Some(url) = &viewer.url {
         println!("  browser viewer: {url}");
+    }
+    // The loop runs on this thread; every other thread of the server was started above and
+    // keeps normal scheduling.
+    for note in tune_loop_thread(args.rt_priority, args.loop_cpu) {
+        println!("  {note}");
     }
     println!("  Ctrl-C to stop");
 

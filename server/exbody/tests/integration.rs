@@ -682,3 +682,28 @@ fn seeking_a_replay_shows_the_recorded_state_at_the_tick() {
     assert_eq!(sc.seek(50).expect("seek"), 200);
     assert_eq!(sc.last().map(|r| r.twin_state()), Some(rec.ticks[200].state.clone()));
 }
+
+/// `--rt-priority` / `--loop-cpu`: what the loop thread reports is what the OS applied; a CPU
+/// that does not exist is refused with a note, never a crash.
+#[cfg(target_os = "linux")]
+#[test]
+fn loop_thread_tuning_reports_what_the_os_applied() {
+    let notes = std::thread::spawn(|| {
+        let notes = exbody::session::tune_loop_thread(Some(10), Some(100_000));
+        // SAFETY: pid 0 = this thread; the call only reads its scheduling policy.
+        let policy = unsafe { libc::sched_getscheduler(0) };
+        (notes, policy)
+    })
+    .join()
+    .expect("thread");
+    let (notes, policy) = notes;
+    assert_eq!(notes.len(), 2, "{notes:?}");
+    assert!(notes[0].starts_with("could not pin the control loop to CPU 100000"), "{notes:?}");
+    if policy == libc::SCHED_FIFO {
+        assert_eq!(notes[1], "control loop at real-time priority SCHED_FIFO 10");
+    } else {
+        assert!(notes[1].starts_with("real-time priority refused"), "{notes:?}");
+    }
+    let pinned = std::thread::spawn(|| exbody::session::tune_loop_thread(None, Some(0))).join().expect("thread");
+    assert_eq!(pinned, vec!["control loop pinned to CPU 0".to_owned()]);
+}
