@@ -232,3 +232,36 @@ def test_session_with_simulated_wrists_records_its_config_and_replays_bit_for_bi
     wrists = [rec.state(t).wrist_pos_rad for t in (0, 100, 199)]
     assert all(w is not None and len(w) == 6 for w in wrists), wrists
     assert any(abs(a - b) > 1e-3 for a, b in zip(wrists[0], wrists[2])), wrists
+
+
+def test_serve_tunes_only_its_loop_thread_and_says_what_it_got(tmp_path):
+    """`serve --rt-priority 1 --loop-cpu 0`: the session runs and records either way; the
+    banner says whether the OS granted real-time priority (root here, refused elsewhere)."""
+    from test_e2e_serve import free_port
+
+    rec_dir = tmp_path / "rec"
+    out = run("--listen", f"tcp/127.0.0.1:{free_port()}", "--prefix", f"rt{os.getpid()}",
+              "serve", "--no-viewer", "--fast", "--duration-secs", "1", "--rt-priority", "1", "--loop-cpu", "0",
+              "--recordings-dir", str(rec_dir))
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "control loop pinned to CPU 0" in out.stdout, out.stdout
+    granted = "control loop at real-time priority SCHED_FIFO 1" in out.stdout
+    refused = "real-time priority refused" in out.stdout
+    assert granted != refused, out.stdout
+    assert "50 ticks" in out.stdout and len(list(rec_dir.glob("*.exrec"))) == 1, out.stdout
+    bad = run("serve", "--no-viewer", "--fast", "--duration-secs", "1", "--rt-priority", "100")
+    assert bad.returncode != 0 and "--rt-priority" in bad.stderr, bad.stderr
+
+
+def test_seek_benchmark_checks_every_state_and_uses_checkpoints():
+    """`exbody replay <sample> --bench-seeks 6`: both modes seek to the same ticks, every shown
+    state is checked against the recording, and only the checkpoint mode restores."""
+    out = run("replay", str(REPO / "recordings" / "samples" / "demo.exrec"), "--bench-seeks", "6")
+    assert out.returncode == 0, out.stdout + out.stderr[-3000:]
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in out.stdout.splitlines() if line.startswith("| ") and not line.startswith("| mode")}
+    assert set(rows) == {"replay from the start", "checkpoints"}, out.stdout
+    # columns: first pass, RSS, mean, p50, max, checkpoints, restores, rebuilds
+    assert rows["checkpoints"][5:] == ["3", rows["checkpoints"][6], "0"] and int(rows["checkpoints"][6]) > 0, rows
+    assert rows["replay from the start"][5] == "0" and rows["replay from the start"][6] == "0", rows
+    assert "Mean seek with checkpoints / without" in out.stdout, out.stdout
