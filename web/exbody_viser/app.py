@@ -165,10 +165,15 @@ class ClientPanel:
             self._pending_policy = (name, time.monotonic())
         self._send(event, M.ControlCommand.select_policy("" if name == AUTO_POLICY else name))
 
-    def _on_seek_button(self, event) -> None:
+    def _typed_tick(self) -> int | None:
         try:
-            tick = max(0, int(round(float(self.seek_to.value))))
+            return max(0, int(round(float(self.seek_to.value))))
         except (TypeError, ValueError):
+            return None
+
+    def _on_seek_button(self, event) -> None:
+        tick = self._typed_tick()
+        if tick is None:
             return
         with self._lock:
             self._slider_target = (tick, time.monotonic(), True)
@@ -178,11 +183,8 @@ class ClientPanel:
         # A typed tick is sought like a slider drag (newest wins, at most every SEEK_PERIOD_S).
         # The browser sends the box's value throttled, so a Seek click can overtake the last
         # keystrokes; the typed value still arrives here and wins.
-        if event.client is None:
-            return
-        try:
-            tick = max(0, int(round(float(self.seek_to.value))))
-        except (TypeError, ValueError):
+        tick = self._typed_tick()
+        if event.client is None or tick is None:
             return
         with self._lock:
             self._slider_target = (tick, time.monotonic(), False)

@@ -351,20 +351,10 @@ pub struct LoopSummary {
 pub struct RtLoop {
     twin: Twin,
     controllers: Vec<Box<dyn Controller>>,
-    active_controller: usize,
-    active_source: Arc<str>,
-    controller_name: Arc<str>,
     inputs: Box<dyn InputSource>,
     sinks: Vec<SinkQueue>,
     control_hz: f64,
-    tick: u64,
-    paused: bool,
-    last_reference: Option<Arc<MotionFrame>>,
-    falls: u64,
-    fallen_ticks: u32,
-    late_ticks: u64,
-    shutdown_requested: bool,
-    clip_from: Option<u64>,
+    book: Bookkeeping,
     muted: bool,
 }
 
@@ -378,7 +368,7 @@ pub struct LoopCheckpoint {
     book: Bookkeeping,
 }
 
-/// The loop's own state in a checkpoint.
+/// The loop's own state (what it steps from, besides the twin, controllers and inputs).
 #[derive(Clone)]
 struct Bookkeeping {
     active_controller: usize,
@@ -419,20 +409,7 @@ impl RtLoop {
     /// The loop's state now; `None` when a controller or the inputs cannot be copied (live
     /// inputs, a third-party controller without [`Controller::boxed_clone`]).
     pub fn checkpoint(&self) -> Option<LoopCheckpoint> {
-        let book = Bookkeeping {
-            active_controller: self.active_controller,
-            active_source: Arc::clone(&self.active_source),
-            controller_name: Arc::clone(&self.controller_name),
-            tick: self.tick,
-            paused: self.paused,
-            last_reference: self.last_reference.clone(),
-            falls: self.falls,
-            fallen_ticks: self.fallen_ticks,
-            late_ticks: self.late_ticks,
-            shutdown_requested: self.shutdown_requested,
-            clip_from: self.clip_from,
-        };
-        copy_parts(&self.twin, &self.controllers, self.inputs.as_ref(), book)
+        copy_parts(&self.twin, &self.controllers, self.inputs.as_ref(), self.book.clone())
     }
 
     /// Puts the loop back to `cp` (which stays usable for later restores); the sinks and the
@@ -441,12 +418,7 @@ impl RtLoop {
         let Some(c) = copy_parts(&cp.twin, &cp.controllers, cp.inputs.as_ref(), cp.book.clone()) else {
             return false;
         };
-        let b = c.book;
-        (self.twin, self.controllers, self.inputs) = (c.twin, c.controllers, c.inputs);
-        (self.active_controller, self.active_source, self.controller_name) = (b.active_controller, b.active_source, b.controller_name);
-        (self.tick, self.paused, self.last_reference) = (b.tick, b.paused, b.last_reference);
-        (self.falls, self.fallen_ticks, self.late_ticks) = (b.falls, b.fallen_ticks, b.late_ticks);
-        (self.shutdown_requested, self.clip_from) = (b.shutdown_requested, b.clip_from);
+        (self.twin, self.controllers, self.inputs, self.book) = (c.twin, c.controllers, c.inputs, c.book);
         true
     }
 
@@ -460,15 +432,10 @@ impl RtLoop {
         anyhow::ensure!(!controllers.is_empty(), "the loop needs at least one controller");
         let control_hz = twin.config().control_hz();
         let controller_name: Arc<str> = controllers[0].name().into();
-        let mut lp = Self {
-            twin,
-            controllers,
+        let book = Bookkeeping {
             active_controller: 0,
             active_source: source.into(),
             controller_name,
-            inputs,
-            sinks,
-            control_hz,
             tick: 0,
             paused: false,
             last_reference: None,
@@ -477,8 +444,8 @@ impl RtLoop {
             late_ticks: 0,
             shutdown_requested: false,
             clip_from: None,
-            muted: false,
         };
+        let mut lp = Self { twin, controllers, inputs, sinks, control_hz, book, muted: false };
         let gains = lp.controllers[0].gains();
         lp.twin.set_gains(gains);
         Ok(lp)
@@ -493,7 +460,7 @@ impl RtLoop {
     }
 
     pub fn active_source(&self) -> &str {
-        &self.active_source
+        &self.book.active_source
     }
 
     pub fn twin(&self) -> &Twin {
@@ -502,12 +469,12 @@ impl RtLoop {
 
     /// The next tick to step (the number of ticks stepped so far).
     pub fn tick(&self) -> u64 {
-        self.tick
+        self.book.tick
     }
 
     /// The inputs have no tick `tick()` (a replay at its end).
     pub fn finished(&self) -> bool {
-        self.inputs.finished(self.tick)
+        self.inputs.finished(self.book.tick)
     }
 
     /// A muted loop steps without handing its records to the sinks (a replay fast-forwarding
@@ -525,41 +492,41 @@ impl RtLoop {
 
     /// The clip being recorded: since which tick (live sessions).
     pub fn clip_from_tick(&self) -> Option<u64> {
-        self.clip_from
+        self.book.clip_from
     }
 
     /// Runs until `stop` is set, a `Shutdown` control arrives, or `max_ticks` ticks ran.
     pub fn run(&mut self, clock: &mut dyn Clock, stop: &AtomicBool, max_ticks: Option<u64>) -> LoopSummary {
         let period = 1.0 / self.control_hz;
-        let start_tick = self.tick;
-        while !stop.load(Ordering::Relaxed) && !self.shutdown_requested {
-            if max_ticks.is_some_and(|m| self.tick - start_tick >= m) || self.inputs.finished(self.tick) {
+        let start_tick = self.book.tick;
+        while !stop.load(Ordering::Relaxed) && !self.book.shutdown_requested {
+            if max_ticks.is_some_and(|m| self.book.tick - start_tick >= m) || self.inputs.finished(self.book.tick) {
                 break;
             }
-            let deadline = (self.tick - start_tick) as f64 * period;
+            let deadline = (self.book.tick - start_tick) as f64 * period;
             if clock.now_secs() > deadline + period {
-                self.late_ticks += 1;
+                self.book.late_ticks += 1;
             }
             clock.wait_until(deadline);
             self.step_once();
         }
         LoopSummary {
-            ticks: self.tick,
-            sim_time_secs: self.tick as f64 * period,
-            falls: self.falls,
+            ticks: self.book.tick,
+            sim_time_secs: self.book.tick as f64 * period,
+            falls: self.book.falls,
             rejected_msgs: self.inputs.rejected(),
-            late_ticks: self.late_ticks,
+            late_ticks: self.book.late_ticks,
         }
     }
 
     fn apply_control(&mut self, c: &Control) -> bool {
         match &c.command {
-            ControlCommand::Pause => self.paused = true,
-            ControlCommand::Resume => self.paused = false,
+            ControlCommand::Pause => self.book.paused = true,
+            ControlCommand::Resume => self.book.paused = false,
             ControlCommand::Reset => self.reset_twin(),
             ControlCommand::SelectSource { name } => {
-                self.active_source = name.as_str().into();
-                self.last_reference = None;
+                self.book.active_source = name.as_str().into();
+                self.book.last_reference = None;
             }
             ControlCommand::SelectPolicy { name } => {
                 let idx = if name.is_empty() { Some(0) } else { self.controllers.iter().position(|k| k.name() == name) };
@@ -571,16 +538,16 @@ impl RtLoop {
                     }
                 }
             }
-            ControlCommand::Shutdown => self.shutdown_requested = true,
+            ControlCommand::Shutdown => self.book.shutdown_requested = true,
             ControlCommand::StartRecording => {
-                if let Some(from) = self.clip_from {
+                if let Some(from) = self.book.clip_from {
                     tracing::warn!(sender = c.sender, "start_recording: a clip is already recording since tick {from}");
                     return false;
                 }
-                self.clip_from = Some(self.tick);
+                self.book.clip_from = Some(self.book.tick);
             }
             ControlCommand::StopRecording => {
-                if self.clip_from.take().is_none() {
+                if self.book.clip_from.take().is_none() {
                     tracing::warn!(sender = c.sender, "stop_recording: no clip is recording");
                     return false;
                 }
@@ -605,9 +572,9 @@ impl RtLoop {
     }
 
     fn activate_controller(&mut self, i: usize) {
-        self.active_controller = i;
+        self.book.active_controller = i;
         self.controllers[i].reset();
-        self.controller_name = self.controllers[i].name().into();
+        self.book.controller_name = self.controllers[i].name().into();
         let gains = self.controllers[i].gains();
         self.twin.set_gains(gains);
     }
@@ -617,7 +584,7 @@ impl RtLoop {
             // The twin was built from the same model and config before; a failure here is a bug.
             tracing::error!("twin reset failed, keeping the current state: {e}");
         }
-        let i = self.active_controller;
+        let i = self.book.active_controller;
         self.activate_controller(i);
     }
 
@@ -625,50 +592,50 @@ impl RtLoop {
     /// the sinks unless muted).
     pub fn step_once(&mut self) -> Arc<TickRecord> {
         let t0 = Instant::now();
-        let controls = self.inputs.controls(self.tick);
-        let mut info_changed = self.tick == 0;
+        let controls = self.inputs.controls(self.book.tick);
+        let mut info_changed = self.book.tick == 0;
         for c in &controls {
             info_changed |= self.apply_control(c);
         }
-        let sim_time = self.tick as f64 / self.control_hz;
+        let sim_time = self.book.tick as f64 / self.control_hz;
 
         // The reference: the active source's latest frame, held when it goes silent.
-        let (frame, stale) = self.inputs.reference(self.tick, sim_time, &self.active_source);
-        let previous = self.last_reference.clone();
+        let (frame, stale) = self.inputs.reference(self.book.tick, sim_time, &self.book.active_source);
+        let previous = self.book.last_reference.clone();
         if frame.is_some() {
-            self.last_reference = frame;
+            self.book.last_reference = frame;
         }
-        let reference_changed = match (&previous, &self.last_reference) {
+        let reference_changed = match (&previous, &self.book.last_reference) {
             (Some(a), Some(b)) => !Arc::ptr_eq(a, b),
             (None, None) => false,
             _ => true,
         };
 
         let sensors_before = self.twin.sensors();
-        let velocity_cmd = self.inputs.velocity_cmd(self.tick);
-        let input = ControlInput { sensors: &sensors_before, reference: self.last_reference.as_deref(), velocity_cmd };
-        let mut targets = self.controllers[self.active_controller].act(&input);
+        let velocity_cmd = self.inputs.velocity_cmd(self.book.tick);
+        let input = ControlInput { sensors: &sensors_before, reference: self.book.last_reference.as_deref(), velocity_cmd };
+        let mut targets = self.controllers[self.book.active_controller].act(&input);
         // A failing policy hands over to the standing controller, in this very tick.
-        let fallback = if self.controllers[self.active_controller].needs_fallback() {
-            self.controllers.iter().position(|c| c.name() == FALLBACK_CONTROLLER).filter(|i| *i != self.active_controller)
+        let fallback = if self.controllers[self.book.active_controller].needs_fallback() {
+            self.controllers.iter().position(|c| c.name() == FALLBACK_CONTROLLER).filter(|i| *i != self.book.active_controller)
         } else {
             None
         };
         if let Some(i) = fallback {
             tracing::error!(
-                tick = self.tick,
-                failed = self.controllers[self.active_controller].name(),
+                tick = self.book.tick,
+                failed = self.controllers[self.book.active_controller].name(),
                 "controller failed: falling back to {FALLBACK_CONTROLLER}"
             );
             self.activate_controller(i);
             info_changed = true;
-            let input = ControlInput { sensors: &sensors_before, reference: self.last_reference.as_deref(), velocity_cmd };
+            let input = ControlInput { sensors: &sensors_before, reference: self.book.last_reference.as_deref(), velocity_cmd };
             targets = self.controllers[i].act(&input);
         }
-        if !self.paused {
+        if !self.book.paused {
             // Wrists the twin simulates follow the active controller (or hold their default).
             if self.twin.has_wrists() {
-                let wrists = self.controllers[self.active_controller].wrist_command();
+                let wrists = self.controllers[self.book.active_controller].wrist_command();
                 self.twin.set_wrist_command(wrists.as_ref());
             }
             self.twin.step(&targets);
@@ -677,43 +644,43 @@ impl RtLoop {
 
         // A fall: count it, and after a second on the ground put the twin back up.
         if sensors.fallen {
-            if self.fallen_ticks == 0 {
-                self.falls += 1;
-                tracing::warn!(tick = self.tick, "the twin fell");
+            if self.book.fallen_ticks == 0 {
+                self.book.falls += 1;
+                tracing::warn!(tick = self.book.tick, "the twin fell");
             }
-            self.fallen_ticks += 1;
-            if f64::from(self.fallen_ticks) >= self.control_hz {
+            self.book.fallen_ticks += 1;
+            if f64::from(self.book.fallen_ticks) >= self.control_hz {
                 self.reset_twin();
-                self.fallen_ticks = 0;
+                self.book.fallen_ticks = 0;
             }
         } else {
-            self.fallen_ticks = 0;
+            self.book.fallen_ticks = 0;
         }
 
         let record = Arc::new(TickRecord {
-            tick: self.tick,
+            tick: self.book.tick,
             sim_time_secs: sim_time,
             sensors,
             targets_rad: targets,
-            reference: self.last_reference.clone(),
+            reference: self.book.last_reference.clone(),
             reference_changed,
             reference_stale: stale,
             velocity_cmd,
-            source: Arc::clone(&self.active_source),
-            controller: Arc::clone(&self.controller_name),
-            paused: self.paused,
+            source: Arc::clone(&self.book.active_source),
+            controller: Arc::clone(&self.book.controller_name),
+            paused: self.book.paused,
             rejected_msgs: self.inputs.rejected(),
             compute_us: t0.elapsed().as_secs_f64() * 1e6,
             controls,
             info_changed,
-            clip_from_tick: self.clip_from,
+            clip_from_tick: self.book.clip_from,
         });
         if !self.muted {
             for s in &self.sinks {
                 s.push(&record);
             }
         }
-        self.tick += 1;
+        self.book.tick += 1;
         record
     }
 }
