@@ -405,6 +405,7 @@ class ReplayStatus:
         ("total_ticks", ("u64",)),
         ("speed", ("f64",)),
         ("paused", ("bool",)),
+        ("seeking_to", ("opt_u64",)),
     )
 
     tick: int
@@ -412,6 +413,8 @@ class ReplayStatus:
     total_ticks: int
     speed: float
     paused: bool
+    #: A seek is being stepped to this tick; ``tick`` is still the state shown before it.
+    seeking_to: int | None = None
 
 
 @dataclass(kw_only=True)
@@ -1087,7 +1090,7 @@ def sample_session_info() -> SessionInfo:
         viewer_url=None,
         clip_from_tick=200,
         clips=["recordings/20261212-154600-abcd-clip1.exrec"],
-        replay=ReplayStatus(tick=450, first_tick=100, total_ticks=600, speed=0.5, paused=True),
+        replay=ReplayStatus(tick=450, first_tick=100, total_ticks=600, speed=0.5, paused=True, seeking_to=520),
     )
 
 

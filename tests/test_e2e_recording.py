@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 from pathlib import Path
 
 import pytest
@@ -265,3 +266,69 @@ def test_seek_benchmark_checks_every_state_and_uses_checkpoints():
     assert rows["checkpoints"][5:] == ["3", rows["checkpoints"][6], "0"] and int(rows["checkpoints"][6]) > 0, rows
     assert rows["replay from the start"][5] == "0" and rows["replay from the start"][6] == "0", rows
     assert "Mean seek with checkpoints / without" in out.stdout, out.stdout
+
+
+def test_a_long_seek_keeps_viewers_connected_and_says_where_it_is(tmp_path):
+    """A 100 s session replayed with --publish, paused at tick 0; a seek to its last tick steps
+    the whole first pass unseen (seconds). Meanwhile the replay keeps sending the states it
+    reached (in order, never a gap a viewer would take for a lost server) and SessionInfo says
+    `seeking_to`; at the end the state shown is the recorded last state, bit for bit."""
+    import exrec
+    from test_e2e_serve import free_port
+
+    rec_dir = tmp_path / "rec"
+    out = run("--listen", f"tcp/127.0.0.1:{free_port()}", "--prefix", f"long{os.getpid()}",
+              "serve", "--no-viewer", "--fast", "--duration-secs", "100", "--recordings-dir", str(rec_dir))
+    assert out.returncode == 0, out.stderr[-3000:]
+    path = next(rec_dir.glob("*.exrec"))
+    recorded = exrec.read(path)
+    last = len(recorded.ticks) - 1
+    port, prefix = free_port(), f"seek{os.getpid()}"
+    keys = M.Keys(prefix)
+    proc = subprocess.Popen(
+        [str(exbody_bin()), "replay", str(path), "--publish", "--paused", "--hold",
+         "--listen", f"tcp/127.0.0.1:{port}", "--prefix", prefix],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+    )
+    try:
+        s = zenoh_session(port)
+        states: list[tuple[float, object]] = []
+        infos: list = []
+        subs = [
+            s.declare_subscriber(keys.twin_state(), lambda smp: states.append(
+                (time.monotonic(), M.decode(bytes(smp.payload.to_bytes()), M.TwinState)))),
+            s.declare_subscriber(keys.session_info(), lambda smp: infos.append(
+                M.decode(bytes(smp.payload.to_bytes()), M.SessionInfo))),
+        ]
+        t0 = time.monotonic()
+        while not states:
+            assert time.monotonic() - t0 < 30 and proc.poll() is None, "the replay's first state"
+            time.sleep(0.05)
+        states.clear()
+        sent = time.monotonic()
+        control(s, SimpleNamespace(keys=keys), 1, M.ControlCommand.seek(last))
+        while not any(st.tick == last for _, st in states):
+            assert time.monotonic() - sent < 120 and proc.poll() is None, f"the seek to {last}; got {len(states)} states"
+            time.sleep(0.05)
+        took = time.monotonic() - sent
+        arrivals = [t for t, _ in states]
+        gaps = [b - a for a, b in zip([sent] + arrivals, arrivals)]
+        ticks = [st.tick for _, st in states]
+        seeking = [i.replay.seeking_to for i in infos if i.replay is not None and i.replay.seeking_to is not None]
+        for sub in subs:
+            sub.undeclare()
+        s.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    assert took > 1.5, f"the first pass to tick {last} took only {took:.1f} s: not a long seek"
+    assert max(gaps) < 1.0, f"a {max(gaps):.2f} s gap without a state during a {took:.1f} s seek"
+    previews = [t for t in ticks if t != 0]  # tick 0: the paused replay's refresh before the seek began
+    assert previews == sorted(previews) and previews[-1] == last, ticks
+    assert len(set(previews)) >= 5, ticks
+    assert seeking and set(seeking) == {last}, seeking
+    final = next(st for _, st in states if st.tick == last)
+    assert M.encode(final) == M.encode(recorded.state(last))

@@ -149,10 +149,14 @@ def test_hud_shows_clip_recording_live_and_the_position_in_a_replay():
     assert rows["rec"].value == "REC since tick 150 (3.0 s); last clip s-clip1.exrec" and rows["rec"].level == "bad"
     done = M.replace(rec, clip_from_tick=None)
     assert {r.key: r.value for r in hudmod.rows(_snap(st, done))}["rec"] == "off; last clip s-clip1.exrec (1 written)"
-    replay = M.sample_session_info()  # replay: tick 450 of 100..599 at 0.5x, paused
-    rows = {r.key: r for r in hudmod.rows(_snap(st, replay))}
+    seeking = M.sample_session_info()  # replay: tick 450 of 100..599 at 0.5x, paused, seeking to 520
+    rows = {r.key: r for r in hudmod.rows(_snap(st, seeking))}
     assert "rec" not in rows
     # The position is the newest state's tick (1234 in the sample state), not the 1 Hz info's.
+    assert rows["replay"].value == "tick 1234 of 100-599, seeking to tick 520 (10.40 s)..."
+    assert rows["replay"].level == "warn"
+    replay = M.replace(seeking, replay=M.replace(seeking.replay, seeking_to=None))
+    rows = {r.key: r for r in hudmod.rows(_snap(st, replay))}
     assert rows["replay"].value == "tick 1234 of 100-599 (24.68 s / 11.98 s), 0.5x, paused"
 
 

@@ -53,6 +53,9 @@ def replay_status(snap: Snapshot) -> tuple[str, str]:
     tick = snap.state.tick if snap.state is not None else r.tick
     last = max(r.total_ticks - 1, 0)
     mode = "paused" if r.paused else "playing"
+    if r.seeking_to is not None:
+        return (f"tick {tick} of {r.first_tick}-{last}, seeking to tick {r.seeking_to} "
+                f"({r.seeking_to / hz:.2f} s)..."), "warn"
     return (f"tick {tick} of {r.first_tick}-{last} ({tick / hz:.2f} s / {last / hz:.2f} s), "
             f"{r.speed:g}x, {mode}"), "warn" if r.paused else "ok"
 

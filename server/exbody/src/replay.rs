@@ -207,6 +207,9 @@ pub const CHECKPOINT_EVERY: u64 = 250;
 /// recording costs a bounded amount of memory.
 pub const MAX_CHECKPOINTS: usize = 64;
 
+/// How often a long seek shows where it got to.
+pub const SEEK_BEAT: Duration = Duration::from_millis(200);
+
 /// Steps a replay loop, compares every state it steps with the recorded one, and seeks. On its
 /// first pass it keeps a [`LoopCheckpoint`] every [`CHECKPOINT_EVERY`] ticks; a seek (back, or
 /// far forward) restores the last checkpoint at or before the target and steps unseen (muted)
@@ -221,6 +224,7 @@ pub struct Scrubber<'r> {
     checkpoints: Option<Vec<LoopCheckpoint>>,
     checkpoint_every: u64,
     restores: u32,
+    seek_beat: Duration,
     /// Each tick's state the first time it was stepped, in order.
     replayed: Vec<TwinState>,
     first_divergence: Option<(u64, String)>,
@@ -238,6 +242,7 @@ impl<'r> Scrubber<'r> {
             checkpoints: Some(Vec::new()),
             checkpoint_every: CHECKPOINT_EVERY,
             restores: 0,
+            seek_beat: SEEK_BEAT,
             replayed: Vec::new(),
             first_divergence: None,
             last: None,
@@ -351,6 +356,22 @@ impl<'r> Scrubber<'r> {
     /// Shows the state at `target` (clamped to [`Self::first_tick`], last tick]); the ticks
     /// before it are stepped unseen.
     pub fn seek(&mut self, target: u64) -> Result<u64> {
+        self.seek_inner(target, None)
+    }
+
+    /// How often a long seek shows where it got to (default [`SEEK_BEAT`]).
+    pub fn set_seek_beat(&mut self, beat: Duration) {
+        self.seek_beat = beat;
+    }
+
+    /// [`Self::seek`], for viewers: while the unseen stepping lasts, every [`SEEK_BEAT`] the
+    /// state reached so far goes to the sinks (a fast-forward preview; viewers stay connected)
+    /// and `progress` hears its tick.
+    pub fn seek_with(&mut self, target: u64, progress: &mut dyn FnMut(u64)) -> Result<u64> {
+        self.seek_inner(target, Some(progress))
+    }
+
+    fn seek_inner(&mut self, target: u64, mut progress: Option<&mut dyn FnMut(u64)>) -> Result<u64> {
         let target = target.clamp(self.first_tick(), self.total_ticks().saturating_sub(1));
         if self.shown_tick() == Some(target) {
             if let Some(r) = &self.last {
@@ -375,7 +396,16 @@ impl<'r> Scrubber<'r> {
             }
             _ => {}
         }
-        while self.rt.tick() < target && self.step(false) {}
+        let mut beat = Instant::now();
+        while self.rt.tick() < target && self.step(false) {
+            if let (Some(progress), Some(r)) = (progress.as_mut(), &self.last) {
+                if beat.elapsed() >= self.seek_beat {
+                    progress(r.tick); // first: the publisher sends the status with the record
+                    self.rt.push_to_sinks(r);
+                    beat = Instant::now();
+                }
+            }
+        }
         self.step(true);
         Ok(target)
     }
@@ -510,14 +540,13 @@ fn run_replay(
 
 /// The replay's state for `SessionInfo.replay`, and a nudge for the publisher.
 fn set_status(dynamic: &SharedInfo, sc: &Scrubber<'_>, speed: f64, paused: bool, changed: bool) {
+    let tick = sc.shown_tick().unwrap_or(sc.first_tick());
+    write_status(dynamic, ReplayStatus { tick, first_tick: sc.first_tick(), total_ticks: sc.total_ticks(), speed, paused, seeking_to: None }, changed);
+}
+
+fn write_status(dynamic: &SharedInfo, status: ReplayStatus, changed: bool) {
     let mut d = bus::lock_info(dynamic);
-    d.replay = Some(ReplayStatus {
-        tick: sc.shown_tick().unwrap_or(sc.first_tick()),
-        first_tick: sc.first_tick(),
-        total_ticks: sc.total_ticks(),
-        speed,
-        paused,
-    });
+    d.replay = Some(status);
     d.changed |= changed;
 }
 
@@ -561,7 +590,11 @@ fn play_real_time(
                 }
                 ControlCommand::SetSpeed { factor } => speed = factor,
                 ControlCommand::Seek { tick } => {
-                    let shown = sc.seek(tick)?;
+                    let (first_tick, total_ticks) = (sc.first_tick(), sc.total_ticks());
+                    let seeking_to = Some(tick.clamp(first_tick, total_ticks.saturating_sub(1)));
+                    let shown = sc.seek_with(tick, &mut |at| {
+                        write_status(dynamic, ReplayStatus { tick: at, first_tick, total_ticks, speed, paused, seeking_to }, true);
+                    })?;
                     tracing::info!(sender = c.sender, requested = tick, shown, "seek");
                 }
                 ControlCommand::Shutdown => break,

@@ -647,6 +647,30 @@ fn seeks_restore_checkpoints_or_replay_from_the_start() {
     assert_eq!((opaque.restores(), opaque.rebuilds()), (0, 3), "back to 30, 251 and 0 replay from the start");
 }
 
+/// A long seek (here: back without checkpoints, 598 ticks replayed from the start) shows where
+/// it got to every beat: the states reached so far go to the sinks in order, the progress
+/// callback hears their ticks, and the target's state comes last.
+#[test]
+fn a_long_seek_shows_its_progress() {
+    let rec = exbody::recording::read_recording(&repo_root().join("recordings/samples/demo.exrec")).expect("sample");
+    let setup = exbody::replay::ReplaySetup::new(&rec, None, None).expect("setup");
+    let sink = SinkQueue::new("shown", 1000);
+    let rx = sink.receiver();
+    let mut sc = setup.scrubber(&rec, None, vec![sink]).expect("scrubber");
+    sc.disable_checkpoints();
+    sc.set_seek_beat(Duration::from_millis(10));
+    sc.seek(599).expect("seek to the end");
+    let _ = rx.try_iter().count();
+    let mut heard = Vec::new();
+    assert_eq!(sc.seek_with(598, &mut |t| heard.push(t)).expect("seek back"), 598);
+    let shown: Vec<u64> = rx.try_iter().map(|r| r.tick).collect();
+    assert!(heard.len() >= 3, "a 598-tick seek at a 10 ms beat: {heard:?}");
+    assert!(heard.windows(2).all(|w| w[0] < w[1]) && heard.iter().all(|&t| t < 598), "{heard:?}");
+    assert_eq!(shown[..shown.len() - 1], heard[..], "each preview went to the sinks");
+    assert_eq!(shown.last(), Some(&598));
+    assert_eq!(sc.rebuilds(), 1);
+}
+
 /// Seeks on the committed sample: forward steps unseen, backward restores a checkpoint, and
 /// the state shown is the recorded one at the requested tick, bit for bit.
 #[test]

@@ -98,6 +98,10 @@ pub struct ReplayStatus {
     pub speed: f64,
     /// Playback paused (by a viewer, or held at the end).
     pub paused: bool,
+    /// A seek is being stepped to this tick (the replay steps unseen from a checkpoint or
+    /// the end of its first pass); `tick` is still the state shown before it.
+    #[serde(default)]
+    pub seeking_to: Option<u64>,
 }
 
 impl Message for SessionInfo {
