@@ -61,3 +61,16 @@ fn serde_json_list(items: &[String]) -> String {
     let quoted: Vec<String> = items.iter().map(|s| format!("{s:?}")).collect();
     format!("[{}]", quoted.join(","))
 }
+
+/// A progress bar on stderr for long headless work (`{what}`: the unit, e.g. "ticks"); hidden
+/// when stderr is not a terminal (tests, CI logs, pipes).
+pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new(len);
+    let template = format!("{{bar:40.cyan/blue}} {{pos}}/{{len}} {what}, {{elapsed}} elapsed, ETA {{eta}} {{msg}}");
+    pb.set_style(indicatif::ProgressStyle::with_template(&template).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    pb
+}

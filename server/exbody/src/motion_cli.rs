@@ -461,16 +461,7 @@ fn retarget(a: &RetargetArgs) -> Result<()> {
     std::fs::create_dir_all(&cache_dir).with_context(|| format!("creating {}", cache_dir.display()))?;
 
     let tty = std::io::stderr().is_terminal();
-    let bar = if tty {
-        let pb = indicatif::ProgressBar::new(a.files.len() as u64);
-        pb.set_style(
-            indicatif::ProgressStyle::with_template("{bar:40.cyan/blue} {pos}/{len} clips, {elapsed} elapsed, ETA {eta} {msg}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        Some(pb)
-    } else {
-        None
-    };
+    let bar = tty.then(|| crate::cli::progress_bar(a.files.len() as u64, "clips"));
     let say = |line: String| match &bar {
         Some(pb) => pb.println(line),
         None => println!("{line}"),

@@ -509,7 +509,12 @@ fn run_replay(
     let first_tick = sc.first_tick();
     while sc.rt.tick() < first_tick && sc.step(false) {}
     if fast {
-        while !stop.load(Ordering::Relaxed) && sc.step(true) {}
+        let bar = crate::cli::progress_bar(sc.total_ticks(), "ticks");
+        bar.set_position(sc.rt.tick());
+        while !stop.load(Ordering::Relaxed) && sc.step(true) {
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
     } else {
         let start_paused = start_paused && control_rx.is_some();
         play_real_time(&mut sc, control_rx.as_ref(), &dynamic, &stop, rec.header.control_hz, hold, start_paused)?;
@@ -696,11 +701,17 @@ pub fn bench_seeks(rec: &Recording, twin_config: Option<TwinConfig>, controller:
             sc.disable_checkpoints();
         }
         let t0 = Instant::now();
-        while sc.step(false) {}
+        let bar = crate::cli::progress_bar(total, "ticks (first pass)");
+        while sc.step(false) {
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
         let first_pass = t0.elapsed().as_secs_f64();
         let rss = rss_mib();
         let mut ms = Vec::with_capacity(n);
+        let bar = crate::cli::progress_bar(n as u64, "seeks");
         for (i, &t) in targets.iter().enumerate() {
+            bar.inc(1);
             let t0 = Instant::now();
             let shown = sc.seek(t)?;
             ms.push(t0.elapsed().as_secs_f64() * 1e3);
@@ -709,6 +720,7 @@ pub fn bench_seeks(rec: &Recording, twin_config: Option<TwinConfig>, controller:
                 bail!("{mode}: seek {i} to tick {t} shows a state that differs from the recording: {d}");
             }
         }
+        bar.finish_and_clear();
         let mut sorted = ms.clone();
         sorted.sort_by(f64::total_cmp);
         let mean = ms.iter().sum::<f64>() / n.max(1) as f64;
