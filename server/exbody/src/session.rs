@@ -215,6 +215,9 @@ pub fn unix_now_secs() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or_default()
 }
 
+/// Ticks between progress updates of a headless `serve --fast --duration-secs` run.
+const CHUNK_TICKS: u64 = 250;
+
 pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let (config_text, config) = load_twin_config_text(args.twin_config.as_deref())?;
     // A config changed on the command line is recorded as it was used.
@@ -322,7 +325,22 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     println!("  Ctrl-C to stop");
 
     let max_ticks = args.duration_secs.map(|s| (s * control_hz).round() as u64);
-    let summary = if args.fast {
+    let summary = if let (true, Some(total)) = (args.fast, max_ticks) {
+        // Headless, a known length: in chunks, with a progress bar on a terminal.
+        // A fresh simulated clock per chunk: each run() paces from its own start.
+        let bar = crate::cli::progress_bar(total, "ticks");
+        let mut summary = rt.run(&mut SimClock::default(), &stop, Some(0));
+        while summary.ticks < total && !stop.load(Ordering::Relaxed) {
+            let before = summary.ticks;
+            summary = rt.run(&mut SimClock::default(), &stop, Some(CHUNK_TICKS.min(total - before)));
+            bar.set_position(summary.ticks);
+            if summary.ticks == before {
+                break; // a shutdown control
+            }
+        }
+        bar.finish_and_clear();
+        summary
+    } else if args.fast {
         rt.run(&mut SimClock::default(), &stop, max_ticks)
     } else {
         rt.run(&mut RealClock::new(), &stop, max_ticks)
