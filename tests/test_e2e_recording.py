@@ -269,7 +269,7 @@ def test_seek_benchmark_checks_every_state_and_uses_checkpoints():
 
 
 def test_a_long_seek_keeps_viewers_connected_and_says_where_it_is(tmp_path):
-    """A 100 s session replayed with --publish, paused at tick 0; a seek to its last tick steps
+    """A 150 s session replayed with --publish, paused at tick 0; a seek to its last tick steps
     the whole first pass unseen (seconds). Meanwhile the replay keeps sending the states it
     reached (in order, never a gap a viewer would take for a lost server) and SessionInfo says
     `seeking_to`; at the end the state shown is the recorded last state, bit for bit."""
@@ -278,7 +278,7 @@ def test_a_long_seek_keeps_viewers_connected_and_says_where_it_is(tmp_path):
 
     rec_dir = tmp_path / "rec"
     out = run("--listen", f"tcp/127.0.0.1:{free_port()}", "--prefix", f"long{os.getpid()}",
-              "serve", "--no-viewer", "--fast", "--duration-secs", "100", "--recordings-dir", str(rec_dir))
+              "serve", "--no-viewer", "--fast", "--duration-secs", "150", "--recordings-dir", str(rec_dir))
     assert out.returncode == 0, out.stderr[-3000:]
     path = next(rec_dir.glob("*.exrec"))
     recorded = exrec.read(path)
