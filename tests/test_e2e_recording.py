@@ -224,6 +224,12 @@ def test_session_with_simulated_wrists_records_its_config_and_replays_bit_for_bi
     replay = run("replay", "--fast", str(recs[0]))
     assert replay.returncode == 0, replay.stdout + replay.stderr
     assert "bit-identical" in replay.stdout, replay.stdout
+    # Seeks restore checkpoints of this loop too (simulated wrists, a 29-DoF ONNX policy):
+    # every state shown after a seek is checked against the recording.
+    seeks = run("replay", str(recs[0]), "--bench-seeks", "4")
+    assert seeks.returncode == 0, seeks.stdout + seeks.stderr[-3000:]
+    row = next(line for line in seeks.stdout.splitlines() if line.startswith("| checkpoints |"))
+    assert int(row.split("|")[-3]) > 0, row  # restores
     inspect = run("recordings", "inspect", str(recs[0]))
     assert "holosoma_g1_29dof_loco_ppo" in inspect.stdout and "falls       : 0" in inspect.stdout, inspect.stdout
     # The states carry the simulated wrists (the viewers draw them): they move with the policy.
