@@ -338,3 +338,18 @@ def test_a_long_seek_keeps_viewers_connected_and_says_where_it_is(tmp_path):
     assert seeking and set(seeking) == {last}, seeking
     final = next(st for _, st in states if st.tick == last)
     assert M.encode(final) == M.encode(recorded.state(last))
+
+
+def test_branch_flags_are_checked_and_reported():
+    """`replay --from-tick N` needs `--controller`; a branch to the recorded controller itself
+    changes nothing (bit-identical), and the report has the rows after the branch; an unknown
+    controller is refused by name."""
+    sample = str(REPO / "recordings" / "samples" / "demo.exrec")
+    alone = run("replay", sample, "--fast", "--from-tick", "100")
+    assert alone.returncode != 0 and "--controller" in alone.stderr, alone.stderr
+    same = run("replay", sample, "--fast", "--controller", "reference_pd", "--from-tick", "100")
+    assert same.returncode == 0, same.stdout + same.stderr[-2000:]
+    assert "controller reference_pd from tick 100" in same.stdout and "bit-identical" in same.stdout, same.stdout
+    assert "| replayed, ticks ≥ 100 |" in same.stdout, same.stdout
+    bad = run("replay", sample, "--fast", "--controller", "nope", "--from-tick", "100")
+    assert bad.returncode != 0 and "unknown controller `nope`" in bad.stderr, bad.stderr

@@ -365,10 +365,20 @@ impl ReplayInputs {
         Self { first_tick: rec.ticks.first().map_or(0, |t| t.tick), ticks: Arc::new(rec.ticks.clone()), current: 0 }
     }
 
-    /// Removes recorded control requests matching `pred` (a counterfactual overrides them).
-    pub fn drop_commands(&mut self, pred: impl Fn(&exbody_schema::ControlCommand) -> bool) {
-        for t in Arc::make_mut(&mut self.ticks) {
+    /// Removes recorded control requests matching `pred` from tick `from_tick` on (a
+    /// counterfactual overrides them).
+    pub fn drop_commands(&mut self, from_tick: u64, pred: impl Fn(&exbody_schema::ControlCommand) -> bool) {
+        for t in Arc::make_mut(&mut self.ticks).iter_mut().filter(|t| t.tick >= from_tick) {
             t.controls.retain(|c| !pred(&c.command));
+        }
+    }
+
+    /// Adds a control request, applied before tick `tick` after the recorded ones (a
+    /// counterfactual branch); ignored past the recording's end.
+    pub fn add_control(&mut self, tick: u64, control: Control) {
+        let i = tick.checked_sub(self.first_tick).and_then(|i| usize::try_from(i).ok());
+        if let Some(t) = i.and_then(|i| Arc::make_mut(&mut self.ticks).get_mut(i)) {
+            t.controls.push(control);
         }
     }
 

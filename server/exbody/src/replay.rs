@@ -41,6 +41,10 @@ pub struct ReplayArgs {
     /// Counterfactual: run this controller instead of the recorded ones.
     #[arg(long)]
     pub controller: Option<String>,
+    /// Counterfactual branch: replay as recorded up to this tick, then switch to --controller
+    /// (the same twin state and inputs, another controller from there on).
+    #[arg(long, value_name = "TICK", requires = "controller")]
+    pub from_tick: Option<u64>,
     /// Counterfactual: use this twin config instead of the recorded one.
     #[arg(long)]
     pub twin_config: Option<PathBuf>,
@@ -74,6 +78,8 @@ pub struct ReplayOutcome {
     pub first_divergence: Option<(u64, String)>,
     pub recorded: RunStats,
     pub replayed: RunStats,
+    /// A branch (`--from-tick`): the tick, and the recorded and replayed statistics from it on.
+    pub after_branch: Option<(u64, RunStats, RunStats)>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -140,7 +146,12 @@ fn first_difference(a: &TwinState, b: &TwinState) -> Option<String> {
 
 /// Replays a recording headless and compares (the core of `exbody replay`, used by tests).
 pub fn replay_headless(rec: &Recording, twin_config: Option<TwinConfig>, controller: Option<&str>, urdf: Option<&Path>) -> Result<(ReplayOutcome, Vec<TwinState>)> {
-    run_replay(rec, twin_config, controller, urdf, None, None, true, false, false)
+    run_replay(rec, twin_config, controller, urdf, None, None, true, false, false, None)
+}
+
+/// [`replay_headless`] as a branch: as recorded up to `from_tick`, then `controller`.
+pub fn replay_branch_headless(rec: &Recording, controller: &str, from_tick: u64) -> Result<(ReplayOutcome, Vec<TwinState>)> {
+    run_replay(rec, None, Some(controller), None, None, None, true, false, false, Some(from_tick))
 }
 
 /// What every loop of one replay is built from: the recorded (or counterfactual) twin config,
@@ -151,6 +162,8 @@ pub struct ReplaySetup {
     pub mesh_dir: PathBuf,
     pub recorded_policies: Vec<PathBuf>,
     pub controller_names: Vec<String>,
+    /// With a counterfactual controller: the tick it takes over at (None: from the start).
+    pub switch_at: Option<u64>,
 }
 
 impl ReplaySetup {
@@ -176,7 +189,7 @@ impl ReplaySetup {
             }
         }
         let controller_names = ctrls.iter().map(|c| c.name().to_owned()).collect();
-        Ok(Self { config, model, mesh_dir, recorded_policies, controller_names })
+        Ok(Self { config, model, mesh_dir, recorded_policies, controller_names, switch_at: None })
     }
 
     /// A scrubber over `rec` whose shown records go to `sinks` (`controller`: counterfactual).
@@ -185,13 +198,19 @@ impl ReplaySetup {
             let twin = Twin::new(Arc::clone(&self.model), self.config.clone())?;
             let (ctrls, _) = controllers(&self.config, &self.model, &self.recorded_policies)?;
             let mut inputs = ReplayInputs::new(rec);
-            if controller.is_some() {
-                // The counterfactual controller replaces the recorded policy choices.
-                inputs.drop_commands(|c| matches!(c, ControlCommand::SelectPolicy { .. }));
+            let switch_at = self.switch_at.unwrap_or(0);
+            if let Some(name) = controller {
+                // The counterfactual controller replaces the recorded policy choices (from the
+                // branch tick on, where it is selected like a viewer would).
+                inputs.drop_commands(switch_at, |c| matches!(c, ControlCommand::SelectPolicy { .. }));
+                if switch_at > 0 {
+                    inputs.add_control(switch_at, Control { sender: "counterfactual".into(), seq: 0, command: ControlCommand::SelectPolicy { name: name.into() } });
+                }
             }
             let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks.clone())?;
-            // The counterfactual controller, else the one the session started with.
-            if let Some(name) = controller.or(rec.header.initial_controller.as_deref()) {
+            // The counterfactual controller (from the start), else the one the session started with.
+            let first = if switch_at == 0 { controller } else { None };
+            if let Some(name) = first.or(rec.header.initial_controller.as_deref()) {
                 rt.select_controller(name)?;
             }
             Ok(rt)
@@ -430,8 +449,15 @@ fn run_replay(
     fast: bool,
     hold: bool,
     start_paused: bool,
+    from_tick: Option<u64>,
 ) -> Result<(ReplayOutcome, Vec<TwinState>)> {
-    let setup = ReplaySetup::new(rec, twin_config, urdf)?;
+    let mut setup = ReplaySetup::new(rec, twin_config, urdf)?;
+    if let Some(name) = controller {
+        if !setup.controller_names.iter().any(|n| n == name) {
+            bail!("unknown controller `{name}` (this recording offers: {})", setup.controller_names.join(", "));
+        }
+    }
+    setup.switch_at = from_tick;
     let (model, mesh_dir) = (Arc::clone(&setup.model), setup.mesh_dir.clone());
     let controller_names = setup.controller_names.clone();
     let mut sinks = Vec::new();
@@ -539,7 +565,11 @@ fn run_replay(
     let recorded: Vec<TwinState> = rec.ticks.iter().map(|t| t.state.clone()).collect();
     let first_divergence = first_divergence
         .or_else(|| (recorded.len() != replayed.len()).then(|| (replayed.len() as u64, format!("{} ticks recorded, {} replayed", recorded.len(), replayed.len()))));
-    let outcome = ReplayOutcome { ticks: replayed.len(), first_divergence, recorded: stats(&recorded), replayed: stats(&replayed) };
+    let after_branch = from_tick.map(|n| {
+        let from = |v: &[TwinState]| stats(&v[(n as usize).min(v.len())..]);
+        (n, from(&recorded), from(&replayed))
+    });
+    let outcome = ReplayOutcome { ticks: replayed.len(), first_divergence, recorded: stats(&recorded), replayed: stats(&replayed), after_branch };
     Ok((outcome, replayed))
 }
 
@@ -657,7 +687,12 @@ fn report_markdown(rec: &Recording, outcome: &ReplayOutcome, what: &str) -> Stri
         }
     }
     let _ = writeln!(s, "\n| run | falls | MPJPE all (rad) | upper | lower | mean base height (m) |\n|---|---|---|---|---|---|");
-    for (name, st) in [("recorded", &outcome.recorded), ("replayed", &outcome.replayed)] {
+    let mut rows = vec![("recorded".to_owned(), &outcome.recorded), ("replayed".to_owned(), &outcome.replayed)];
+    if let Some((n, rec_after, rep_after)) = &outcome.after_branch {
+        rows.push((format!("recorded, ticks ≥ {n}"), rec_after));
+        rows.push((format!("replayed, ticks ≥ {n}"), rep_after));
+    }
+    for (name, st) in rows {
         let _ = writeln!(
             s,
             "| {name} | {} | {:.4} | {:.4} | {:.4} | {:.3} |",
@@ -757,14 +792,15 @@ pub fn replay(z: &ZenohArgs, args: &ReplayArgs) -> Result<()> {
     let what = match (&args.controller, &args.twin_config) {
         (None, None) => "same inputs, same controller, same twin".to_owned(),
         (c, t) => format!(
-            "counterfactual: controller {}, twin config {}",
+            "counterfactual: controller {}{}, twin config {}",
             c.as_deref().unwrap_or("as recorded"),
+            args.from_tick.map_or(String::new(), |n| format!(" from tick {n} (as recorded before)")),
             t.as_ref().map_or("as recorded".to_owned(), |p| p.display().to_string())
         ),
     };
     let viewer = args.viewer.then(|| ViewerOptions { web_port: args.web_port, grpc_port: args.grpc_port });
     let t0 = std::time::Instant::now();
-    let (outcome, _) = run_replay(&rec, config, args.controller.as_deref(), args.g1_urdf.as_deref(), viewer.as_ref(), args.publish.then_some(z), args.fast, args.hold, args.paused)?;
+    let (outcome, _) = run_replay(&rec, config, args.controller.as_deref(), args.g1_urdf.as_deref(), viewer.as_ref(), args.publish.then_some(z), args.fast, args.hold, args.paused, args.from_tick)?;
     let wall = t0.elapsed().as_secs_f64();
     let report = report_markdown(&rec, &outcome, &what);
     print!("{report}");

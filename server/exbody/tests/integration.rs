@@ -671,6 +671,33 @@ fn a_long_seek_shows_its_progress() {
     assert_eq!(sc.rebuilds(), 1);
 }
 
+/// A counterfactual branch: the sample as recorded up to tick 300, then the ExBody2 student
+/// from the same state. Every state before the branch is the recorded one, bit for bit; from
+/// tick 300 the student is in control and the states differ; the branch statistics cover
+/// ticks 300 on.
+#[test]
+fn a_branch_replays_as_recorded_then_switches_controller() {
+    let mut rec = exbody::recording::read_recording(&repo_root().join("recordings/samples/demo.exrec")).expect("sample");
+    let student = repo_root().join("policies/exbody2_student.toml");
+    rec.header.controllers.push(exbody::recording::ControllerInfo {
+        name: "exbody2_student".into(),
+        hash: "offered".into(),
+        manifest: Some(student.display().to_string()),
+    });
+    let (outcome, states) = exbody::replay::replay_branch_headless(&rec, "exbody2_student", 300).expect("branch");
+    assert_eq!(states.len(), rec.ticks.len());
+    for t in 0..300 {
+        assert_eq!(exbody_schema::encode(&states[t]), exbody_schema::encode(&rec.ticks[t].state), "tick {t} before the branch");
+    }
+    assert!(states[300..].iter().all(|s| s.controller == "exbody2_student"));
+    assert_eq!(outcome.first_divergence.as_ref().map(|d| d.0), Some(300), "{:?}", outcome.first_divergence);
+    let (n, rec_after, _) = outcome.after_branch.clone().expect("branch stats");
+    assert_eq!(n, 300);
+    assert!(rec_after.mpjpe_rad[0] > 0.0 && rec_after.mpjpe_rad[0] != outcome.recorded.mpjpe_rad[0]);
+    let err = exbody::replay::replay_branch_headless(&rec, "nope", 300).err().expect("unknown controller").to_string();
+    assert!(err.contains("unknown controller `nope`") && err.contains("exbody2_student"), "{err}");
+}
+
 /// Seeks on the committed sample: forward steps unseen, backward restores a checkpoint, and
 /// the state shown is the recorded one at the requested tick, bit for bit.
 #[test]
