@@ -262,14 +262,25 @@ def type_number(driver, label: str, value: int, timeout: float = 20.0) -> None:
     wait_until(put, timeout, f"`{value}` typed into `{label}`", period=0.5)
 
 
+_THUMB_XPATH = "//label[normalize-space()='{label}']/following::*[@role='slider'][1]"
+
+
+def _slider_thumb(driver, label: str):
+    """The thumb of the viser slider labelled ``label``; None while it is disabled."""
+    from selenium.webdriver.common.by import By
+
+    thumb = driver.find_element(By.XPATH, _THUMB_XPATH.format(label=label))
+    if thumb.get_attribute("aria-disabled") == "true" or thumb.get_attribute("data-disabled") is not None:
+        return None
+    return thumb
+
+
 def slider_key(driver, label: str, key: str, timeout: float = 20.0) -> None:
     """Presses ``key`` (a selenium ``Keys`` value) on the thumb of the viser slider labelled
     ``label``, as a keyboard user does (Home/End/arrows move it)."""
-    from selenium.webdriver.common.by import By
-
     def press():
-        thumb = driver.find_element(By.XPATH, f"//label[normalize-space()='{label}']/following::*[@role='slider'][1]")
-        if thumb.get_attribute("aria-disabled") == "true" or thumb.get_attribute("data-disabled") is not None:
+        thumb = _slider_thumb(driver, label)
+        if thumb is None:
             return False
         thumb.send_keys(key)
         return True
@@ -281,8 +292,7 @@ def slider_thumb_value(driver, label: str) -> int | None:
     """The value the thumb of the viser slider labelled ``label`` shows (``aria-valuenow``)."""
     from selenium.webdriver.common.by import By
 
-    thumb = driver.find_element(By.XPATH, f"//label[normalize-space()='{label}']/following::*[@role='slider'][1]")
-    v = thumb.get_attribute("aria-valuenow")
+    v = driver.find_element(By.XPATH, _THUMB_XPATH.format(label=label)).get_attribute("aria-valuenow")
     return int(float(v)) if v is not None else None
 
 
@@ -293,8 +303,8 @@ def slider_drag(driver, label: str, fraction: float, timeout: float = 20.0) -> N
     from selenium.webdriver.common.by import By
 
     def drag():
-        thumb = driver.find_element(By.XPATH, f"//label[normalize-space()='{label}']/following::*[@role='slider'][1]")
-        if thumb.get_attribute("aria-disabled") == "true" or thumb.get_attribute("data-disabled") is not None:
+        thumb = _slider_thumb(driver, label)
+        if thumb is None:
             return False
         root = thumb.find_element(By.XPATH, "ancestor::*[contains(@class,'mantine-Slider-root')][1]")
         track = root.find_element(By.XPATH, ".//*[contains(@class,'mantine-Slider-track')]")

@@ -162,8 +162,8 @@ pub struct ReplaySetup {
     pub mesh_dir: PathBuf,
     pub recorded_policies: Vec<PathBuf>,
     pub controller_names: Vec<String>,
-    /// With a counterfactual controller: the tick it takes over at (None: from the start).
-    pub switch_at: Option<u64>,
+    /// With a counterfactual controller: the tick it takes over at (0: from the start).
+    pub switch_at: u64,
 }
 
 impl ReplaySetup {
@@ -189,7 +189,7 @@ impl ReplaySetup {
             }
         }
         let controller_names = ctrls.iter().map(|c| c.name().to_owned()).collect();
-        Ok(Self { config, model, mesh_dir, recorded_policies, controller_names, switch_at: None })
+        Ok(Self { config, model, mesh_dir, recorded_policies, controller_names, switch_at: 0 })
     }
 
     /// A scrubber over `rec` whose shown records go to `sinks` (`controller`: counterfactual).
@@ -198,18 +198,17 @@ impl ReplaySetup {
             let twin = Twin::new(Arc::clone(&self.model), self.config.clone())?;
             let (ctrls, _) = controllers(&self.config, &self.model, &self.recorded_policies)?;
             let mut inputs = ReplayInputs::new(rec);
-            let switch_at = self.switch_at.unwrap_or(0);
             if let Some(name) = controller {
                 // The counterfactual controller replaces the recorded policy choices (from the
                 // branch tick on, where it is selected like a viewer would).
-                inputs.drop_commands(switch_at, |c| matches!(c, ControlCommand::SelectPolicy { .. }));
-                if switch_at > 0 {
-                    inputs.add_control(switch_at, Control { sender: "counterfactual".into(), seq: 0, command: ControlCommand::SelectPolicy { name: name.into() } });
+                inputs.drop_commands(self.switch_at, |c| matches!(c, ControlCommand::SelectPolicy { .. }));
+                if self.switch_at > 0 {
+                    inputs.add_control(self.switch_at, Control { sender: "counterfactual".into(), seq: 0, command: ControlCommand::SelectPolicy { name: name.into() } });
                 }
             }
             let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks.clone())?;
             // The counterfactual controller (from the start), else the one the session started with.
-            let first = if switch_at == 0 { controller } else { None };
+            let first = if self.switch_at == 0 { controller } else { None };
             if let Some(name) = first.or(rec.header.initial_controller.as_deref()) {
                 rt.select_controller(name)?;
             }
@@ -316,7 +315,7 @@ impl<'r> Scrubber<'r> {
     fn keep_checkpoint(&mut self) {
         let tick = self.rt.tick();
         let Some(cps) = &mut self.checkpoints else { return };
-        if tick != self.replayed.len() as u64 || tick % self.checkpoint_every != 0 || cps.last().is_some_and(|c| c.tick() >= tick) {
+        if tick != self.replayed.len() as u64 || tick % self.checkpoint_every != 0 {
             return;
         }
         match self.rt.checkpoint() {
@@ -457,7 +456,7 @@ fn run_replay(
             bail!("unknown controller `{name}` (this recording offers: {})", setup.controller_names.join(", "));
         }
     }
-    setup.switch_at = from_tick;
+    setup.switch_at = from_tick.unwrap_or(0);
     let (model, mesh_dir) = (Arc::clone(&setup.model), setup.mesh_dir.clone());
     let controller_names = setup.controller_names.clone();
     let mut sinks = Vec::new();

@@ -14,7 +14,7 @@ use crate::assets;
 use crate::bus::{self, SessionMeta, SharedInfo};
 use crate::cli::ZenohArgs;
 use crate::recording;
-use crate::rt::{BUILTIN_SOURCE, Inputs, LiveInputs, RealClock, RtLoop, SimClock, SinkQueue};
+use crate::rt::{BUILTIN_SOURCE, Clock, Inputs, LiveInputs, RealClock, RtLoop, SimClock, SinkQueue};
 use crate::viewer::{self, ViewerOptions};
 
 #[derive(Debug, Clone, Args)]
@@ -215,8 +215,22 @@ pub fn unix_now_secs() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or_default()
 }
 
-/// Ticks between progress updates of a headless `serve --fast --duration-secs` run.
-const CHUNK_TICKS: u64 = 250;
+/// The simulated clock of a headless run, moving a progress bar to each tick it reaches.
+struct ProgressClock {
+    clock: SimClock,
+    bar: indicatif::ProgressBar,
+    hz: f64,
+}
+
+impl Clock for ProgressClock {
+    fn wait_until(&mut self, deadline_secs: f64) {
+        self.clock.wait_until(deadline_secs);
+        self.bar.set_position((deadline_secs * self.hz).round() as u64);
+    }
+    fn now_secs(&self) -> f64 {
+        self.clock.now_secs()
+    }
+}
 
 pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let (config_text, config) = load_twin_config_text(args.twin_config.as_deref())?;
@@ -325,23 +339,12 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     println!("  Ctrl-C to stop");
 
     let max_ticks = args.duration_secs.map(|s| (s * control_hz).round() as u64);
-    let summary = if let (true, Some(total)) = (args.fast, max_ticks) {
-        // Headless, a known length: in chunks, with a progress bar on a terminal.
-        // A fresh simulated clock per chunk: each run() paces from its own start.
-        let bar = crate::cli::progress_bar(total, "ticks");
-        let mut summary = rt.run(&mut SimClock::default(), &stop, Some(0));
-        while summary.ticks < total && !stop.load(Ordering::Relaxed) {
-            let before = summary.ticks;
-            summary = rt.run(&mut SimClock::default(), &stop, Some(CHUNK_TICKS.min(total - before)));
-            bar.set_position(summary.ticks);
-            if summary.ticks == before {
-                break; // a shutdown control
-            }
-        }
+    let summary = if args.fast {
+        // Headless: a progress bar on a terminal when the length is known.
+        let bar = max_ticks.map_or_else(indicatif::ProgressBar::hidden, |n| crate::cli::progress_bar(n, "ticks"));
+        let summary = rt.run(&mut ProgressClock { clock: SimClock::default(), bar: bar.clone(), hz: control_hz }, &stop, max_ticks);
         bar.finish_and_clear();
         summary
-    } else if args.fast {
-        rt.run(&mut SimClock::default(), &stop, max_ticks)
     } else {
         rt.run(&mut RealClock::new(), &stop, max_ticks)
     };
