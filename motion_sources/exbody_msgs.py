@@ -3,8 +3,12 @@
 Every message on the bus is a CBOR array ``[schema_version, kind, body]``: ``kind`` names
 the message type and ``body`` is a CBOR map of its fields (the Rust struct field names).
 ``Option`` fields are CBOR null when absent, fixed arrays ``[f64; N]`` are CBOR arrays,
+a ``Vec`` of structs (``MotionFrame.lookahead``) is a CBOR array of maps,
 ``Control.command`` is tagged by ``op`` (``{"op": "select_source", "name": "cam0"}``,
-``{"op": "pause"}``).
+``{"op": "pause"}``). Every field is written; on decoding, a missing ``Option`` is None and a
+missing field added later with a serde default (``MotionFrame.lookahead``,
+``HumanPoseFrame.camera_frame``, ``SessionInfo.clips``) takes that default, so payloads of
+older builds still decode.
 
 Decoding is strict and mirrors the Rust side: a wrong version, an unknown kind, a missing
 or wrongly typed field, a wrong length, a non-finite or out-of-range number, or a quaternion
@@ -68,6 +72,7 @@ G1_WRIST_JOINTS: tuple[str, ...] = (
     "right_wrist_roll_joint", "right_wrist_pitch_joint", "right_wrist_yaw_joint",
 )
 ACTION_DIM = len(EXBODY2_JOINTS)
+NUM_WRISTS = len(G1_WRIST_JOINTS)
 
 KEY_BODIES: tuple[str, ...] = (
     "left_hip_roll_link",
@@ -84,6 +89,26 @@ KEY_BODIES: tuple[str, ...] = (
     "right_rubber_hand",
 )
 NUM_KEY_BODIES = len(KEY_BODIES)
+
+MAX_LOOKAHEAD_FRAMES = 16
+"""Most look-ahead frames a :class:`MotionFrame` may carry."""
+
+MAX_LOOKAHEAD_SECS = 5.0
+"""Farthest look-ahead accepted, seconds."""
+
+HUMAN_POSE_JOINTS = 24
+"""Number of joints of a :class:`HumanPoseFrame` (SMPL-24, the HybrIK layout)."""
+
+# The SMPL-24 joint order of ``HumanPoseFrame.joints_m`` (as documented on the Rust struct).
+HUMAN_POSE_JOINT_NAMES: tuple[str, ...] = (
+    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee",
+    "spine2", "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot",
+    "neck", "left_collar", "right_collar", "head", "left_shoulder", "right_shoulder",
+    "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hand", "right_hand",
+)
+
+MAX_ABS_HUMAN_JOINT_M = 3.0
+"""Largest absolute pelvis-relative coordinate of a :class:`HumanPoseFrame` joint."""
 
 U64_MAX = (1 << 64) - 1
 U16_MAX = (1 << 16) - 1
@@ -202,11 +227,39 @@ def _fmt_float(v: float) -> str:
 #   ("fvec",)           Vec<f64>
 #   ("opt_fvec",)       Option<Vec<f64>>
 #   ("barr", n)         [bool; n]
+#   ("opt_barr", n)     Option<[bool; n]>
 #   ("svec",)           Vec<String>
 #   ("command",)        ControlCommand
 #   ("struct", cls)     a nested message struct (its own FIELDS)
+#   ("struct_vec", cls) Vec<cls>: a CBOR array of maps (null is refused, as by serde)
 #   ("opt_u64",), ("opt_struct", cls)   Options of the above
-# A class may name DEFAULTS (field -> factory) for fields added later with a serde default.
+# A class may name DEFAULTS (field -> factory) for fields added later with a serde default;
+# a missing ``opt_*`` field is always None. Nested structs honour their DEFAULTS too.
+
+
+@dataclass(kw_only=True)
+class LookaheadFrame:
+    """A reference ``dt_secs`` after its :class:`MotionFrame` (same frames and units)."""
+
+    FIELDS: ClassVar[tuple] = (
+        ("dt_secs", ("f64",)),
+        ("root_pos_m", ("farr", 3)),
+        ("root_quat_wxyz", ("farr", 4)),
+        ("joint_pos_rad", ("fvec",)),
+        ("wrist_pos_rad", ("opt_fvec",)),
+        ("root_lin_vel_mps", ("opt_farr", 3)),
+        ("root_ang_vel_radps", ("opt_farr", 3)),
+    )
+
+    dt_secs: float
+    root_pos_m: list[float]
+    root_quat_wxyz: list[float]
+    #: 23 joint targets.
+    joint_pos_rad: list[float]
+    wrist_pos_rad: list[float] | None = None
+    #: Heading frame, as in :class:`MotionFrame`.
+    root_lin_vel_mps: list[float] | None = None
+    root_ang_vel_radps: list[float] | None = None
 
 
 @dataclass(kw_only=True)
@@ -225,7 +278,11 @@ class MotionFrame:
         ("root_lin_vel_mps", ("opt_farr", 3)),
         ("root_ang_vel_radps", ("opt_farr", 3)),
         ("keypoints_m", ("opt_fvec",)),
+        ("wrist_pos_rad", ("opt_fvec",)),
+        ("foot_contact", ("opt_barr", 2)),
+        ("lookahead", ("struct_vec", LookaheadFrame)),
     )
+    DEFAULTS: ClassVar[dict] = {"lookahead": list}
 
     source: str
     seq: int
@@ -237,6 +294,75 @@ class MotionFrame:
     root_lin_vel_mps: list[float] | None = None
     root_ang_vel_radps: list[float] | None = None
     keypoints_m: list[float] | None = None
+    #: The six wrist targets (``G1_WRIST_JOINTS`` order), when the source has them.
+    wrist_pos_rad: list[float] | None = None
+    #: Foot contact (left, right) of the reference, when the source knows it.
+    foot_contact: list[bool] | None = None
+    #: The same reference a little ahead in time, ascending ``dt_secs`` (at most
+    #: ``MAX_LOOKAHEAD_FRAMES``, each ``0 < dt_secs <= MAX_LOOKAHEAD_SECS``); live sources
+    #: leave it empty.
+    lookahead: list[LookaheadFrame] = field(default_factory=list)
+
+    def ahead(self, dt_secs: float, tolerance_secs: float) -> "MotionFrame | None":
+        """The frame ``dt_secs`` ahead as a frame of its own (keypoints, contacts and
+        look-ahead dropped), when the source sent one within ``tolerance_secs``."""
+        for f in self.lookahead:
+            if abs(f.dt_secs - dt_secs) <= tolerance_secs:
+                return MotionFrame(
+                    source=self.source,
+                    seq=self.seq,
+                    stamp_secs=self.stamp_secs + f.dt_secs,
+                    label=self.label,
+                    root_pos_m=list(f.root_pos_m),
+                    root_quat_wxyz=list(f.root_quat_wxyz),
+                    joint_pos_rad=list(f.joint_pos_rad),
+                    root_lin_vel_mps=None if f.root_lin_vel_mps is None else list(f.root_lin_vel_mps),
+                    root_ang_vel_radps=None if f.root_ang_vel_radps is None else list(f.root_ang_vel_radps),
+                    keypoints_m=None,
+                    wrist_pos_rad=None if f.wrist_pos_rad is None else list(f.wrist_pos_rad),
+                    foot_contact=None,
+                    lookahead=[],
+                )
+        return None
+
+
+@dataclass(kw_only=True)
+class HumanPoseFrame:
+    """One frame of a human pose (source -> server), retargeted to the G1 in the server.
+
+    Joints in the SMPL-24 order (:data:`HUMAN_POSE_JOINT_NAMES`), metres, relative to the
+    pelvis; ``root_pos_m`` places the pelvis. Axes: a Z-up world frame, or with
+    ``camera_frame`` the camera's (X right, Y down, Z forward: HybrIK's output).
+    """
+
+    KIND: ClassVar[str] = "human_pose_frame"
+    FIELDS: ClassVar[tuple] = (
+        ("source", ("str",)),
+        ("seq", ("u64",)),
+        ("capture_stamp_secs", ("f64",)),
+        ("label", ("opt_str",)),
+        ("root_pos_m", ("farr", 3)),
+        ("joints_m", ("fvec",)),
+        ("joint_rot_wxyz", ("opt_fvec",)),
+        ("confidence", ("opt_fvec",)),
+        ("camera_frame", ("bool",)),
+    )
+    DEFAULTS: ClassVar[dict] = {"camera_frame": bool}
+
+    source: str
+    seq: int
+    #: Capture time of the image or sample, source clock, seconds.
+    capture_stamp_secs: float
+    label: str | None = None
+    #: Pelvis position.
+    root_pos_m: list[float]
+    #: 24 x (x, y, z), pelvis-relative.
+    joints_m: list[float]
+    #: Optional 24 global joint rotations (w, x, y, z each), flattened.
+    joint_rot_wxyz: list[float] | None = None
+    #: Optional per-joint confidence in [0, 1].
+    confidence: list[float] | None = None
+    camera_frame: bool = False
 
 
 @dataclass(kw_only=True)
@@ -460,7 +586,9 @@ class SessionInfo:
     replay: ReplayStatus | None = None
 
 
-MESSAGE_TYPES: tuple[type, ...] = (MotionFrame, VelocityCommand, Control, TwinState, SessionInfo)
+MESSAGE_TYPES: tuple[type, ...] = (
+    MotionFrame, HumanPoseFrame, VelocityCommand, Control, TwinState, SessionInfo
+)
 ALL_KINDS: tuple[str, ...] = tuple(t.KIND for t in MESSAGE_TYPES)
 TYPE_BY_KIND: dict[str, type] = {t.KIND: t for t in MESSAGE_TYPES}
 
@@ -502,6 +630,46 @@ def _validate_motion_frame(m: MotionFrame) -> None:
         check_values("root_ang_vel_radps", m.root_ang_vel_radps)
     if m.keypoints_m is not None:
         check_values("keypoints_m", m.keypoints_m, 3 * NUM_KEY_BODIES)
+    if m.wrist_pos_rad is not None:
+        check_values("wrist_pos_rad", m.wrist_pos_rad, NUM_WRISTS)
+    if len(m.lookahead) > MAX_LOOKAHEAD_FRAMES:
+        raise SchemaError.wrong_length("lookahead", MAX_LOOKAHEAD_FRAMES, len(m.lookahead))
+    last_dt = 0.0
+    for i, f in enumerate(m.lookahead):
+        if not isinstance(f, LookaheadFrame):
+            raise TypeError(f"`lookahead[{i}]`: expected a LookaheadFrame, got {type(f).__name__}")
+        if not (math.isfinite(f.dt_secs) and last_dt < f.dt_secs <= MAX_LOOKAHEAD_SECS):
+            raise SchemaError.bad_value("lookahead.dt_secs", i, f.dt_secs)
+        last_dt = f.dt_secs
+        check_values("lookahead.root_pos_m", f.root_pos_m)
+        check_quat("lookahead.root_quat_wxyz", f.root_quat_wxyz)
+        check_values("lookahead.joint_pos_rad", f.joint_pos_rad, ACTION_DIM)
+        if f.wrist_pos_rad is not None:
+            check_values("lookahead.wrist_pos_rad", f.wrist_pos_rad, NUM_WRISTS)
+        if f.root_lin_vel_mps is not None:
+            check_values("lookahead.root_lin_vel_mps", f.root_lin_vel_mps)
+        if f.root_ang_vel_radps is not None:
+            check_values("lookahead.root_ang_vel_radps", f.root_ang_vel_radps)
+
+
+def _validate_human_pose_frame(h: HumanPoseFrame) -> None:
+    if not h.source:
+        raise SchemaError.invalid("source", "empty")
+    if not math.isfinite(h.capture_stamp_secs):
+        raise SchemaError.bad_value("capture_stamp_secs", 0, h.capture_stamp_secs)
+    check_values("root_pos_m", h.root_pos_m)
+    check_values("joints_m", h.joints_m, 3 * HUMAN_POSE_JOINTS)
+    # A body is at most a few metres across: anything else is a broken estimate.
+    for i, v in enumerate(h.joints_m):
+        if abs(v) > MAX_ABS_HUMAN_JOINT_M:
+            raise SchemaError.bad_value("joints_m", i, v)
+    if h.joint_rot_wxyz is not None:
+        check_values("joint_rot_wxyz", h.joint_rot_wxyz, 4 * HUMAN_POSE_JOINTS)
+    if h.confidence is not None:
+        check_values("confidence", h.confidence, HUMAN_POSE_JOINTS)
+        for i, v in enumerate(h.confidence):
+            if not 0.0 <= v <= 1.0:
+                raise SchemaError.bad_value("confidence", i, v)
 
 
 def _validate_velocity_command(v: VelocityCommand) -> None:
@@ -534,7 +702,7 @@ def _validate_twin_state(t: TwinState) -> None:
     check_values("joint_target_rad", t.joint_target_rad, ACTION_DIM)
     check_values("ref_joint_pos_rad", t.ref_joint_pos_rad, ACTION_DIM)
     if t.wrist_pos_rad is not None:
-        check_values("wrist_pos_rad", t.wrist_pos_rad, len(G1_WRIST_JOINTS))
+        check_values("wrist_pos_rad", t.wrist_pos_rad, NUM_WRISTS)
 
 
 def _validate_session_info(s: SessionInfo) -> None:
@@ -547,6 +715,7 @@ def _validate_session_info(s: SessionInfo) -> None:
 
 _VALIDATORS = {
     MotionFrame: _validate_motion_frame,
+    HumanPoseFrame: _validate_human_pose_frame,
     VelocityCommand: _validate_velocity_command,
     Control: _validate_control,
     TwinState: _validate_twin_state,
@@ -657,10 +826,19 @@ def _enc_field(name: str, spec: tuple, v: Any) -> Any:
     if t == "command":
         return _enc_command(name, v)
     if t == "struct":
-        if not isinstance(v, spec[1]):
-            raise TypeError(f"`{name}`: expected a {spec[1].__name__}, got {type(v).__name__}")
-        return {n: _enc_field(f"{name}.{n}", sp, getattr(v, n)) for n, sp in spec[1].FIELDS}
+        return _enc_struct(name, spec[1], v)
+    if t == "struct_vec":
+        if isinstance(v, (str, bytes, dict)) or isinstance(v, spec[1]):
+            raise TypeError(f"`{name}`: expected a sequence of {spec[1].__name__}, got {type(v).__name__}")
+        return [_enc_struct(f"{name}[{i}]", spec[1], x) for i, x in enumerate(v)]
     raise AssertionError(f"unknown field spec {spec}")
+
+
+def _enc_struct(name: str, cls: type, v: Any) -> dict[str, Any]:
+    # Every field is written, Options as null (the Rust structs have no skip_serializing_if).
+    if not isinstance(v, cls):
+        raise TypeError(f"`{name}`: expected a {cls.__name__}, got {type(v).__name__}")
+    return {n: _enc_field(f"{name}.{n}", sp, getattr(v, n)) for n, sp in cls.FIELDS}
 
 
 def to_body(msg: Any) -> dict[str, Any]:
@@ -829,7 +1007,29 @@ def _dec_field(name: str, spec: tuple, v: Any) -> Any:
         return _dec_command(name, v)
     if t == "struct":
         return _dec_struct(name, spec[1], v)
+    if t == "struct_vec":
+        # A Vec is never null on the Rust side (only a missing key takes the serde default).
+        return [_dec_struct(f"{name}[{i}]", spec[1], x) for i, x in enumerate(_dec_array(name, v))]
     raise AssertionError(f"unknown field spec {spec}")
+
+
+def _dec_fields(path: str | None, cls: type, body: dict) -> dict[str, Any]:
+    """The constructor kwargs of ``cls`` from a (key-checked) map; ``path`` prefixes the
+    field names in errors (None at the top level)."""
+    kwargs = {}
+    defaults = getattr(cls, "DEFAULTS", {})
+    for name, spec in cls.FIELDS:
+        if name not in body:
+            if spec[0].startswith("opt_"):
+                kwargs[name] = None
+                continue
+            if name in defaults:  # a field added later, with a serde default
+                kwargs[name] = defaults[name]()
+                continue
+            where = f"`{path}`: " if path is not None else ""
+            raise _Malformed(f"{where}missing field `{name}`")
+        kwargs[name] = _dec_field(name if path is None else f"{path}.{name}", spec, body[name])
+    return kwargs
 
 
 def _dec_struct(path: str, cls: type, v: Any) -> Any:
@@ -837,15 +1037,7 @@ def _dec_struct(path: str, cls: type, v: Any) -> Any:
     if not isinstance(v, dict):
         raise _invalid_type(path, v, f"struct {cls.__name__}")
     _check_keys(path, v)
-    kwargs = {}
-    for name, spec in cls.FIELDS:
-        if name not in v:
-            if spec[0].startswith("opt_"):
-                kwargs[name] = None
-                continue
-            raise _Malformed(f"`{path}`: missing field `{name}`")
-        kwargs[name] = _dec_field(f"{path}.{name}", spec, v[name])
-    return cls(**kwargs)
+    return cls(**_dec_fields(path, cls, v))
 
 
 def _check_keys(path: str, body: dict) -> None:
@@ -858,25 +1050,15 @@ def from_body(cls: type, body: Any) -> Any:
     """Builds a message of type ``cls`` from its decoded body (types checked, not validated).
 
     Unknown fields are ignored (serde's default on the Rust side); a missing field that is
-    not an ``Option`` is an error, a missing ``Option`` field is ``None`` (as in serde).
+    not an ``Option`` is an error, a missing ``Option`` field is ``None`` (as in serde), and
+    a missing field with a serde default (the class's ``DEFAULTS``) takes that default.
     """
     body = _untag(body)
     try:
         if not isinstance(body, dict):
             raise _invalid_type("body", body, f"struct {cls.__name__}")
         _check_keys("body", body)
-        kwargs = {}
-        defaults = getattr(cls, "DEFAULTS", {})
-        for name, spec in cls.FIELDS:
-            if name not in body:
-                if spec[0].startswith("opt_"):
-                    kwargs[name] = None
-                    continue
-                if name in defaults:  # a field added later, with a serde default
-                    kwargs[name] = defaults[name]()
-                    continue
-                raise _Malformed(f"missing field `{name}`")
-            kwargs[name] = _dec_field(name, spec, body[name])
+        kwargs = _dec_fields(None, cls, body)
     except _Malformed as e:
         raise SchemaError.malformed(cls.KIND, str(e)) from None
     return cls(**kwargs)
@@ -974,6 +1156,13 @@ class Keys:
     def motion_all(self) -> str:
         return f"{self.prefix}/motion/*"
 
+    def human(self, source: str) -> str:
+        """Human pose frames from the named source (retargeted in the server)."""
+        return f"{self.prefix}/human/{source}"
+
+    def human_all(self) -> str:
+        return f"{self.prefix}/human/*"
+
     def cmd_vel(self, source: str) -> str:
         return f"{self.prefix}/cmd_vel/{source}"
 
@@ -990,7 +1179,7 @@ class Keys:
         return f"{self.prefix}/session/info"
 
     def source_of(self, key: str) -> str | None:
-        """The source name from ``<prefix>/<motion|cmd_vel|...>/<source>``, else None."""
+        """The source name from ``<prefix>/<motion|human|cmd_vel|...>/<source>``, else None."""
         if not key.startswith(self.prefix):
             return None
         rest = key[len(self.prefix):]
@@ -1026,6 +1215,33 @@ def sample_motion_frame() -> MotionFrame:
         root_lin_vel_mps=[0.3, 0.0, 0.0],
         root_ang_vel_radps=[0.0, 0.0, 0.1],
         keypoints_m=_ramp(3 * NUM_KEY_BODIES, 1.2),
+        wrist_pos_rad=_ramp(NUM_WRISTS, 0.3),
+        foot_contact=[True, False],
+        lookahead=[
+            LookaheadFrame(
+                dt_secs=0.02,
+                root_pos_m=[0.11, -0.2, 0.79],
+                root_quat_wxyz=[1.0, 0.0, 0.0, 0.0],
+                joint_pos_rad=_ramp(ACTION_DIM, 0.7),
+                wrist_pos_rad=None,
+                root_lin_vel_mps=[0.3, 0.0, 0.0],
+                root_ang_vel_radps=None,
+            )
+        ],
+    )
+
+
+def sample_human_pose_frame() -> HumanPoseFrame:
+    return HumanPoseFrame(
+        source="webcam",
+        seq=3,
+        capture_stamp_secs=12.5,
+        label="wave",
+        root_pos_m=[0.0, 0.0, 0.95],
+        joints_m=_ramp(3 * HUMAN_POSE_JOINTS, 1.0),
+        joint_rot_wxyz=None,
+        confidence=[0.9] * HUMAN_POSE_JOINTS,
+        camera_frame=True,
     )
 
 
@@ -1069,7 +1285,7 @@ def sample_twin_state() -> TwinState:
         paused=False,
         fallen=False,
         rejected_msgs=3,
-        wrist_pos_rad=_ramp(len(G1_WRIST_JOINTS), 0.3),
+        wrist_pos_rad=_ramp(NUM_WRISTS, 0.3),
     )
 
 
@@ -1098,6 +1314,7 @@ def sample_messages() -> list[Any]:
     """One of every message (all ten controls), in the Rust ``samples::all_encoded`` order."""
     return [
         sample_motion_frame(),
+        sample_human_pose_frame(),
         sample_velocity_command(),
         *sample_controls(),
         sample_twin_state(),

@@ -43,10 +43,19 @@ def test_every_sample_round_trips(msg):
 
 def test_all_kinds_and_names():
     assert M.ALL_KINDS == (
-        "motion_frame", "velocity_command", "control", "twin_state", "session_info"
+        "motion_frame", "human_pose_frame", "velocity_command", "control", "twin_state",
+        "session_info",
     )
     assert len(M.EXBODY2_JOINTS) == 23 and len(set(M.EXBODY2_JOINTS)) == 23
     assert len(M.KEY_BODIES) == 12
+    assert M.NUM_WRISTS == 6 and M.HUMAN_POSE_JOINTS == 24
+    assert len(M.HUMAN_POSE_JOINT_NAMES) == 24 and len(set(M.HUMAN_POSE_JOINT_NAMES)) == 24
+    assert (M.MAX_LOOKAHEAD_FRAMES, M.MAX_LOOKAHEAD_SECS) == (16, 5.0)
+    # The Rust `samples::all_encoded` order.
+    assert [type(m).KIND for m in M.sample_messages()] == (
+        ["motion_frame", "human_pose_frame", "velocity_command"] + ["control"] * 10
+        + ["twin_state", "session_info"]
+    )
     assert M.SCHEMA_VERSION == 1
 
 
@@ -58,6 +67,25 @@ def test_envelope_layout():
     m = cbor2.loads(M.encode(M.replace(M.sample_motion_frame(), label=None, keypoints_m=None)))[2]
     assert m["label"] is None and m["keypoints_m"] is None
     assert list(m) == [name for name, _ in M.MotionFrame.FIELDS]
+    # The new fields: Option<[bool; 2]> an array of bools, Vec<LookaheadFrame> an array of
+    # maps with every field written (None as null), in the Rust declaration order.
+    m = cbor2.loads(M.encode(M.sample_motion_frame()))[2]
+    assert m["foot_contact"] == [True, False]
+    assert len(m["wrist_pos_rad"]) == 6
+    (la,) = m["lookahead"]
+    assert list(la) == [name for name, _ in M.LookaheadFrame.FIELDS] == [
+        "dt_secs", "root_pos_m", "root_quat_wxyz", "joint_pos_rad", "wrist_pos_rad",
+        "root_lin_vel_mps", "root_ang_vel_radps",
+    ]
+    assert la["dt_secs"] == 0.02 and la["wrist_pos_rad"] is None and la["root_ang_vel_radps"] is None
+    m = cbor2.loads(M.encode(M.replace(M.sample_motion_frame(), foot_contact=None, lookahead=[])))[2]
+    assert m["foot_contact"] is None and m["lookahead"] == []
+    h = cbor2.loads(M.encode(M.sample_human_pose_frame()))[2]
+    assert list(h) == [
+        "source", "seq", "capture_stamp_secs", "label", "root_pos_m", "joints_m",
+        "joint_rot_wxyz", "confidence", "camera_frame",
+    ]
+    assert h["camera_frame"] is True and h["joint_rot_wxyz"] is None
 
 
 def test_floats_are_float64_and_exact():
@@ -101,6 +129,9 @@ def test_shortest_float_widths_decode():
     payload = cbor2.dumps([version, kind, body], canonical=True)
     assert b"\xf9" in payload  # some half floats present
     assert M.decode(payload) == msg
+    for msg in M.sample_messages():  # nested look-ahead frames included
+        version, kind, body = cbor2.loads(M.encode(msg))
+        assert M.decode(cbor2.dumps([version, kind, body], canonical=True)) == msg
 
 
 def test_u64_limits():
@@ -342,6 +373,201 @@ def test_missing_and_extra_fields():
     expect(reencode(good, lambda b: b.update({7: 1.0})), "malformed")
 
 
+# ---------------------------------------------------------------- wrists, contacts, look-ahead
+
+
+def _lookahead(dt: float, **changes) -> "M.LookaheadFrame":
+    f = M.replace(M.sample_motion_frame().lookahead[0], dt_secs=dt)
+    return M.replace(f, **changes)
+
+
+def test_wrist_targets_length_and_values():
+    m = M.replace(M.sample_motion_frame(), wrist_pos_rad=[0.0] * 5)
+    err = expect(M.encode(m), "wrong_length", field="wrist_pos_rad", expected=6, got=5)
+    assert str(err) == "`wrist_pos_rad` has 5 values, expected 6"
+    expect(M.encode(M.replace(m, wrist_pos_rad=[0.0] * 7)), "wrong_length", field="wrist_pos_rad",
+           expected=6, got=7)
+    m = M.sample_motion_frame()
+    m.wrist_pos_rad[4] = math.nan
+    expect(M.encode(m), "bad_value", field="wrist_pos_rad", index=4)
+    M.decode(M.encode(M.replace(M.sample_motion_frame(), wrist_pos_rad=None)))
+
+
+def test_foot_contact_types():
+    good = M.encode(M.sample_motion_frame())
+    assert M.decode(good).foot_contact == [True, False]
+    expect(M.encode(M.replace(M.sample_motion_frame(), foot_contact=[True])), "malformed")
+    err = expect(reencode(good, lambda b: b.update(foot_contact=[1, 0])), "malformed")
+    assert "foot_contact[0]" in str(err)
+    expect(reencode(good, lambda b: b.update(foot_contact=True)), "malformed")
+    assert M.decode(reencode(good, lambda b: b.update(foot_contact=None))).foot_contact is None
+
+
+def test_lookahead_frame_count():
+    frames = [_lookahead(0.02 * (i + 1)) for i in range(M.MAX_LOOKAHEAD_FRAMES)]
+    m = M.replace(M.sample_motion_frame(), lookahead=frames)
+    assert M.decode(M.encode(m)) == m  # 16 is the limit itself
+    m = M.replace(m, lookahead=frames + [_lookahead(0.02 * 17)])
+    err = expect(M.encode(m), "wrong_length", field="lookahead", expected=16, got=17)
+    assert str(err) == "`lookahead` has 17 values, expected 16"
+
+
+def test_lookahead_dt_must_ascend_within_the_horizon():
+    def with_dts(*dts):
+        return M.replace(M.sample_motion_frame(), lookahead=[_lookahead(dt) for dt in dts])
+
+    M.decode(M.encode(with_dts(0.02, 0.1, M.MAX_LOOKAHEAD_SECS)))
+    err = expect(M.encode(with_dts(0.02, 0.1, 0.1)), "bad_value", field="lookahead.dt_secs",
+                 index=2, value=0.1)
+    assert "`lookahead.dt_secs`[2]" in str(err)
+    expect(M.encode(with_dts(0.1, 0.05)), "bad_value", field="lookahead.dt_secs", index=1)
+    expect(M.encode(with_dts(0.0)), "bad_value", field="lookahead.dt_secs", index=0)
+    expect(M.encode(with_dts(-0.02)), "bad_value", field="lookahead.dt_secs", index=0)
+    expect(M.encode(with_dts(0.02, 5.0 + 1e-9)), "bad_value", field="lookahead.dt_secs", index=1)
+    expect(M.encode(with_dts(math.nan)), "bad_value", field="lookahead.dt_secs", index=0)
+    expect(M.encode(with_dts(0.02, math.inf)), "bad_value", field="lookahead.dt_secs", index=1)
+
+
+def test_lookahead_frame_values():
+    def one(**changes):
+        return M.encode(M.replace(M.sample_motion_frame(), lookahead=[_lookahead(0.02, **changes)]))
+
+    err = expect(one(root_quat_wxyz=[0.0, 0.0, 0.0, 0.0]), "invalid", field="lookahead.root_quat_wxyz")
+    assert "norm 0.000000" in str(err)
+    expect(one(root_quat_wxyz=[1.0, 0.0, math.nan, 0.0]), "bad_value",
+           field="lookahead.root_quat_wxyz", index=2)
+    M.decode(one(root_quat_wxyz=[0.5, 0.5, 0.5, 0.5]))
+    expect(one(joint_pos_rad=[0.0] * 22), "wrong_length", field="lookahead.joint_pos_rad",
+           expected=23, got=22)
+    expect(one(wrist_pos_rad=[0.0] * 3), "wrong_length", field="lookahead.wrist_pos_rad",
+           expected=6, got=3)
+    expect(one(root_pos_m=[0.0, math.inf, 0.0]), "bad_value", field="lookahead.root_pos_m", index=1)
+    expect(one(root_lin_vel_mps=[0.0, 0.0, 2e4]), "bad_value", field="lookahead.root_lin_vel_mps",
+           index=2)
+    expect(one(root_ang_vel_radps=[math.nan, 0.0, 0.0]), "bad_value",
+           field="lookahead.root_ang_vel_radps", index=0)
+    # `[f64; 3]` inside a look-ahead frame is a type too.
+    err = expect(one(root_pos_m=[0.0, 0.0]), "malformed")
+    assert "lookahead[0].root_pos_m" in str(err)
+
+
+def test_lookahead_wire_types():
+    good = M.encode(M.sample_motion_frame())
+    # A Vec is never null (only a missing key takes the default).
+    expect(reencode(good, lambda b: b.update(lookahead=None)), "malformed")
+    expect(reencode(good, lambda b: b.update(lookahead={"dt_secs": 0.1})), "malformed")
+    expect(reencode(good, lambda b: b.update(lookahead=[1.0])), "malformed")
+    err = expect(reencode(good, lambda b: b["lookahead"][0].pop("dt_secs")), "malformed")
+    assert "missing field `dt_secs`" in str(err) and "lookahead[0]" in str(err)
+    expect(reencode(good, lambda b: b["lookahead"][0].update(dt_secs=1)), "malformed")
+    # The Option fields of a look-ahead frame may be missing; unknown keys are ignored.
+    m = M.decode(reencode(good, lambda b: [b["lookahead"][0].pop(k) for k in
+                                           ("wrist_pos_rad", "root_lin_vel_mps", "root_ang_vel_radps")]
+                          + [b["lookahead"][0].update(extra=1)]))
+    f = m.lookahead[0]
+    assert (f.wrist_pos_rad, f.root_lin_vel_mps, f.root_ang_vel_radps) == (None, None, None)
+    with pytest.raises(TypeError):
+        M.encode(M.replace(M.sample_motion_frame(), lookahead=[{"dt_secs": 0.1}]))
+    with pytest.raises(TypeError):
+        M.encode(M.replace(M.sample_motion_frame(), lookahead=[{"dt_secs": 0.1}]), check=True)
+    with pytest.raises(TypeError):
+        M.encode(M.replace(M.sample_motion_frame(), lookahead=M.sample_motion_frame().lookahead[0]))
+
+
+def test_motion_frame_from_an_older_build_still_decodes():
+    """Recordings and sources from before wrists, contacts and look-ahead."""
+    old = reencode(M.encode(M.sample_motion_frame()),
+                   lambda b: [b.pop(k) for k in ("wrist_pos_rad", "foot_contact", "lookahead")])
+    assert set(cbor2.loads(old)[2]) == {
+        "source", "seq", "stamp_secs", "label", "root_pos_m", "root_quat_wxyz", "joint_pos_rad",
+        "root_lin_vel_mps", "root_ang_vel_radps", "keypoints_m",
+    }
+    m = M.decode(old, M.MotionFrame)
+    assert (m.wrist_pos_rad, m.foot_contact, m.lookahead) == (None, None, [])
+    assert m == M.replace(M.sample_motion_frame(), wrist_pos_rad=None, foot_contact=None, lookahead=[])
+    # A default-constructed frame has the same defaults.
+    assert M.MotionFrame(source="s", seq=0, stamp_secs=0.0, root_pos_m=[0.0] * 3,
+                         root_quat_wxyz=[1.0, 0.0, 0.0, 0.0], joint_pos_rad=[0.0] * 23).lookahead == []
+
+
+def test_ahead():
+    m = M.sample_motion_frame()
+    a = m.ahead(0.02, 1e-6)
+    la = m.lookahead[0]
+    assert a.stamp_secs == m.stamp_secs + 0.02 and a.seq == m.seq and a.label == m.label
+    assert (a.root_pos_m, a.joint_pos_rad, a.root_lin_vel_mps) == (
+        la.root_pos_m, la.joint_pos_rad, la.root_lin_vel_mps)
+    assert (a.keypoints_m, a.foot_contact, a.lookahead, a.wrist_pos_rad) == (None, None, [], None)
+    M.validate(a)
+    assert m.ahead(0.04, 1e-3) is None
+    assert m.ahead(0.021, 2e-3) is not None
+
+
+# ---------------------------------------------------------------- human pose
+
+
+def test_human_pose_frame_joint_count():
+    h = M.replace(M.sample_human_pose_frame(), joints_m=[0.0] * 69)
+    err = expect(M.encode(h), "wrong_length", M.HumanPoseFrame, field="joints_m", expected=72, got=69)
+    assert str(err) == "`joints_m` has 69 values, expected 72"
+    h = M.replace(M.sample_human_pose_frame(), joint_rot_wxyz=[1.0, 0.0, 0.0, 0.0] * 23)
+    expect(M.encode(h), "wrong_length", field="joint_rot_wxyz", expected=96, got=92)
+    M.decode(M.encode(M.replace(h, joint_rot_wxyz=[1.0, 0.0, 0.0, 0.0] * 24)))
+    h = M.replace(M.sample_human_pose_frame(), confidence=[0.5] * 25)
+    expect(M.encode(h), "wrong_length", field="confidence", expected=24, got=25)
+
+
+def test_human_pose_frame_values():
+    h = M.sample_human_pose_frame()
+    h.joints_m[10] = 3.0
+    M.decode(M.encode(h))  # 3 m itself is accepted
+    h.joints_m[10] = -3.0001
+    err = expect(M.encode(h), "bad_value", field="joints_m", index=10, value=-3.0001)
+    assert "`joints_m`[10]" in str(err)
+    h = M.sample_human_pose_frame()
+    h.joints_m[4] = math.nan
+    expect(M.encode(h), "bad_value", field="joints_m", index=4)
+    h = M.sample_human_pose_frame()
+    h.confidence[7] = 1.01
+    expect(M.encode(h), "bad_value", field="confidence", index=7, value=1.01)
+    h.confidence[7] = -0.1
+    expect(M.encode(h), "bad_value", field="confidence", index=7)
+    h.confidence[7] = math.nan
+    expect(M.encode(h), "bad_value", field="confidence", index=7)
+    h.confidence[7] = 0.0
+    h.confidence[8] = 1.0
+    M.decode(M.encode(h))
+    h = M.sample_human_pose_frame()
+    h.joint_rot_wxyz = [1.0, 0.0, 0.0, 0.0] * 24
+    h.joint_rot_wxyz[9] = math.inf
+    expect(M.encode(h), "bad_value", field="joint_rot_wxyz", index=9)
+    # The root is a world position: only finite and within MAX_ABS_VALUE.
+    M.decode(M.encode(M.replace(M.sample_human_pose_frame(), root_pos_m=[50.0, -20.0, 1.0])))
+    expect(M.encode(M.replace(M.sample_human_pose_frame(), root_pos_m=[0.0, math.nan, 0.0])),
+           "bad_value", field="root_pos_m", index=1)
+    expect(M.encode(M.replace(M.sample_human_pose_frame(), capture_stamp_secs=math.inf)),
+           "bad_value", field="capture_stamp_secs", index=0)
+    err = expect(M.encode(M.replace(M.sample_human_pose_frame(), source="")), "invalid", field="source")
+    assert "empty" in str(err)
+
+
+def test_human_pose_frame_wire():
+    good = M.encode(M.sample_human_pose_frame())
+    assert M.peek_kind(good) == "human_pose_frame"
+    expect(good, "wrong_kind", M.MotionFrame, expected="motion_frame", got="human_pose_frame")
+    expect(M.encode(M.sample_motion_frame()), "wrong_kind", M.HumanPoseFrame,
+           expected="human_pose_frame", got="motion_frame")
+    # Fields with a serde default may be missing: camera_frame false, the Options None.
+    h = M.decode(reencode(
+        good, lambda b: [b.pop(k) for k in ("camera_frame", "joint_rot_wxyz", "confidence")]))
+    assert (h.camera_frame, h.joint_rot_wxyz, h.confidence) == (False, None, None)
+    err = expect(reencode(good, lambda b: b.pop("joints_m")), "malformed")
+    assert "missing field `joints_m`" in str(err) and "human_pose_frame" in str(err)
+    expect(reencode(good, lambda b: b.update(camera_frame=1)), "malformed")
+    expect(reencode(good, lambda b: b.update(capture_stamp_secs=12)), "malformed")
+    expect(reencode(good, lambda b: b.update(root_pos_m=[0.0, 0.0])), "malformed")
+
+
 # ---------------------------------------------------------------- control
 
 
@@ -421,6 +647,9 @@ def test_keys():
     assert k.prefix == "exbody"
     assert k.motion("cam0") == "exbody/motion/cam0"
     assert k.motion_all() == "exbody/motion/*"
+    assert k.human("webcam") == "exbody/human/webcam"
+    assert k.human_all() == "exbody/human/*"
+    assert k.source_of("exbody/human/webcam") == "webcam"
     assert k.cmd_vel("joy") == "exbody/cmd_vel/joy"
     assert k.cmd_vel_all() == "exbody/cmd_vel/*"
     assert k.control() == "exbody/control"

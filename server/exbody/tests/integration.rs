@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use exbody::rt::{Inputs, LiveInputs, RtLoop, SimClock, SinkQueue};
 use exbody_motion::BuiltinProgram;
 use exbody_schema::{
-    Control, ControlCommand, MotionFrame, SessionInfo, TwinState, VelocityCommand, decode, encode, samples,
+    Control, ControlCommand, HumanPoseFrame, MotionFrame, SessionInfo, TwinState, VelocityCommand, decode, encode, samples,
 };
 use exbody_twin::{Controller, ReferencePd, Twin, TwinConfig};
 use zenoh::Wait;
@@ -181,6 +181,7 @@ fn zenoh_round_trip_of_every_message_type_with_python() {
     for (key, bytes) in &got {
         match key.rsplit('/').next().unwrap_or_default() {
             "motion_frame" => assert_eq!(decode::<MotionFrame>(bytes).expect("mf"), samples::motion_frame()),
+            "human_pose_frame" => assert_eq!(decode::<HumanPoseFrame>(bytes).expect("hp"), samples::human_pose_frame()),
             "velocity_command" => assert_eq!(decode::<VelocityCommand>(bytes).expect("vc"), samples::velocity_command()),
             "twin_state" => assert_eq!(decode::<TwinState>(bytes).expect("ts"), samples::twin_state()),
             "session_info" => assert_eq!(decode::<SessionInfo>(bytes).expect("si"), samples::session_info()),

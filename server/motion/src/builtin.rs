@@ -188,6 +188,7 @@ impl BuiltinProgram {
             root_lin_vel_mps: None,
             root_ang_vel_radps: None,
             keypoints_m: None,
+            ..Default::default()
         }
     }
 }

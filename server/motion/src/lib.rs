@@ -23,6 +23,8 @@ mod error;
 pub mod human;
 pub mod import;
 pub mod labels;
+pub mod player;
+pub mod shaper;
 pub mod library;
 pub mod retarget;
 pub mod robot;

@@ -133,6 +133,11 @@ pub enum TermKind {
     RefRootLinVel,
     /// Reference root angular velocity, heading frame, rad/s.
     RefRootAngVel,
+    /// Reference root linear velocity in the reference root's own frame (rotated by the
+    /// inverse of its full orientation), m/s (TWIST2).
+    RefRootLinVelRoot,
+    /// Reference root angular velocity in the reference root's own frame, rad/s (TWIST2).
+    RefRootAngVelRoot,
     RefRollPitchYaw,
     /// Reference root height, m.
     RefHeight,
@@ -151,7 +156,7 @@ pub enum TermKind {
     BaseLinVel,
 }
 
-const ALL_TERMS: [TermKind; 24] = [
+const ALL_TERMS: [TermKind; 26] = [
     TermKind::BaseAngVel,
     TermKind::ProjectedGravity,
     TermKind::VelocityCommand,
@@ -168,6 +173,8 @@ const ALL_TERMS: [TermKind; 24] = [
     TermKind::RefKeypointsLocal,
     TermKind::RefRootLinVel,
     TermKind::RefRootAngVel,
+    TermKind::RefRootLinVelRoot,
+    TermKind::RefRootAngVelRoot,
     TermKind::RefRollPitchYaw,
     TermKind::RefHeight,
     TermKind::RefOrientation6d,
@@ -197,6 +204,8 @@ impl TermKind {
             Self::RefKeypointsLocal => "ref_keypoints_local",
             Self::RefRootLinVel => "ref_root_lin_vel",
             Self::RefRootAngVel => "ref_root_ang_vel",
+            Self::RefRootLinVelRoot => "ref_root_lin_vel_root",
+            Self::RefRootAngVelRoot => "ref_root_ang_vel_root",
             Self::RefRollPitchYaw => "ref_roll_pitch_yaw",
             Self::RefHeight => "ref_height",
             Self::RefOrientation6d => "ref_orientation_6d",
@@ -226,6 +235,8 @@ impl TermKind {
             | Self::RollPitchYaw
             | Self::RefRootLinVel
             | Self::RefRootAngVel
+            | Self::RefRootLinVelRoot
+            | Self::RefRootAngVelRoot
             | Self::RefRollPitchYaw
             | Self::BaseLinVel => 3,
             Self::Roll | Self::Pitch | Self::Yaw | Self::RefHeight | Self::TimeStep => 1,
@@ -251,6 +262,8 @@ impl TermKind {
                 | Self::RefKeypointsLocal
                 | Self::RefRootLinVel
                 | Self::RefRootAngVel
+                | Self::RefRootLinVelRoot
+                | Self::RefRootAngVelRoot
                 | Self::RefRollPitchYaw
                 | Self::RefHeight
                 | Self::RefOrientation6d
@@ -282,14 +295,27 @@ pub struct ObsTerm {
     pub clip: Option<Vec<(f64, f64)>>,
     /// Multiplier per value.
     pub scale: Vec<f64>,
-    /// Steps of history, newest included (1: the current value only).
+    /// Steps of history emitted: with `include_current`, the newest is this tick's (1: the
+    /// current value only); without, the `history` steps before this tick (zeros, or the
+    /// first value under `repeat_first`, before there were any).
     pub history: usize,
+    pub include_current: bool,
     pub encoding: Option<PhaseEncoding>,
     /// Values per step.
     pub size: usize,
+    /// Reference terms: read the reference this far ahead (the source's look-ahead frame;
+    /// the current frame, counted, when the source has none). 0: the current reference.
+    pub lead_secs: f64,
+    /// Positions (after `indices`) forced to 0 (a per-joint mask, from `zero_joints`).
+    pub zeroed: Vec<usize>,
 }
 
 impl ObsTerm {
+    /// Part of the step-major history block (more than the current value, or past values only).
+    pub fn in_history_block(&self) -> bool {
+        self.history > 1 || !self.include_current
+    }
+
     /// Value `k` of this term after its clip (raw units, before `scale`).
     pub fn bound(&self, k: usize, v: f64) -> f64 {
         match self.clip.as_ref().and_then(|c| c.get(k)) {
@@ -491,6 +517,16 @@ struct TermToml {
     indices: Option<Vec<usize>>,
     #[serde(default)]
     encoding: Option<PhaseEncoding>,
+    #[serde(default = "yes")]
+    include_current: bool,
+    #[serde(default)]
+    lead_secs: f64,
+    #[serde(default)]
+    zero_joints: Vec<String>,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn one() -> usize {
@@ -525,6 +561,7 @@ impl Manifest {
 
         validate_joints(&raw.joints, raw.wrists).map_err(&fail)?;
         let n = raw.joints.len();
+        let joint_names: Vec<&str> = raw.joints.iter().map(|j| j.name.as_str()).collect();
 
         let scale = expand(&raw.action.scale, n).map_err(|e| fail(format!("action.scale: {e}")))?;
         if let Some(c) = raw.action.clip
@@ -558,9 +595,14 @@ impl Manifest {
         let phase_values = raw.phase.as_ref().map_or(0, |p| p.offsets_rad.len());
         let mut obs = Vec::with_capacity(raw.obs.len());
         for (i, t) in raw.obs.iter().enumerate() {
-            let term = resolve_term(t, n, phase_values, raw.phase.is_some(), raw.anchor.is_some())
+            let term = resolve_term(t, &joint_names, phase_values, raw.phase.is_some(), raw.anchor.is_some())
                 .map_err(|e| fail(format!("obs[{i}] (`{}`): {e}", t.term)))?;
             obs.push(term);
+        }
+        let mut leads: Vec<f64> = obs.iter().map(|t| t.lead_secs).filter(|l| *l > 0.0).collect();
+        leads.dedup();
+        if leads.len() > 1 {
+            return Err(fail(format!("reference terms may share one `lead_secs` > 0, found {leads:?}")));
         }
         if obs.is_empty() {
             return Err(fail("the observation spec has no terms".into()));
@@ -675,7 +717,7 @@ fn expand(s: &Scalars, n: usize) -> Result<Vec<f64>, String> {
 
 fn resolve_term(
     t: &TermToml,
-    num_joints: usize,
+    joint_names: &[&str],
     phase_values: usize,
     has_phase: bool,
     has_anchor: bool,
@@ -697,6 +739,7 @@ fn resolve_term(
         (_, Some(_)) => return Err("`encoding` applies to `phase` only".into()),
         (_, None) => None,
     };
+    let num_joints = joint_names.len();
     let mut raw_size = kind.raw_size(num_joints, phase_values);
     if encoding == Some(PhaseEncoding::SinCos) {
         raw_size *= 2;
@@ -734,15 +777,52 @@ fn resolve_term(
     {
         return Err(format!("clip range [{lo}, {hi}] is not a finite range"));
     }
-    Ok(ObsTerm { kind, indices: t.indices.clone(), clip, scale, history: t.history, encoding, size })
+    if !(t.lead_secs.is_finite() && (0.0..=exbody_schema::MAX_LOOKAHEAD_SECS).contains(&t.lead_secs)) {
+        return Err(format!("lead_secs = {} must be in [0, {}]", t.lead_secs, exbody_schema::MAX_LOOKAHEAD_SECS));
+    }
+    if t.lead_secs > 0.0 && !kind.uses_reference() {
+        return Err("`lead_secs` applies to reference terms only".into());
+    }
+    let mut zeroed = Vec::new();
+    if !t.zero_joints.is_empty() {
+        if kind.raw_size(num_joints, phase_values) != num_joints || kind == TermKind::Phase {
+            return Err("`zero_joints` applies to per-joint terms only".into());
+        }
+        for name in &t.zero_joints {
+            let j = joint_names
+                .iter()
+                .position(|n| n == name)
+                .ok_or_else(|| format!("zero_joints: `{name}` is not one of the policy's joints"))?;
+            let k = match &t.indices {
+                None => Some(j),
+                Some(ix) => ix.iter().position(|i| *i == j),
+            };
+            zeroed.extend(k);
+        }
+    }
+    Ok(ObsTerm {
+        kind,
+        indices: t.indices.clone(),
+        clip,
+        scale,
+        history: t.history,
+        include_current: t.include_current,
+        encoding,
+        size,
+        lead_secs: t.lead_secs,
+        zeroed,
+    })
 }
 
 fn check_step_major(obs: &[ObsTerm]) -> Result<(), String> {
-    let hist: Vec<usize> = obs.iter().enumerate().filter(|(_, t)| t.history > 1).map(|(i, _)| i).collect();
+    let hist: Vec<usize> = obs.iter().enumerate().filter(|(_, t)| t.in_history_block()).map(|(i, _)| i).collect();
     let (Some(first), Some(last)) = (hist.first(), hist.last()) else {
         return Ok(());
     };
-    let h = obs[*first].history;
+    let (h, cur) = (obs[*first].history, obs[*first].include_current);
+    if let Some(i) = hist.iter().find(|i| obs[**i].include_current != cur) {
+        return Err(format!("step_major: every history term agrees on `include_current`, obs[{i}] does not"));
+    }
     if let Some(i) = hist.iter().find(|i| obs[**i].history != h) {
         return Err(format!(
             "step_major: every history term shares one length, obs[{i}] has {} but obs[{first}] has {h}",

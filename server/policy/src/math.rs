@@ -47,6 +47,16 @@ pub fn matrix(q: Quat) -> [[f64; 3]; 3] {
     ]
 }
 
+/// `R(q) v`: a vector of the frame of `q` in the world.
+pub fn rotate(q: Quat, v: Vec3) -> Vec3 {
+    let m = matrix(q);
+    [
+        m[0][0] * v[0] + m[0][1] * v[1] + m[0][2] * v[2],
+        m[1][0] * v[0] + m[1][1] * v[1] + m[1][2] * v[2],
+        m[2][0] * v[0] + m[2][1] * v[1] + m[2][2] * v[2],
+    ]
+}
+
 /// `R(q)ᵀ v`: a world vector in the frame of `q`.
 pub fn rotate_inv(q: Quat, v: Vec3) -> Vec3 {
     let m = matrix(q);

@@ -62,6 +62,9 @@ pub struct ObservationStats {
     pub missing_reference_fields: u64,
     /// Builds where `keybody_diff` had no robot keypoints.
     pub missing_robot_keypoints: u64,
+    /// Builds where a term wanted the reference ahead and the source sent no such frame
+    /// (the current reference used).
+    pub missing_lookahead_builds: u64,
 }
 
 #[derive(Clone)]
@@ -76,14 +79,20 @@ struct TermState {
 }
 
 impl TermState {
+    /// Frames kept: the emitted history, plus this tick's when only past ones are emitted.
+    fn ring_len(term: &ObsTerm) -> usize {
+        term.history + usize::from(!term.include_current)
+    }
+
+    /// Frame `k` of the ring, oldest first (the emitted ones are `0..history`).
     fn frame(&self, k_oldest_first: usize) -> &[f32] {
-        let h = self.term.history;
+        let h = Self::ring_len(&self.term);
         let slot = (self.next + k_oldest_first) % h;
         &self.ring[slot * self.term.size..(slot + 1) * self.term.size]
     }
 
     fn push(&mut self, frame: &[f32], init: HistoryInit) {
-        let (h, n) = (self.term.history, self.term.size);
+        let (h, n) = (Self::ring_len(&self.term), self.term.size);
         if !self.filled {
             for slot in 0..h {
                 let dst = &mut self.ring[slot * n..(slot + 1) * n];
@@ -120,8 +129,33 @@ struct RefScratch {
     lin_vel: Option<[f64; 3]>,
     ang_vel: Option<[f64; 3]>,
     rpy: Option<[f64; 3]>,
+    /// World-from-root orientation of the reference.
+    root: Option<Quat>,
     height: Option<f64>,
     anchor: Option<Quat>,
+}
+
+impl RefScratch {
+    fn new(n: usize) -> Self {
+        Self {
+            joint_pos: vec![0.0; n],
+            joint_vel: vec![0.0; n],
+            has_joint_vel: false,
+            keypoints: None,
+            lin_vel: None,
+            ang_vel: None,
+            rpy: None,
+            root: None,
+            height: None,
+            anchor: None,
+        }
+    }
+
+    /// A heading-frame vector of the reference in its root's own frame.
+    fn heading_to_root(&self, v: Option<[f64; 3]>) -> Option<[f64; 3]> {
+        let (v, root, rpy) = (v?, self.root?, self.rpy?);
+        Some(math::rotate_inv(root, math::rotate(math::from_yaw(rpy[2]), v)))
+    }
 }
 
 /// Builds the flat observation of one policy, with its history buffers.
@@ -136,6 +170,8 @@ pub struct ObservationBuilder {
     /// Wrist index ([`exbody_schema::G1_WRIST_JOINTS`]) of each policy joint, when the
     /// manifest wants measured wrists (`held`/`actuated`).
     wrist_of: Vec<Option<usize>>,
+    /// Wrist index of each policy joint, for reference wrists (whatever the handling).
+    ref_wrist_of: Vec<Option<usize>>,
     phase_spec: Option<PhaseSpec>,
     phase_rad: Vec<f64>,
     phase_dt_rad: f64,
@@ -147,6 +183,10 @@ pub struct ObservationBuilder {
     ticks: u64,
     frame: Vec<f32>,
     reference: RefScratch,
+    /// The reference `lead_secs` ahead, for terms that read it.
+    reference_lead: RefScratch,
+    lead_secs: f64,
+    control_hz: f64,
     q: Vec<f64>,
     qd: Vec<f64>,
     out: Vec<f32>,
@@ -163,7 +203,7 @@ impl ObservationBuilder {
             .iter()
             .map(|t| TermState {
                 term: t.clone(),
-                ring: vec![0.0; t.size * t.history],
+                ring: vec![0.0; t.size * TermState::ring_len(t)],
                 next: 0,
                 filled: false,
                 raw: Vec::with_capacity(t.size.max(2 * n)),
@@ -209,17 +249,11 @@ impl ObservationBuilder {
             needs_reference: manifest.obs.iter().any(|t| t.kind.uses_reference()),
             ticks: 0,
             frame: Vec::with_capacity(max_size),
-            reference: RefScratch {
-                joint_pos: vec![0.0; n],
-                joint_vel: vec![0.0; n],
-                has_joint_vel: false,
-                keypoints: None,
-                lin_vel: None,
-                ang_vel: None,
-                rpy: None,
-                height: None,
-                anchor: None,
-            },
+            reference: RefScratch::new(n),
+            reference_lead: RefScratch::new(n),
+            lead_secs: manifest.obs.iter().map(|t| t.lead_secs).fold(0.0, f64::max),
+            control_hz: manifest.control_rate_hz,
+            ref_wrist_of: names.iter().map(|n| exbody_schema::G1_WRIST_JOINTS.iter().position(|w| w == n)).collect(),
             q: vec![0.0; n],
             qd: vec![0.0; n],
             out: Vec::with_capacity(manifest.obs_size()),
@@ -312,6 +346,9 @@ impl ObservationBuilder {
                 v = term.bound(k, v);
                 self.frame.push((v * term.scale[k]) as f32);
             }
+            for k in &term.zeroed {
+                self.frame[*k] = 0.0;
+            }
             let frame = std::mem::take(&mut self.frame);
             self.terms[ti].push(&frame, self.init);
             self.frame = frame;
@@ -355,12 +392,40 @@ impl ObservationBuilder {
     }
 
     fn resolve_reference(&mut self, input: &ObservationInput<'_>) {
+        let mut r = std::mem::replace(&mut self.reference, RefScratch::new(0));
+        self.fill_reference(&mut r, input.reference, input.sensors);
+        self.reference = r;
+        if self.lead_secs > 0.0 {
+            let mut r = std::mem::replace(&mut self.reference_lead, RefScratch::new(0));
+            match input.reference {
+                ReferenceInput::Motion(f) => {
+                    // Half a tick of tolerance: the look-ahead is sampled on the source's clock.
+                    let tol = 0.5 / self.control_hz;
+                    match f.ahead(self.lead_secs, tol) {
+                        Some(a) => self.fill_reference(&mut r, ReferenceInput::Motion(&a), input.sensors),
+                        None => {
+                            self.stats.missing_lookahead_builds += 1;
+                            self.fill_reference(&mut r, input.reference, input.sensors);
+                        }
+                    }
+                }
+                other => self.fill_reference(&mut r, other, input.sensors),
+            }
+            self.reference_lead = r;
+        }
+    }
+
+    fn fill_reference(&mut self, r: &mut RefScratch, reference: ReferenceInput<'_>, sensors: &Sensors) {
         let n = self.map.len();
-        let r = &mut self.reference;
-        match input.reference {
+        match reference {
             ReferenceInput::Motion(f) if f.joint_pos_rad.len() == ACTION_DIM => {
+                let wrists = f.wrist_pos_rad.as_ref().filter(|w| w.len() == exbody_schema::NUM_WRISTS);
                 for p in 0..n {
-                    r.joint_pos[p] = self.map.twin_of(p).map_or(self.default_rad[p], |t| f.joint_pos_rad[t]);
+                    r.joint_pos[p] = match (self.map.twin_of(p), self.ref_wrist_of[p], wrists) {
+                        (Some(t), _, _) => f.joint_pos_rad[t],
+                        (None, Some(w), Some(ws)) => ws[w],
+                        _ => self.default_rad[p],
+                    };
                 }
                 r.has_joint_vel = false;
                 r.keypoints = f.keypoints_m.as_ref().and_then(|k| <[f64; KEYPOINT_VALUES]>::try_from(k.as_slice()).ok());
@@ -368,6 +433,7 @@ impl ObservationBuilder {
                 r.ang_vel = f.root_ang_vel_radps;
                 let root = math::normalize(f.root_quat_wxyz);
                 r.rpy = Some(math::roll_pitch_yaw(root));
+                r.root = Some(root);
                 r.height = Some(f.root_pos_m[2]);
                 let default_rad = &self.default_rad;
                 r.anchor = self.anchor.as_ref().map(|a| {
@@ -388,6 +454,7 @@ impl ObservationBuilder {
                 r.lin_vel = None;
                 r.ang_vel = None;
                 r.rpy = None;
+                r.root = None;
                 r.height = None;
                 r.anchor = m.anchor_quat_wxyz.map(math::normalize);
             }
@@ -399,14 +466,16 @@ impl ObservationBuilder {
                 r.keypoints = None;
                 r.lin_vel = Some([0.0; 3]);
                 r.ang_vel = Some([0.0; 3]);
-                r.rpy = Some([0.0, 0.0, input.sensors.roll_pitch_yaw_rad[2]]);
+                let yaw = sensors.roll_pitch_yaw_rad[2];
+                r.rpy = Some([0.0, 0.0, yaw]);
+                r.root = Some(math::from_yaw(yaw));
                 r.height = Some(self.neutral_height_m);
                 r.anchor = None;
             }
         }
-        if self.reference.anchor.is_none() && self.anchor.is_some() {
+        if r.anchor.is_none() && self.anchor.is_some() {
             // No reference orientation: the robot's own (relative rotation = identity).
-            self.reference.anchor = Some(self.robot_anchor(input.sensors));
+            r.anchor = Some(self.robot_anchor(sensors));
         }
     }
 
@@ -421,7 +490,7 @@ impl ObservationBuilder {
     ) -> (u64, bool) {
         let s = input.sensors;
         let n = self.map.len();
-        let r = &self.reference;
+        let r = if term.lead_secs > 0.0 { &self.reference_lead } else { &self.reference };
         let mut missing = 0u64;
         let mut missing_keypoints = false;
         let opt3 = |v: Option<[f64; 3]>, raw: &mut Vec<f64>| -> u64 {
@@ -471,6 +540,8 @@ impl ObservationBuilder {
             },
             TermKind::RefRootLinVel => missing += opt3(r.lin_vel, raw),
             TermKind::RefRootAngVel => missing += opt3(r.ang_vel, raw),
+            TermKind::RefRootLinVelRoot => missing += opt3(r.heading_to_root(r.lin_vel), raw),
+            TermKind::RefRootAngVelRoot => missing += opt3(r.heading_to_root(r.ang_vel), raw),
             TermKind::RefRollPitchYaw => missing += opt3(r.rpy, raw),
             TermKind::RefHeight => match r.height {
                 Some(h) => raw.push(h),
@@ -544,10 +615,10 @@ fn emission_plan(obs: &[ObsTerm], order: HistoryOrder) -> Vec<(usize, usize)> {
         }
         HistoryOrder::StepMajor => {
             // The manifest guarantees the history terms are contiguous and share one length.
-            let block: Vec<usize> = (0..obs.len()).filter(|i| obs[*i].history > 1).collect();
+            let block: Vec<usize> = (0..obs.len()).filter(|i| obs[*i].in_history_block()).collect();
             let mut block_done = false;
             for (i, t) in obs.iter().enumerate() {
-                if t.history == 1 {
+                if !t.in_history_block() {
                     plan.push((i, 0));
                 } else if !block_done {
                     for k in 0..t.history {

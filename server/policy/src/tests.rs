@@ -111,6 +111,7 @@ fn frame() -> MotionFrame {
         root_lin_vel_mps: Some([0.5, 0.0, 0.01]),
         root_ang_vel_radps: Some([0.0, 0.1, 0.2]),
         keypoints_m: Some((0..36).map(|i| 0.01 * i as f64).collect()),
+        ..Default::default()
     }
 }
 

@@ -3,6 +3,7 @@
 //! | key | direction | message |
 //! |---|---|---|
 //! | `<prefix>/motion/<source>` | source → server | [`crate::MotionFrame`] |
+//! | `<prefix>/human/<source>` | source → server | [`crate::HumanPoseFrame`], retargeted in the server |
 //! | `<prefix>/cmd_vel/<source>` | source → server | [`crate::VelocityCommand`] |
 //! | `<prefix>/control` | viewer → server | [`crate::Control`] |
 //! | `<prefix>/twin/state` | server → viewer | [`crate::TwinState`], every tick |
@@ -28,6 +29,13 @@ impl Keys {
     /// Subscription to the motion frames of every source.
     pub fn motion_all(&self) -> String {
         format!("{}/motion/*", self.prefix)
+    }
+    /// Human pose frames from the named source.
+    pub fn human(&self, source: &str) -> String {
+        format!("{}/human/{source}", self.prefix)
+    }
+    pub fn human_all(&self) -> String {
+        format!("{}/human/*", self.prefix)
     }
     pub fn cmd_vel(&self, source: &str) -> String {
         format!("{}/cmd_vel/{source}", self.prefix)

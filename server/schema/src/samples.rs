@@ -1,7 +1,7 @@
 //! One filled-in example of every message type, for tests and docs on both sides of the wire.
 
 use crate::{
-    ACTION_DIM, Control, ControlCommand, EXBODY2_JOINTS, MotionFrame, NUM_KEY_BODIES, SessionInfo,
+    ACTION_DIM, Control, ControlCommand, EXBODY2_JOINTS, HUMAN_POSE_JOINTS, HumanPoseFrame, LookaheadFrame, MotionFrame, NUM_KEY_BODIES, NUM_WRISTS, SessionInfo,
     TwinState, VelocityCommand,
 };
 
@@ -21,6 +21,31 @@ pub fn motion_frame() -> MotionFrame {
         root_lin_vel_mps: Some([0.3, 0.0, 0.0]),
         root_ang_vel_radps: Some([0.0, 0.0, 0.1]),
         keypoints_m: Some(ramp(3 * NUM_KEY_BODIES, 1.2)),
+        wrist_pos_rad: Some(ramp(NUM_WRISTS, 0.3)),
+        foot_contact: Some([true, false]),
+        lookahead: vec![LookaheadFrame {
+            dt_secs: 0.02,
+            root_pos_m: [0.11, -0.2, 0.79],
+            root_quat_wxyz: [1.0, 0.0, 0.0, 0.0],
+            joint_pos_rad: ramp(ACTION_DIM, 0.7),
+            wrist_pos_rad: None,
+            root_lin_vel_mps: Some([0.3, 0.0, 0.0]),
+            root_ang_vel_radps: None,
+        }],
+    }
+}
+
+pub fn human_pose_frame() -> HumanPoseFrame {
+    HumanPoseFrame {
+        source: "webcam".into(),
+        seq: 3,
+        capture_stamp_secs: 12.5,
+        label: Some("wave".into()),
+        root_pos_m: [0.0, 0.0, 0.95],
+        joints_m: ramp(3 * HUMAN_POSE_JOINTS, 1.0),
+        joint_rot_wxyz: None,
+        confidence: Some(vec![0.9; HUMAN_POSE_JOINTS]),
+        camera_frame: true,
     }
 }
 
@@ -97,6 +122,7 @@ pub fn all_encoded() -> Vec<(&'static str, Vec<u8>)> {
     use crate::{Message, encode};
     let mut out = vec![
         (MotionFrame::KIND, encode(&motion_frame())),
+        (HumanPoseFrame::KIND, encode(&human_pose_frame())),
         (VelocityCommand::KIND, encode(&velocity_command())),
     ];
     out.extend(controls().iter().map(|c| (Control::KIND, encode(c))));

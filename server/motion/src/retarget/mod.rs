@@ -316,6 +316,9 @@ impl RefFrame {
             root_lin_vel_mps: Some(self.root_lin_vel_local_mps),
             root_ang_vel_radps: Some(self.root_ang_vel_local_radps),
             keypoints_m: Some(self.keypoints_local_m.iter().flatten().copied().collect()),
+            wrist_pos_rad: None,
+            foot_contact: Some(self.contact),
+            lookahead: Vec::new(),
         }
     }
 }

@@ -1,0 +1,424 @@
+//! What the tracker is asked to follow, made safe: the loop's reference shaper.
+//!
+//! Per tick it takes the active source's latest frame (or none, or a stale one) and the
+//! robot's own pose, and returns the reference to track:
+//!
+//! - **Blends** from the robot's current pose into the motion over `blend_secs`: at the
+//!   first frame, after every source switch, after a reset and when a silent source speaks
+//!   again; and from the last reference into a frame that **jumps** (joints faster than
+//!   `max_joint_speed_radps`, the root faster than `max_root_speed_mps`), which is counted.
+//! - **Refuses** impossible frames (non-finite values, the root below `min_root_height_m`,
+//!   tilted past `max_tilt_rad`: lying down) and holds the last good reference; counted.
+//! - **Stands** when the source is stale (silent, stalled, or refusing for longer than its
+//!   timeout): the reference blends into the standing pose over `blend_secs` and holds it.
+//!
+//! Blending mixes joints linearly, the root height linearly and the root tilt by slerp (the
+//! yaw is the motion's own: trackers see local quantities only), and scales the motion's
+//! velocities by the blend weight. Deterministic: the loop replays it bit for bit.
+
+use exbody_schema::{ACTION_DIM, LookaheadFrame, MotionFrame, NUM_WRISTS};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+/// Limits and times of the shaper.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShaperConfig {
+    pub blend_secs: f64,
+    pub max_joint_speed_radps: f64,
+    pub max_root_speed_mps: f64,
+    pub min_root_height_m: f64,
+    pub max_tilt_rad: f64,
+}
+
+impl Default for ShaperConfig {
+    fn default() -> Self {
+        Self {
+            blend_secs: 0.5,
+            max_joint_speed_radps: 30.0,
+            max_root_speed_mps: 6.0,
+            min_root_height_m: 0.35,
+            max_tilt_rad: 1.0,
+        }
+    }
+}
+
+/// What the shaper is doing this tick (shown on the HUD, recorded in every twin state).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ShaperMode {
+    /// No source has spoken: the standing pose.
+    Waiting,
+    /// Blending into the motion.
+    Blending,
+    Tracking,
+    /// The last frame was refused: holding the previous reference.
+    Holding,
+    /// The source is stale: blending into / holding the standing pose.
+    Standing,
+}
+
+impl ShaperMode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Waiting => "waiting",
+            Self::Blending => "blending",
+            Self::Tracking => "tracking",
+            Self::Holding => "holding (frame refused)",
+            Self::Standing => "standing (source silent)",
+        }
+    }
+}
+
+/// Something worth a log line and a counter.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ShaperEvent {
+    BlendIn { reason: &'static str },
+    Jump { what: String },
+    Refused { why: String },
+    Stand,
+}
+
+/// Counters since the start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ShaperStats {
+    pub blends: u64,
+    pub jumps: u64,
+    pub refused: u64,
+    pub stands: u64,
+}
+
+#[derive(Debug, Clone)]
+struct Blend {
+    from: MotionFrame,
+    start_secs: f64,
+}
+
+/// The shaper's state (cloned into loop checkpoints).
+#[derive(Debug, Clone)]
+pub struct ReferenceShaper {
+    config: ShaperConfig,
+    last_out: Option<MotionFrame>,
+    last_in: Option<(u64, f64, MotionFrame)>,
+    blend: Option<Blend>,
+    mode: ShaperMode,
+    standing: bool,
+    /// A fresh start is pending (first frame, source switch, reset).
+    restart: Option<&'static str>,
+    stats: ShaperStats,
+}
+
+fn quat(q: [f64; 4]) -> UnitQuaternion<f64> {
+    UnitQuaternion::new_normalize(Quaternion::new(q[0], q[1], q[2], q[3]))
+}
+
+fn wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
+    [q.w, q.i, q.j, q.k]
+}
+
+fn tilt_rad(q: [f64; 4]) -> f64 {
+    let up = quat(q) * Vector3::z();
+    up.z.clamp(-1.0, 1.0).acos()
+}
+
+/// `to` with the orientation's yaw replaced by `yaw_from`'s.
+fn with_yaw_of(q: [f64; 4], yaw_from: [f64; 4]) -> UnitQuaternion<f64> {
+    let (r, p, _) = quat(q).euler_angles();
+    let (_, _, y) = quat(yaw_from).euler_angles();
+    UnitQuaternion::from_euler_angles(r, p, y)
+}
+
+fn mix(a: f64, b: f64, w: f64) -> f64 {
+    a + (b - a) * w
+}
+
+fn mix_vec(a: &[f64], b: &[f64], w: f64) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| mix(*x, *y, w)).collect()
+}
+
+fn scale3(v: Option<[f64; 3]>, w: f64) -> Option<[f64; 3]> {
+    v.map(|v| v.map(|x| x * w))
+}
+
+/// `from` (a pose: velocities ignored) blended into `to` with weight `w` in [0, 1].
+pub fn blend_frames(from: &MotionFrame, to: &MotionFrame, w: f64, w_ahead: impl Fn(f64) -> f64) -> MotionFrame {
+    let w = w.clamp(0.0, 1.0);
+    let rot = |q_from: [f64; 4], q_to: [f64; 4], w: f64| {
+        wxyz(&with_yaw_of(q_from, q_to).slerp(&quat(q_to), w))
+    };
+    let wrists = |fw: &Option<Vec<f64>>, tw: &Option<Vec<f64>>, w: f64| match (fw, tw) {
+        (Some(a), Some(b)) if a.len() == NUM_WRISTS && b.len() == NUM_WRISTS => Some(mix_vec(a, b, w)),
+        (_, b) => b.clone(),
+    };
+    let root_pos = |to: [f64; 3], w: f64| [to[0], to[1], mix(from.root_pos_m[2], to[2], w)];
+    MotionFrame {
+        source: to.source.clone(),
+        seq: to.seq,
+        stamp_secs: to.stamp_secs,
+        label: to.label.clone(),
+        root_pos_m: root_pos(to.root_pos_m, w),
+        root_quat_wxyz: rot(from.root_quat_wxyz, to.root_quat_wxyz, w),
+        joint_pos_rad: mix_vec(&from.joint_pos_rad, &to.joint_pos_rad, w),
+        root_lin_vel_mps: scale3(to.root_lin_vel_mps, w),
+        root_ang_vel_radps: scale3(to.root_ang_vel_radps, w),
+        keypoints_m: to.keypoints_m.clone(),
+        wrist_pos_rad: wrists(&from.wrist_pos_rad, &to.wrist_pos_rad, w),
+        foot_contact: to.foot_contact,
+        lookahead: to
+            .lookahead
+            .iter()
+            .map(|a| {
+                let wa = w_ahead(a.dt_secs).clamp(0.0, 1.0);
+                LookaheadFrame {
+                    dt_secs: a.dt_secs,
+                    root_pos_m: root_pos(a.root_pos_m, wa),
+                    root_quat_wxyz: rot(from.root_quat_wxyz, a.root_quat_wxyz, wa),
+                    joint_pos_rad: mix_vec(&from.joint_pos_rad, &a.joint_pos_rad, wa),
+                    wrist_pos_rad: wrists(&from.wrist_pos_rad, &a.wrist_pos_rad, wa),
+                    root_lin_vel_mps: scale3(a.root_lin_vel_mps, wa),
+                    root_ang_vel_radps: scale3(a.root_ang_vel_radps, wa),
+                }
+            })
+            .collect(),
+    }
+}
+
+impl ReferenceShaper {
+    pub fn new(config: ShaperConfig) -> Self {
+        Self {
+            config,
+            last_out: None,
+            last_in: None,
+            blend: None,
+            mode: ShaperMode::Waiting,
+            standing: false,
+            restart: Some("start"),
+            stats: ShaperStats::default(),
+        }
+    }
+
+    pub fn config(&self) -> ShaperConfig {
+        self.config
+    }
+
+    pub fn mode(&self) -> ShaperMode {
+        self.mode
+    }
+
+    pub fn stats(&self) -> ShaperStats {
+        self.stats
+    }
+
+    /// The next frame starts from the robot's pose again (a source switch, a reset).
+    pub fn restart(&mut self, reason: &'static str) {
+        self.restart = Some(reason);
+        self.last_in = None;
+    }
+
+    /// Why `f` cannot be tracked at all, if it cannot.
+    fn impossible(&self, f: &MotionFrame) -> Option<String> {
+        let finite = f.root_pos_m.iter().chain(&f.root_quat_wxyz).chain(&f.joint_pos_rad).all(|v| v.is_finite());
+        if !finite || f.joint_pos_rad.len() != ACTION_DIM {
+            return Some("non-finite or malformed frame".into());
+        }
+        if f.root_pos_m[2] < self.config.min_root_height_m {
+            return Some(format!("root height {:.2} m is below {:.2} m (lying down)", f.root_pos_m[2], self.config.min_root_height_m));
+        }
+        let tilt = tilt_rad(f.root_quat_wxyz);
+        if tilt > self.config.max_tilt_rad {
+            return Some(format!("root tilted {:.2} rad (limit {:.2})", tilt, self.config.max_tilt_rad));
+        }
+        None
+    }
+
+    /// A jump from the previous input frame to `f`, if there is one.
+    fn jump(&self, f: &MotionFrame) -> Option<String> {
+        let (_, stamp, prev) = self.last_in.as_ref()?;
+        let dt = (f.stamp_secs - stamp).max(0.02);
+        let dq = prev.joint_pos_rad.iter().zip(&f.joint_pos_rad).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        if dq / dt > self.config.max_joint_speed_radps {
+            return Some(format!("joints moved {dq:.2} rad in {dt:.3} s"));
+        }
+        let dp = (Vector3::from(prev.root_pos_m) - Vector3::from(f.root_pos_m)).norm();
+        if dp / dt > self.config.max_root_speed_mps {
+            return Some(format!("root moved {dp:.2} m in {dt:.3} s"));
+        }
+        None
+    }
+
+    fn blend_weight(&self, b: &Blend, t_secs: f64) -> f64 {
+        if self.config.blend_secs <= 0.0 { 1.0 } else { ((t_secs - b.start_secs) / self.config.blend_secs).clamp(0.0, 1.0) }
+    }
+
+    /// The reference for session time `t_secs`: `frame` is the source's latest (None: none
+    /// yet), `stale` whether it went silent; `robot` is the robot's own pose as a frame and
+    /// `standing` the pose to stand in. Events go to `events`.
+    pub fn shape(
+        &mut self,
+        t_secs: f64,
+        frame: Option<&MotionFrame>,
+        stale: bool,
+        robot: &MotionFrame,
+        standing: &MotionFrame,
+        events: &mut Vec<ShaperEvent>,
+    ) -> MotionFrame {
+        let start_from = |s: &Self| s.last_out.clone().unwrap_or_else(|| robot.clone());
+        // Stand: a silent source, or none at all.
+        let frame = match frame {
+            Some(f) if !stale => Some(f),
+            _ => None,
+        };
+        let Some(f) = frame else {
+            if self.last_out.is_none() {
+                self.mode = ShaperMode::Waiting;
+                self.restart.get_or_insert("start");
+                let out = blend_frames(robot, standing, 1.0, |_| 1.0);
+                return out;
+            }
+            if !self.standing {
+                self.standing = true;
+                self.stats.stands += 1;
+                events.push(ShaperEvent::Stand);
+                self.blend = Some(Blend { from: start_from(self), start_secs: t_secs });
+                self.restart = Some("source back");
+                self.last_in = None;
+            }
+            self.mode = ShaperMode::Standing;
+            let out = match &self.blend {
+                Some(b) => {
+                    let w = self.blend_weight(b, t_secs);
+                    blend_frames(&b.from, standing, w, |dt| self.blend_weight(b, t_secs + dt))
+                }
+                None => standing.clone(),
+            };
+            self.last_out = Some(out.clone());
+            return out;
+        };
+        self.standing = false;
+
+        if let Some(why) = self.impossible(f) {
+            self.stats.refused += 1;
+            events.push(ShaperEvent::Refused { why });
+            self.mode = ShaperMode::Holding;
+            let out = self.last_out.clone().unwrap_or_else(|| blend_frames(robot, standing, 1.0, |_| 1.0));
+            self.last_out = Some(out.clone());
+            return out;
+        }
+        let fresh = self.last_in.as_ref().is_none_or(|(seq, stamp, _)| *seq != f.seq || *stamp != f.stamp_secs);
+        if let Some(reason) = self.restart.take() {
+            self.stats.blends += 1;
+            events.push(ShaperEvent::BlendIn { reason });
+            let from = if reason == "source back" { start_from(self) } else { robot.clone() };
+            self.blend = Some(Blend { from, start_secs: t_secs });
+        } else if fresh && let Some(what) = self.jump(f) {
+            self.stats.jumps += 1;
+            events.push(ShaperEvent::Jump { what });
+            self.blend = Some(Blend { from: start_from(self), start_secs: t_secs });
+        }
+        if fresh {
+            self.last_in = Some((f.seq, f.stamp_secs, f.clone()));
+        }
+        let out = match &self.blend {
+            Some(b) if self.blend_weight(b, t_secs) < 1.0 => {
+                self.mode = ShaperMode::Blending;
+                let w = self.blend_weight(b, t_secs);
+                blend_frames(&b.from, f, w, |dt| self.blend_weight(b, t_secs + dt))
+            }
+            _ => {
+                self.blend = None;
+                self.mode = ShaperMode::Tracking;
+                f.clone()
+            }
+        };
+        self.last_out = Some(out.clone());
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pose(q: f64, z: f64, seq: u64, t: f64) -> MotionFrame {
+        MotionFrame {
+            source: "s".into(),
+            seq,
+            stamp_secs: t,
+            root_pos_m: [0.0, 0.0, z],
+            root_quat_wxyz: [1.0, 0.0, 0.0, 0.0],
+            joint_pos_rad: vec![q; ACTION_DIM],
+            root_lin_vel_mps: Some([1.0, 0.0, 0.0]),
+            ..Default::default()
+        }
+    }
+
+    fn run(sh: &mut ReferenceShaper, t: f64, f: Option<&MotionFrame>, stale: bool) -> (MotionFrame, Vec<ShaperEvent>) {
+        let mut ev = Vec::new();
+        let out = sh.shape(t, f, stale, &pose(0.0, 0.75, 0, 0.0), &pose(0.1, 0.78, 0, 0.0), &mut ev);
+        (out, ev)
+    }
+
+    #[test]
+    fn starts_from_the_robot_and_blends_in() {
+        let mut sh = ReferenceShaper::new(ShaperConfig::default());
+        let (a, ev) = run(&mut sh, 0.0, Some(&pose(1.0, 0.75, 1, 0.0)), false);
+        assert_eq!(ev, vec![ShaperEvent::BlendIn { reason: "start" }]);
+        assert_eq!(a.joint_pos_rad[0], 0.0);
+        assert_eq!(a.root_lin_vel_mps, Some([0.0, 0.0, 0.0]));
+        let (b, _) = run(&mut sh, 0.25, Some(&pose(1.0, 0.75, 2, 0.25)), false);
+        assert!((b.joint_pos_rad[0] - 0.5).abs() < 1e-12);
+        assert_eq!(sh.mode(), ShaperMode::Blending);
+        let (c, _) = run(&mut sh, 0.5, Some(&pose(1.0, 0.75, 3, 0.5)), false);
+        assert_eq!(c.joint_pos_rad[0], 1.0);
+        assert_eq!(sh.mode(), ShaperMode::Tracking);
+    }
+
+    #[test]
+    fn a_jump_is_smoothed_and_counted() {
+        let mut sh = ReferenceShaper::new(ShaperConfig { blend_secs: 0.0, ..Default::default() });
+        run(&mut sh, 0.0, Some(&pose(0.0, 0.75, 1, 0.0)), false);
+        let mut cfg = sh.config();
+        cfg.blend_secs = 0.5;
+        sh.config = cfg;
+        // 2 rad in one tick, and a 3 m teleport.
+        let (out, ev) = run(&mut sh, 0.02, Some(&pose(2.0, 0.75, 2, 0.02)), false);
+        assert!(matches!(ev.as_slice(), [ShaperEvent::Jump { .. }]), "{ev:?}");
+        assert_eq!(out.joint_pos_rad[0], 0.0);
+        let mut tele = pose(2.0, 0.75, 3, 0.04);
+        tele.root_pos_m = [3.0, 0.0, 0.75];
+        let (_, ev) = run(&mut sh, 0.04, Some(&tele), false);
+        assert!(matches!(ev.as_slice(), [ShaperEvent::Jump { .. }]), "{ev:?}");
+        assert_eq!(sh.stats().jumps, 2);
+    }
+
+    #[test]
+    fn lying_down_and_nan_are_refused_and_the_last_reference_held() {
+        let mut sh = ReferenceShaper::new(ShaperConfig { blend_secs: 0.0, ..Default::default() });
+        let (good, _) = run(&mut sh, 0.0, Some(&pose(0.3, 0.75, 1, 0.0)), false);
+        let (held, ev) = run(&mut sh, 0.02, Some(&pose(0.3, 0.1, 2, 0.02)), false);
+        assert!(matches!(ev.as_slice(), [ShaperEvent::Refused { .. }]));
+        assert_eq!(held, good);
+        let mut nan = pose(0.3, 0.75, 3, 0.04);
+        nan.joint_pos_rad[5] = f64::NAN;
+        let (held, _) = run(&mut sh, 0.04, Some(&nan), false);
+        assert_eq!(held, good);
+        assert_eq!(sh.stats().refused, 2);
+        assert_eq!(sh.mode(), ShaperMode::Holding);
+    }
+
+    #[test]
+    fn a_silent_source_blends_to_standing_and_back() {
+        let mut sh = ReferenceShaper::new(ShaperConfig::default());
+        let f = pose(1.0, 0.75, 1, 0.0);
+        for k in 0..30 {
+            run(&mut sh, k as f64 * 0.02, Some(&pose(1.0, 0.75, k + 1, k as f64 * 0.02)), false);
+        }
+        let (_, ev) = run(&mut sh, 0.6, Some(&f), true);
+        assert_eq!(ev, vec![ShaperEvent::Stand]);
+        let (s, _) = run(&mut sh, 1.2, Some(&f), true);
+        assert!((s.joint_pos_rad[0] - 0.1).abs() < 1e-12, "{}", s.joint_pos_rad[0]);
+        assert_eq!(s.root_lin_vel_mps, Some([0.0, 0.0, 0.0]));
+        assert_eq!(sh.mode(), ShaperMode::Standing);
+        // Back: blends from the standing reference, not a jump.
+        let (b, ev) = run(&mut sh, 1.3, Some(&pose(1.0, 0.75, 99, 1.3)), false);
+        assert_eq!(ev, vec![ShaperEvent::BlendIn { reason: "source back" }]);
+        assert!((b.joint_pos_rad[0] - 0.1).abs() < 1e-12);
+    }
+}
