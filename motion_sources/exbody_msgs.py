@@ -497,6 +497,7 @@ class TwinState:
         ("fallen", ("bool",)),
         ("rejected_msgs", ("u64",)),
         ("wrist_pos_rad", ("opt_fvec",)),
+        ("reference_mode", ("opt_str",)),
     )
 
     tick: int
@@ -519,6 +520,8 @@ class TwinState:
     rejected_msgs: int
     #: The six wrist angles (G1 order) when the twin simulates them; None when welded.
     wrist_pos_rad: list[float] | None = None
+    #: What the loop does with the reference (tracking, blending, standing ...); None: unshaped.
+    reference_mode: str | None = None
 
 
 @dataclass(kw_only=True)
@@ -1286,6 +1289,7 @@ def sample_twin_state() -> TwinState:
         fallen=False,
         rejected_msgs=3,
         wrist_pos_rad=_ramp(NUM_WRISTS, 0.3),
+        reference_mode="tracking",
     )
 
 

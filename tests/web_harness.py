@@ -84,17 +84,18 @@ class Proc:
 
 
 class Server(Proc):
-    """The real exbody binary, without the rerun viewer, on the given zenoh port."""
+    """The real exbody binary, without the rerun viewer, on the given zenoh port; ``extra``
+    are more ``serve`` arguments (a policy, a file source ...)."""
 
-    def __init__(self, zport: int, prefix: str, rec_dir: Path) -> None:
+    def __init__(self, zport: int, prefix: str, rec_dir: Path, *extra: str, ready_timeout: float = 60.0) -> None:
         binary = exbody_bin()
         assert binary.exists(), f"{binary} missing: build with ./dev setup"
         super().__init__("exbody serve", [
             str(binary), "serve", "--listen", f"tcp/127.0.0.1:{zport}", "--prefix", prefix,
             "--web-port", str(free_port()), "--grpc-port", str(free_port()),
-            "--recordings-dir", str(rec_dir), "--no-viewer",
+            "--recordings-dir", str(rec_dir), "--no-viewer", *extra,
         ])
-        self.wait_line("Ctrl-C to stop", 60)
+        self.wait_line("Ctrl-C to stop", ready_timeout)
 
 
 class Viewer(Proc):

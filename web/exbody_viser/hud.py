@@ -95,7 +95,8 @@ def rows(snap: Snapshot, sender: str | None = None) -> list[Row]:
     info, st = snap.info, snap.state
     out.append(Row("session", "Session", info.session_id if info else "-", "ok" if info else "idle"))
     if st is None:
-        for key, label in (("source", "Source"), ("policy", "Policy"), ("label", "Action"), ("run", "State"),
+        for key, label in (("source", "Source"), ("policy", "Policy"), ("reference", "Reference"),
+                           ("label", "Action"), ("run", "State"),
                            ("error", "Tracking error"), ("worst", "Worst joint"), ("loop", "Loop"),
                            ("rejected", "Rejected")):
             out.append(Row(key, label, "-", "idle"))
@@ -103,6 +104,9 @@ def rows(snap: Snapshot, sender: str | None = None) -> list[Row]:
         live = level == "ok"
         out.append(Row("source", "Source", st.source))
         out.append(Row("policy", "Policy", st.controller))
+        mode = st.reference_mode
+        mode_level = "idle" if mode is None else ("ok" if mode == "tracking" else "warn")
+        out.append(Row("reference", "Reference", mode or "as sent", mode_level))
         out.append(Row("label", "Action", st.label or "-", "ok" if st.label else "idle"))
         if st.fallen:
             run, run_level = "FALLEN", "bad"

@@ -84,6 +84,74 @@ pub struct Subscriptions {
 }
 
 /// Subscribes to motion, velocity and control keys; payloads go straight into `inputs`.
+/// Human pose frames waiting for the retargeting thread (a full queue drops new frames: the
+/// retargeter is behind, and a stale pose is worth less than the next).
+pub const HUMAN_QUEUE: usize = 32;
+
+/// Retargets human pose frames ([`exbody_schema::HumanPoseFrame`]) on a thread of its own,
+/// one causal live retargeter per source, and leaves the robot frames in `inputs` like any
+/// motion source's. `fps`: the nominal rate of the streams.
+pub fn spawn_human_retargeter(
+    inputs: Arc<Inputs>,
+    model: exbody_motion::RobotModel,
+    fps: f64,
+) -> Result<(crossbeam_channel::Sender<(String, exbody_schema::HumanPoseFrame)>, JoinHandle<()>)> {
+    let (tx, rx) = crossbeam_channel::bounded::<(String, exbody_schema::HumanPoseFrame)>(HUMAN_QUEUE);
+    let handle = std::thread::Builder::new().name("human-retarget".into()).spawn(move || {
+        let mut live: std::collections::BTreeMap<String, exbody_motion::live_pose::LivePose> = Default::default();
+        for (key, h) in rx {
+            let pose = match live.get_mut(&h.source) {
+                Some(p) => p,
+                None => match exbody_motion::live_pose::LivePose::new(&model, fps) {
+                    Ok(p) => live.entry(h.source.clone()).or_insert(p),
+                    Err(e) => {
+                        tracing::error!(source = h.source, "cannot retarget this source: {e}");
+                        continue;
+                    }
+                },
+            };
+            match pose.push(&h) {
+                Ok(frame) => inputs.put_frame(frame),
+                Err(e) => inputs.reject(&key, &exbody_schema::SchemaError::Invalid { field: "joints_m", reason: format!("retargeting failed: {e}") }),
+            }
+        }
+    })?;
+    Ok((tx, handle))
+}
+
+/// Decodes a human pose payload and queues it for the retargeter (refusals counted).
+pub fn offer_human(inputs: &Inputs, queue: &crossbeam_channel::Sender<(String, exbody_schema::HumanPoseFrame)>, key: &str, payload: &[u8]) {
+    let decoded = exbody_schema::decode::<exbody_schema::HumanPoseFrame>(payload)
+        .and_then(|h| inputs.check_source(key, &h.source).map(|()| h));
+    match decoded {
+        Ok(h) => {
+            if queue.try_send((key.to_owned(), h)).is_err() {
+                tracing::debug!(key, "human pose queue full: frame dropped");
+            }
+        }
+        Err(e) => inputs.reject(key, &e),
+    }
+}
+
+/// The subscription to human pose frames, feeding the retargeting thread.
+pub fn subscribe_human(
+    session: &zenoh::Session,
+    keys: &Keys,
+    inputs: &Arc<Inputs>,
+    queue: crossbeam_channel::Sender<(String, exbody_schema::HumanPoseFrame)>,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
+    let inputs = Arc::clone(inputs);
+    let key = keys.human_all();
+    session
+        .declare_subscriber(key.as_str())
+        .callback(move |sample| {
+            let payload = sample.payload().to_bytes();
+            offer_human(&inputs, &queue, sample.key_expr().as_str(), &payload);
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))
+}
+
 pub fn subscribe(session: &zenoh::Session, keys: &Keys, inputs: &Arc<Inputs>) -> Result<Subscriptions> {
     type Offer = fn(&Inputs, &str, &[u8]);
     let routes: [(String, Offer); 3] = [

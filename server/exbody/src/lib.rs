@@ -5,6 +5,7 @@ pub mod assets;
 pub mod bench;
 pub mod bus;
 pub mod cli;
+pub mod eval;
 pub mod fidelity;
 pub mod motion_cli;
 pub mod recording;

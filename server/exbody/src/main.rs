@@ -1,6 +1,6 @@
 //! `exbody`: the teleoperation and visualization server for the Unitree G1.
 
-use exbody::{bench, cli, fidelity, motion_cli, replay, session};
+use exbody::{bench, cli, eval, fidelity, motion_cli, replay, session};
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -25,6 +25,9 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Run a policy in the twin and in MuJoCo on the same scenarios (prints a markdown table).
     Fidelity(fidelity::FidelityArgs),
+    /// The ExBody2 tracking protocol: a tracking policy on motion clips in the twin and in
+    /// MuJoCo (E_vel, MPKPE, MPJPE, falls); writes policies/TRACKING.md-style tables.
+    Eval(eval::EvalArgs),
     /// Motion files: import, retarget onto the G1 (motion library), inspect in rerun.
     #[command(subcommand)]
     Motion(motion_cli::MotionCommand),
@@ -43,6 +46,7 @@ fn main() -> std::process::ExitCode {
         Command::Serve(args) => session::serve(&cli.zenoh, args),
         Command::Bench(args) => bench::bench(args),
         Command::Fidelity(args) => fidelity::fidelity(args),
+        Command::Eval(args) => eval::eval(args),
         Command::Replay(args) => replay::replay(&cli.zenoh, args),
         Command::Recordings(cmd) => replay::recordings(cmd),
         Command::Motion(cmd) => motion_cli::run(cmd),

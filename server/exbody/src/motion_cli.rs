@@ -28,8 +28,9 @@ pub enum MotionCommand {
     Inspect(InspectArgs),
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Default)]
 pub enum Format {
+    #[default]
     Auto,
     Cmu,
     Bvh,
@@ -42,6 +43,7 @@ pub enum Format {
 }
 
 #[derive(Debug, Clone, Args)]
+#[derive(Default)]
 pub struct SourceArgs {
     /// Input format (auto: from the extension and content).
     #[arg(long, value_enum, default_value_t = Format::Auto)]
@@ -404,13 +406,15 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
 }
 
-fn retarget_one(
+/// The retargeted clip of a human source, from the cache when it holds a current one
+/// (keyed by the input bytes and the config), else retargeted now and cached. Also returns
+/// the metrics (when known) and whether it came from the cache.
+fn retarget_cached(
     model: &RobotModel,
     config: &RetargetConfig,
     s: &Source,
-    out_dir: &Path,
     cache_dir: &Path,
-) -> Result<Row> {
+) -> Result<(RetargetedClip, Vec<u8>, Option<ClipMetrics>, bool)> {
     let positions = match &s.loaded {
         Loaded::Human(p) => p,
         Loaded::Robot(_) | Loaded::Library(_) => {
@@ -421,23 +425,65 @@ fn retarget_one(
     let key = library::cache_key(&sources, config);
     let cached_path = cache_dir.join(format!("{key}.exmotion"));
     let metrics_path = cache_dir.join(format!("{key}.metrics.json"));
-    let out_path = out_dir.join(format!("{}.exmotion", s.name));
     if let Ok(bytes) = std::fs::read(&cached_path)
         && let Ok(clip) = library::decode(&bytes)
         && library::is_current(&clip)
     {
-        write_atomic(&out_path, &bytes)?;
         let metrics = std::fs::read_to_string(&metrics_path).ok().and_then(|t| metrics_from_json(&t));
-        return Ok(Row { name: s.name.clone(), label: s.label, frames: clip.num_frames(), metrics, cached: true });
+        return Ok((clip, bytes, metrics, true));
     }
     let map = positions.canonical();
     let (clip, _reference, m) = metrics::retarget_and_evaluate(model, positions, &map, &info_of(s), config)
         .map_err(|e| anyhow!("{}: retarget: {e}", s.path.display()))?;
     let bytes = library::encode(&clip).map_err(|e| anyhow!("{}: encode: {e}", s.path.display()))?;
-    write_atomic(&out_path, &bytes)?;
+    std::fs::create_dir_all(cache_dir).with_context(|| format!("creating {}", cache_dir.display()))?;
     write_atomic(&cached_path, &bytes)?;
     write_atomic(&metrics_path, metrics_json(&m).as_bytes())?;
-    Ok(Row { name: s.name.clone(), label: s.label, frames: clip.num_frames(), metrics: Some(m), cached: false })
+    Ok((clip, bytes, Some(m), false))
+}
+
+fn retarget_one(
+    model: &RobotModel,
+    config: &RetargetConfig,
+    s: &Source,
+    out_dir: &Path,
+    cache_dir: &Path,
+) -> Result<Row> {
+    let (clip, bytes, metrics, cached) = retarget_cached(model, config, s, cache_dir)?;
+    write_atomic(&out_dir.join(format!("{}.exmotion", s.name)), &bytes)?;
+    Ok(Row { name: s.name.clone(), label: s.label, frames: clip.num_frames(), metrics, cached })
+}
+
+/// Default folder of the retargeting cache for file sources (`serve --source clip:`, `eval`).
+pub fn default_cache_dir() -> PathBuf {
+    match std::env::var_os("XDG_CACHE_HOME") {
+        Some(d) => PathBuf::from(d).join("exbody/library"),
+        None => match std::env::var_os("HOME") {
+            Some(h) => PathBuf::from(h).join(".cache/exbody/library"),
+            None => PathBuf::from(".cache/library"),
+        },
+    }
+}
+
+/// Any importable motion file as a playable track: human motion is retargeted through the
+/// cached library, G1 files and `.exmotion` clips are played as they are.
+pub fn load_track(path: &Path, model: &RobotModel, cache_dir: &Path) -> Result<exbody_motion::player::ClipTrack> {
+    use exbody_motion::player::ClipTrack;
+    let s = Loader::new().load(path, &SourceArgs::default())?;
+    Ok(match &s.loaded {
+        Loaded::Human(_) => {
+            let (clip, _, _, cached) = retarget_cached(model, &RetargetConfig::default(), &s, cache_dir)?;
+            tracing::info!(clip = %path.display(), frames = clip.num_frames(), cached, "clip retargeted");
+            ClipTrack::from_retargeted(&clip)
+        }
+        Loaded::Robot(m) => ClipTrack::from_robot(m, Some(s.label.as_str().to_owned())),
+        Loaded::Library(c) => ClipTrack::from_retargeted(c),
+    })
+}
+
+/// The G1 model the retargeter uses (`urdf`: default the installed description).
+pub fn retarget_model(urdf: Option<&Path>) -> Result<RobotModel> {
+    robot_model(urdf)
 }
 
 fn row_line(r: &Row) -> String {

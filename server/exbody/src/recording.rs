@@ -58,6 +58,10 @@ pub struct RecordingHeader {
     /// steps to here without showing anything, then plays.
     #[serde(default)]
     pub clip_from_tick: Option<u64>,
+    /// Reference shaping and balance takeover as the session ran (absent in recordings made
+    /// before them: replayed without).
+    #[serde(default)]
+    pub loop_options: crate::rt::LoopOptions,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

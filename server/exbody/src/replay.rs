@@ -207,6 +207,7 @@ impl ReplaySetup {
                 }
             }
             let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks.clone())?;
+            rt.set_options(rec.header.loop_options.clone())?;
             // The counterfactual controller (from the start), else the one the session started with.
             let first = if self.switch_at == 0 { controller } else { None };
             if let Some(name) = first.or(rec.header.initial_controller.as_deref()) {

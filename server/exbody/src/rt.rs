@@ -12,6 +12,8 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 use exbody_motion::BuiltinProgram;
+use exbody_motion::player::ClipPlayer;
+use exbody_motion::shaper::{ReferenceShaper, ShaperConfig, ShaperEvent};
 use exbody_schema::{
     ACTION_DIM, Control, ControlCommand, MotionFrame, SchemaError, TwinState, VelocityCommand, decode,
 };
@@ -21,13 +23,40 @@ use exbody_twin::{ControlInput, Controller, Sensors, Twin};
 pub const BUILTIN_SOURCE: &str = "builtin";
 /// The standing controller the loop falls back to when a policy fails.
 pub const FALLBACK_CONTROLLER: &str = exbody_twin::ReferencePd::NAME;
-/// A source silent for this long is reported stale; the loop holds its last frame.
-pub const STALE_AFTER_SECS: f64 = 0.5;
+/// Default lifetime of a motion source's frames and of a velocity command: silent (or
+/// stalled: no newer time stamp) for longer, the source is stale (the loop stands, when it
+/// shapes references) and the command is zero.
+pub const STALE_AFTER_SECS: f64 = 0.25;
+/// Most bus sources the server keeps (further new names are refused).
+pub const MAX_SOURCES: usize = 64;
+/// Longest source name accepted.
+pub const MAX_SOURCE_NAME_LEN: usize = 64;
+/// Prefix of a file source's name: `clip:<path>`.
+pub const CLIP_PREFIX: &str = "clip:";
+
+/// How the loop treats references and falls (recorded in the header; a recording without
+/// them replays with neither, as it was made).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, Default)]
+pub struct LoopOptions {
+    /// Blend, guard and stand ([`ReferenceShaper`]); `None`: the source's frames as they are.
+    #[serde(default)]
+    pub shaper: Option<ShaperConfig>,
+    /// A controller that takes over while a tracking policy is about to fall, then hands
+    /// back (`None`: no takeover; a fallen twin is reset after a second).
+    #[serde(default)]
+    pub balance_controller: Option<String>,
+}
+
+/// Robot tilt beyond the reference's by this much: about to fall.
+const ABOUT_TO_FALL_TILT_RAD: f64 = 0.6;
+/// Upright within this tilt for [`RECOVERED_SECS`]: recovered.
+const RECOVERED_TILT_RAD: f64 = 0.2;
+const RECOVERED_SECS: f64 = 1.0;
 
 /// Where the bus leaves inputs for the loop. Writers hold each lock for a copy only.
 pub struct Inputs {
     frames: Mutex<BTreeMap<String, (Arc<MotionFrame>, Instant)>>,
-    velocity_cmd: Mutex<[f64; 3]>,
+    velocity_cmd: Mutex<([f64; 3], Option<Instant>)>,
     control_tx: Sender<Control>,
     control_rx: Receiver<Control>,
     rejected: AtomicU64,
@@ -40,7 +69,7 @@ impl Default for Inputs {
         let (control_tx, control_rx) = crossbeam_channel::bounded(256);
         Self {
             frames: Mutex::new(BTreeMap::new()),
-            velocity_cmd: Mutex::new([0.0; 3]),
+            velocity_cmd: Mutex::new(([0.0; 3], None)),
             control_tx,
             control_rx,
             rejected: AtomicU64::new(0),
@@ -72,20 +101,50 @@ impl Inputs {
 
     /// A motion payload from the bus.
     pub fn offer_motion(&self, key: &str, payload: &[u8]) {
-        match decode::<MotionFrame>(payload) {
+        match decode::<MotionFrame>(payload).and_then(|f| self.check_source(key, &f.source).map(|()| f)) {
             Ok(frame) => self.put_frame(frame),
             Err(e) => self.reject(key, &e),
         }
     }
 
+    /// A payload's source must be its key's last segment (no peer speaks for another), short,
+    /// and either known or within the bound on sources.
+    pub fn check_source(&self, key: &str, source: &str) -> Result<(), SchemaError> {
+        let from_key = key.rsplit('/').next().unwrap_or_default();
+        if source != from_key {
+            return Err(SchemaError::Invalid {
+                field: "source",
+                reason: format!("`{source}` does not match its key `{key}` (spoofed source)"),
+            });
+        }
+        if source.len() > MAX_SOURCE_NAME_LEN {
+            return Err(SchemaError::Invalid { field: "source", reason: format!("longer than {MAX_SOURCE_NAME_LEN} bytes") });
+        }
+        let frames = self.frames.lock().unwrap_or_else(|p| p.into_inner());
+        if !frames.contains_key(source) && frames.len() >= MAX_SOURCES {
+            return Err(SchemaError::Invalid { field: "source", reason: format!("more than {MAX_SOURCES} sources") });
+        }
+        Ok(())
+    }
+
+    /// Keeps the frame when it is newer than the source's last (a repeat or an older,
+    /// reordered frame is dropped: a source that repeats itself is stalled, not alive).
     pub fn put_frame(&self, frame: MotionFrame) {
         let mut frames = self.frames.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((last, _)) = frames.get(&frame.source)
+            && frame.stamp_secs <= last.stamp_secs
+        {
+            return;
+        }
         frames.insert(frame.source.clone(), (Arc::new(frame), Instant::now()));
     }
 
     pub fn offer_velocity(&self, key: &str, payload: &[u8]) {
         match decode::<VelocityCommand>(payload) {
-            Ok(v) => *self.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner()) = [v.vx_mps, v.vy_mps, v.wz_radps],
+            Ok(v) => {
+                *self.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner()) =
+                    ([v.vx_mps, v.vy_mps, v.wz_radps], Some(Instant::now()));
+            }
             Err(e) => self.reject(key, &e),
         }
     }
@@ -136,16 +195,97 @@ pub trait InputSource: Send {
     }
 }
 
-/// Live inputs: the bus slots and the in-process built-in program.
+/// Where [`LiveInputs`] asks for file sources it does not have yet, and gets them.
+#[derive(Default)]
+pub struct ClipLoader {
+    pub requests: Option<Sender<String>>,
+    pub done: Option<Receiver<(String, Result<ClipPlayer, String>)>>,
+}
+
+impl ClipLoader {
+    pub fn none() -> Self {
+        Self::default()
+    }
+}
+
+/// Live inputs: the bus slots, the in-process built-in program and file sources.
 pub struct LiveInputs {
     inputs: Arc<Inputs>,
     builtin: BuiltinProgram,
     stale_logged: bool,
+    /// File sources (`clip:<path>`), played from the tick they were selected.
+    clips: BTreeMap<String, ClipPlayer>,
+    clip_started: Option<(String, f64)>,
+    timeout_secs: f64,
+    cmd_expired_logged: bool,
+    loader: ClipLoader,
+    /// File sources asked for (loading, or failed: not asked again).
+    requested: std::collections::BTreeSet<String>,
 }
 
 impl LiveInputs {
     pub fn new(inputs: Arc<Inputs>, builtin: BuiltinProgram) -> Self {
-        Self { inputs, builtin, stale_logged: false }
+        Self {
+            inputs,
+            builtin,
+            stale_logged: false,
+            clips: BTreeMap::new(),
+            clip_started: None,
+            timeout_secs: STALE_AFTER_SECS,
+            cmd_expired_logged: false,
+            loader: ClipLoader::none(),
+            requested: std::collections::BTreeSet::new(),
+        }
+    }
+
+    pub fn set_clip_loader(&mut self, loader: ClipLoader) {
+        self.loader = loader;
+    }
+
+    /// Offers a file source under `name` (`clip:<path>`).
+    pub fn add_clip(&mut self, name: &str, player: ClipPlayer) {
+        self.clips.insert(name.to_owned(), player);
+    }
+
+    /// Lifetime of source frames and velocity commands.
+    pub fn set_timeout_secs(&mut self, secs: f64) {
+        self.timeout_secs = secs;
+    }
+
+    fn clip_frame(&mut self, tick: u64, sim_time_secs: f64, source: &str) -> Option<(Option<Arc<MotionFrame>>, bool)> {
+        if let Some(done) = &self.loader.done {
+            while let Ok((name, result)) = done.try_recv() {
+                match result {
+                    Ok(player) => {
+                        tracing::info!(source = name, "file source loaded");
+                        self.clips.insert(name, player);
+                    }
+                    Err(e) => tracing::error!(source = name, "file source failed to load: {e}"),
+                }
+            }
+        }
+        if !self.clips.contains_key(source) && source.starts_with(CLIP_PREFIX) {
+            if self.requested.insert(source.to_owned()) {
+                match &self.loader.requests {
+                    Some(tx) if tx.try_send(source.to_owned()).is_ok() => tracing::info!(source, "loading file source"),
+                    _ => tracing::error!(source, "file source not loaded: no loader"),
+                }
+            }
+            // Loading (or failed): nothing to track yet, the twin stands.
+            return Some((None, true));
+        }
+        let player = self.clips.get(source)?;
+        let start = match &self.clip_started {
+            Some((s, t)) if s == source => *t,
+            _ => {
+                self.clip_started = Some((source.to_owned(), sim_time_secs));
+                sim_time_secs
+            }
+        };
+        let t = sim_time_secs - start;
+        // A clip played once ends: its source goes stale (the loop stands).
+        let finished = player.finished(t);
+        Some((Some(Arc::new(player.frame(source, tick, t))), finished))
     }
 }
 
@@ -165,8 +305,11 @@ impl InputSource for LiveInputs {
         if source == BUILTIN_SOURCE {
             return (Some(Arc::new(self.builtin.frame(BUILTIN_SOURCE, tick, sim_time_secs))), false);
         }
+        if let Some(out) = self.clip_frame(tick, sim_time_secs, source) {
+            return out;
+        }
         let (frame, stale) = match self.inputs.latest(source) {
-            Some((frame, at)) => (Some(frame), at.elapsed().as_secs_f64() > STALE_AFTER_SECS),
+            Some((frame, at)) => (Some(frame), at.elapsed().as_secs_f64() > self.timeout_secs),
             None => (None, true),
         };
         if stale && !self.stale_logged {
@@ -179,7 +322,22 @@ impl InputSource for LiveInputs {
     }
 
     fn velocity_cmd(&mut self, _tick: u64) -> [f64; 3] {
-        *self.inputs.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner())
+        let (cmd, at) = *self.inputs.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner());
+        // The dead-man's rule: a command lives `timeout_secs` after its last message.
+        match at {
+            Some(at) if at.elapsed().as_secs_f64() <= self.timeout_secs => {
+                self.cmd_expired_logged = false;
+                cmd
+            }
+            Some(_) => {
+                if !self.cmd_expired_logged && cmd != [0.0; 3] {
+                    tracing::warn!("velocity command expired (no message for {:.2} s): zero", self.timeout_secs);
+                    self.cmd_expired_logged = true;
+                }
+                [0.0; 3]
+            }
+            None => [0.0; 3],
+        }
     }
 
     fn rejected(&self) -> u64 {
@@ -241,6 +399,11 @@ pub struct TickRecord {
     pub sensors: Sensors,
     pub targets_rad: [f64; ACTION_DIM],
     pub reference: Option<Arc<MotionFrame>>,
+    /// What the controller was given (the reference after shaping: blends, holds, standing);
+    /// the source's own frame when the loop does not shape.
+    pub tracked: Option<Arc<MotionFrame>>,
+    /// The shaper's mode (`tracking`, `blending`, ...), or `None` without shaping.
+    pub reference_mode: Option<&'static str>,
     /// The reference differs from the previous tick's (a new frame, or none).
     pub reference_changed: bool,
     pub reference_stale: bool,
@@ -276,17 +439,18 @@ impl TickRecord {
             joint_torque_nm: s.joint_torque_nm.to_vec(),
             joint_target_rad: self.targets_rad.to_vec(),
             ref_joint_pos_rad: self
-                .reference
+                .tracked
                 .as_ref()
                 .map_or_else(|| self.targets_rad.to_vec(), |r| r.joint_pos_rad.clone()),
             foot_contact: s.foot_contact,
             source: self.source.to_string(),
             controller: self.controller.to_string(),
-            label: self.reference.as_ref().and_then(|r| r.label.clone()),
+            label: self.tracked.as_ref().and_then(|r| r.label.clone()),
             paused: self.paused,
             fallen: s.fallen,
             rejected_msgs: self.rejected_msgs,
             wrist_pos_rad: s.wrists.map(|w| w.pos_rad.to_vec()),
+            reference_mode: self.reference_mode.map(str::to_owned),
         }
     }
 }
@@ -356,6 +520,12 @@ pub struct RtLoop {
     control_hz: f64,
     book: Bookkeeping,
     muted: bool,
+    options: LoopOptions,
+    /// Index of `options.balance_controller`.
+    balance: Option<usize>,
+    standing_pose: [f64; ACTION_DIM],
+    standing_height_m: f64,
+    events: Vec<ShaperEvent>,
 }
 
 /// Everything of a loop that stepping changes, copied after some tick: the twin's physics,
@@ -382,6 +552,9 @@ struct Bookkeeping {
     late_ticks: u64,
     shutdown_requested: bool,
     clip_from: Option<u64>,
+    shaper: Option<ReferenceShaper>,
+    /// The tracker a balance takeover will hand back to, and since when it is upright.
+    balancing: Option<(usize, Option<u64>)>,
 }
 
 fn copy_parts(
@@ -444,8 +617,25 @@ impl RtLoop {
             late_ticks: 0,
             shutdown_requested: false,
             clip_from: None,
+            shaper: None,
+            balancing: None,
         };
-        let mut lp = Self { twin, controllers, inputs, sinks, control_hz, book, muted: false };
+        let standing_pose = twin.config().default_pose();
+        let standing_height_m = twin.config().sim.spawn_height_m;
+        let mut lp = Self {
+            twin,
+            controllers,
+            inputs,
+            sinks,
+            control_hz,
+            book,
+            muted: false,
+            options: LoopOptions::default(),
+            balance: None,
+            standing_pose,
+            standing_height_m,
+            events: Vec::new(),
+        };
         let gains = lp.controllers[0].gains();
         lp.twin.set_gains(gains);
         Ok(lp)
@@ -453,6 +643,28 @@ impl RtLoop {
 
     pub fn control_hz(&self) -> f64 {
         self.control_hz
+    }
+
+    /// Reference shaping and the balance takeover (before the first tick).
+    pub fn set_options(&mut self, options: LoopOptions) -> anyhow::Result<()> {
+        self.balance = match &options.balance_controller {
+            Some(name) => Some(self.controllers.iter().position(|c| c.name() == name).ok_or_else(|| {
+                anyhow::anyhow!("unknown balance controller `{name}` (have: {})", self.controller_names().join(", "))
+            })?),
+            None => None,
+        };
+        self.book.shaper = options.shaper.map(ReferenceShaper::new);
+        self.options = options;
+        Ok(())
+    }
+
+    pub fn options(&self) -> &LoopOptions {
+        &self.options
+    }
+
+    /// The shaper's counters (None without shaping).
+    pub fn shaper_stats(&self) -> Option<exbody_motion::shaper::ShaperStats> {
+        self.book.shaper.as_ref().map(ReferenceShaper::stats)
     }
 
     pub fn controller_names(&self) -> Vec<String> {
@@ -527,6 +739,9 @@ impl RtLoop {
             ControlCommand::SelectSource { name } => {
                 self.book.active_source = name.as_str().into();
                 self.book.last_reference = None;
+                if let Some(sh) = &mut self.book.shaper {
+                    sh.restart("source switch");
+                }
             }
             ControlCommand::SelectPolicy { name } => {
                 let idx = if name.is_empty() { Some(0) } else { self.controllers.iter().position(|k| k.name() == name) };
@@ -586,6 +801,88 @@ impl RtLoop {
         }
         let i = self.book.active_controller;
         self.activate_controller(i);
+        if let Some(sh) = &mut self.book.shaper {
+            sh.restart("reset");
+        }
+    }
+
+    /// The robot's own pose as a reference frame (what blends start from).
+    fn robot_frame(&self, s: &Sensors) -> MotionFrame {
+        MotionFrame {
+            source: "robot".into(),
+            root_pos_m: s.base_pos_m,
+            root_quat_wxyz: s.base_quat_wxyz,
+            joint_pos_rad: s.joint_pos_rad.to_vec(),
+            wrist_pos_rad: s.wrists.map(|w| w.pos_rad.to_vec()),
+            ..Default::default()
+        }
+    }
+
+    /// Standing in place, upright at the robot's heading.
+    fn standing_frame(&self, s: &Sensors) -> MotionFrame {
+        let (sy, cy) = (0.5 * s.roll_pitch_yaw_rad[2]).sin_cos();
+        MotionFrame {
+            source: "standing".into(),
+            label: Some("stand".into()),
+            root_pos_m: [s.base_pos_m[0], s.base_pos_m[1], self.standing_height_m],
+            root_quat_wxyz: [cy, 0.0, 0.0, sy],
+            joint_pos_rad: self.standing_pose.to_vec(),
+            root_lin_vel_mps: Some([0.0; 3]),
+            root_ang_vel_radps: Some([0.0; 3]),
+            ..Default::default()
+        }
+    }
+
+    /// The balance takeover: hands a tracker about to fall to the balance controller, and
+    /// back once the twin has been upright for a while. True when the controller changed.
+    fn balance_handover(&mut self, s: &Sensors, reference: Option<&MotionFrame>) -> bool {
+        let Some(b) = self.balance else { return false };
+        let tilt = |q: [f64; 4]| {
+            let [_, x, y, _] = q;
+            // The body z axis' angle from the world's: acos(1 - 2(x² + y²)).
+            (1.0 - 2.0 * (x * x + y * y)).clamp(-1.0, 1.0).acos()
+        };
+        let robot_tilt = tilt(s.base_quat_wxyz);
+        match self.book.balancing {
+            None => {
+                let active = self.book.active_controller;
+                if active == b || self.controllers[active].name() == FALLBACK_CONTROLLER {
+                    return false;
+                }
+                let ref_tilt = reference.map_or(0.0, |r| tilt(r.root_quat_wxyz));
+                if robot_tilt - ref_tilt > ABOUT_TO_FALL_TILT_RAD {
+                    tracing::warn!(
+                        tick = self.book.tick,
+                        tilt_rad = robot_tilt,
+                        "about to fall: {} takes over from {}",
+                        self.controllers[b].name(),
+                        self.controllers[active].name()
+                    );
+                    self.book.balancing = Some((active, None));
+                    self.activate_controller(b);
+                    return true;
+                }
+                false
+            }
+            Some((tracker, upright_since)) => {
+                if robot_tilt > RECOVERED_TILT_RAD || s.fallen {
+                    self.book.balancing = Some((tracker, None));
+                    return false;
+                }
+                let since = upright_since.unwrap_or(self.book.tick);
+                self.book.balancing = Some((tracker, Some(since)));
+                if (self.book.tick - since) as f64 >= RECOVERED_SECS * self.control_hz {
+                    tracing::info!(tick = self.book.tick, "recovered: {} resumes", self.controllers[tracker].name());
+                    self.book.balancing = None;
+                    self.activate_controller(tracker);
+                    if let Some(sh) = &mut self.book.shaper {
+                        sh.restart("recovered");
+                    }
+                    return true;
+                }
+                false
+            }
+        }
     }
 
     /// One tick: controls, reference, controller, physics, record (returned, and handed to
@@ -613,7 +910,30 @@ impl RtLoop {
 
         let sensors_before = self.twin.sensors();
         let velocity_cmd = self.inputs.velocity_cmd(self.book.tick);
-        let input = ControlInput { sensors: &sensors_before, reference: self.book.last_reference.as_deref(), velocity_cmd };
+        // What the controller tracks: the source's frame, shaped when the loop shapes.
+        let (tracked, reference_mode) = match self.book.shaper.take() {
+            Some(mut sh) => {
+                let robot = self.robot_frame(&sensors_before);
+                let standing = self.standing_frame(&sensors_before);
+                let out = sh.shape(sim_time, self.book.last_reference.as_deref(), stale, &robot, &standing, &mut self.events);
+                let mode = sh.mode().as_str();
+                self.book.shaper = Some(sh);
+                (Some(Arc::new(out)), Some(mode))
+            }
+            None => (self.book.last_reference.clone(), None),
+        };
+        for e in self.events.drain(..) {
+            let source = &*self.book.active_source;
+            match e {
+                ShaperEvent::BlendIn { reason } => tracing::info!(tick = self.book.tick, source, "reference: blending in ({reason})"),
+                ShaperEvent::Jump { what } => tracing::warn!(tick = self.book.tick, source, "reference jump smoothed: {what}"),
+                ShaperEvent::Refused { why } => tracing::warn!(tick = self.book.tick, source, "reference frame refused: {why}"),
+                ShaperEvent::Stand => tracing::warn!(tick = self.book.tick, source, "source silent: standing"),
+            }
+            info_changed = true;
+        }
+        info_changed |= self.balance_handover(&sensors_before, tracked.as_deref());
+        let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };
         let mut targets = self.controllers[self.book.active_controller].act(&input);
         // A failing policy hands over to the standing controller, in this very tick.
         let fallback = if self.controllers[self.book.active_controller].needs_fallback() {
@@ -629,7 +949,7 @@ impl RtLoop {
             );
             self.activate_controller(i);
             info_changed = true;
-            let input = ControlInput { sensors: &sensors_before, reference: self.book.last_reference.as_deref(), velocity_cmd };
+            let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };
             targets = self.controllers[i].act(&input);
         }
         if !self.book.paused {
@@ -663,6 +983,8 @@ impl RtLoop {
             sensors,
             targets_rad: targets,
             reference: self.book.last_reference.clone(),
+            tracked,
+            reference_mode,
             reference_changed,
             reference_stale: stale,
             velocity_cmd,

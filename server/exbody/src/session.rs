@@ -25,9 +25,31 @@ pub struct ServeArgs {
     /// The G1 URDF (default: found in the project's venv, installed by setup).
     #[arg(long)]
     pub g1_urdf: Option<PathBuf>,
-    /// Initial motion source: `builtin` (in-process) or the name of a bus source.
+    /// Initial motion source: `builtin` (in-process), `clip:<file>` (any importable motion
+    /// file, retargeted through the cached library) or the name of a bus source.
     #[arg(long, default_value = BUILTIN_SOURCE)]
     pub source: String,
+    /// File sources play once, then the twin stands (default: they loop).
+    #[arg(long)]
+    pub clip_once: bool,
+    /// Playback speed of file sources.
+    #[arg(long, default_value_t = 1.0)]
+    pub clip_speed: f64,
+    /// A controller that takes over while a tracking policy is about to fall (e.g. a
+    /// velocity policy with a zero command), then hands back once the twin is upright.
+    #[arg(long)]
+    pub balance: Option<String>,
+    /// Seconds over which the reference blends from the robot's pose into a new motion (at
+    /// the start, at every source switch, into standing when a source goes silent).
+    #[arg(long, default_value_t = 0.5)]
+    pub blend_secs: f64,
+    /// A motion source or velocity command silent (or stalled) for longer is stale: the
+    /// twin stands, the command is zero.
+    #[arg(long, default_value_t = crate::rt::STALE_AFTER_SECS)]
+    pub source_timeout_secs: f64,
+    /// Pass references through as the sources send them (no blends, jump guard or standing).
+    #[arg(long)]
+    pub no_shaping: bool,
     /// Port of the browser viewer (HTTP).
     #[arg(long, default_value_t = 9090)]
     pub web_port: u16,
@@ -232,6 +254,57 @@ impl Clock for ProgressClock {
     }
 }
 
+/// A file source's player: the file loaded (and retargeted, through the cache).
+pub fn load_clip_player(
+    file: &std::path::Path,
+    args: &ServeArgs,
+    urdf: Option<&std::path::Path>,
+) -> Result<exbody_motion::player::ClipPlayer> {
+    let model = crate::motion_cli::retarget_model(urdf)?;
+    let track = crate::motion_cli::load_track(file, &model, &crate::motion_cli::default_cache_dir())
+        .with_context(|| format!("file source {}", file.display()))?;
+    let options = exbody_motion::player::PlayOptions {
+        looping: !args.clip_once,
+        speed: args.clip_speed,
+        ..Default::default()
+    };
+    let player = exbody_motion::player::ClipPlayer::new(track, options).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    println!(
+        "  file source   : {} ({:.1} s, {}, speed {})",
+        file.display(),
+        player.track().duration_secs(),
+        if args.clip_once { "once" } else { "looping" },
+        args.clip_speed
+    );
+    Ok(player)
+}
+
+/// Loads file sources selected at run time (`select_source clip:<file>`) on a thread of
+/// their own, so the loop never waits for a retarget.
+fn clip_loader(args: &ServeArgs) -> crate::rt::ClipLoader {
+    let (req_tx, req_rx) = crossbeam_channel::bounded::<String>(8);
+    let (done_tx, done_rx) = crossbeam_channel::bounded(8);
+    let args = args.clone();
+    std::thread::Builder::new()
+        .name("clip-loader".into())
+        .spawn(move || {
+            for name in req_rx {
+                let Some(file) = name.strip_prefix(crate::rt::CLIP_PREFIX) else { continue };
+                let result = load_clip_player(std::path::Path::new(file), &args, args.g1_urdf.as_deref()).map_err(|e| format!("{e:#}"));
+                if done_tx.send((name, result)).is_err() {
+                    return;
+                }
+            }
+        })
+        .map_or_else(
+            |e| {
+                tracing::error!("cannot start the clip loader: {e}");
+                crate::rt::ClipLoader::none()
+            },
+            |_| crate::rt::ClipLoader { requests: Some(req_tx), done: Some(done_rx) },
+        )
+}
+
 pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let (config_text, config) = load_twin_config_text(args.twin_config.as_deref())?;
     // A config changed on the command line is recorded as it was used.
@@ -249,11 +322,38 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
     let (controllers, manifests) = controllers(&config, &model, &args.policies)?;
     let builtin = BuiltinProgram::embedded(config.default_pose(), config.sim.spawn_height_m)?;
+    anyhow::ensure!(
+        args.clip_speed.is_finite() && args.clip_speed > 0.0 && args.clip_speed <= 10.0,
+        "--clip-speed {} is not in (0, 10]",
+        args.clip_speed
+    );
+    anyhow::ensure!(args.blend_secs >= 0.0 && args.blend_secs <= 10.0, "--blend-secs {} is not in [0, 10]", args.blend_secs);
+    anyhow::ensure!(
+        args.source_timeout_secs > 0.0 && args.source_timeout_secs <= 60.0,
+        "--source-timeout-secs {} is not in (0, 60]",
+        args.source_timeout_secs
+    );
+    let loop_options = crate::rt::LoopOptions {
+        shaper: (!args.no_shaping).then(|| exbody_motion::shaper::ShaperConfig {
+            blend_secs: args.blend_secs,
+            ..Default::default()
+        }),
+        balance_controller: args.balance.clone(),
+    };
+    // A file source named on the command line must load before the session starts.
+    let initial_clip = match args.source.strip_prefix(crate::rt::CLIP_PREFIX) {
+        Some(file) => Some(load_clip_player(std::path::Path::new(file), args, args.g1_urdf.as_deref())?),
+        None => None,
+    };
 
     let keys = Keys::new(z.prefix.clone());
     let zsession = bus::open_session(z.to_config()?)?;
     let inputs = Arc::new(Inputs::default());
     let _subs = bus::subscribe(&zsession, &keys, &inputs)?;
+    // Human pose frames (RGB pose estimation, VR) are retargeted live, off the loop's thread.
+    let (human_q, _human_thread) =
+        bus::spawn_human_retargeter(Arc::clone(&inputs), crate::motion_cli::retarget_model(args.g1_urdf.as_deref())?, 30.0)?;
+    let _human_sub = bus::subscribe_human(&zsession, &keys, &inputs, human_q)?;
 
     let id = session_id();
     let rrd_path = args.recordings_dir.join(format!("{id}.rrd"));
@@ -292,6 +392,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         host: host_description(),
         trimmed_from: None,
         clip_from_tick: None,
+        loop_options: loop_options.clone(),
     };
     let rerun_q = SinkQueue::new("rerun", 256);
     let zenoh_q = SinkQueue::new("zenoh", 64);
@@ -320,8 +421,14 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         let stop = Arc::clone(&stop);
         ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed)).context("installing the Ctrl-C handler")?;
     }
-    let live = LiveInputs::new(Arc::clone(&inputs), builtin);
+    let mut live = LiveInputs::new(Arc::clone(&inputs), builtin);
+    live.set_timeout_secs(args.source_timeout_secs);
+    live.set_clip_loader(clip_loader(args));
+    if let Some(player) = initial_clip {
+        live.add_clip(&args.source, player);
+    }
     let mut rt = RtLoop::new(twin, controllers, &args.source, Box::new(live), vec![rerun_q.clone(), zenoh_q.clone(), record_q.clone()])?;
+    rt.set_options(loop_options)?;
     if let Some(name) = &args.controller {
         rt.select_controller(name)?;
     }

@@ -26,6 +26,7 @@ pub mod labels;
 pub mod player;
 pub mod shaper;
 pub mod library;
+pub mod live_pose;
 pub mod retarget;
 pub mod robot;
 pub mod rot;

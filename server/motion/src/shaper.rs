@@ -20,7 +20,8 @@ use exbody_schema::{ACTION_DIM, LookaheadFrame, MotionFrame, NUM_WRISTS};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// Limits and times of the shaper.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct ShaperConfig {
     pub blend_secs: f64,
     pub max_joint_speed_radps: f64,

@@ -398,6 +398,30 @@ impl OnnxPolicy {
         &self.last_action
     }
 
+    /// A copy in the same state (histories, last action), stepping on exactly as this one
+    /// will; it has its own health (the counters as they are now).
+    pub fn clone_policy(&self) -> Self {
+        Self {
+            manifest: self.manifest.clone(),
+            state: self.state.clone(),
+            io: self.io.clone(),
+            metadata: self.metadata.clone(),
+            builder: self.builder.clone(),
+            map: self.map.clone(),
+            last_action: self.last_action.clone(),
+            action: self.action.clone(),
+            fallback_targets: self.fallback_targets,
+            wrist_joints: self.wrist_joints,
+            model_ref: self.model_ref.clone(),
+            motion_step: self.motion_step,
+            keypoints: self.keypoints.clone(),
+            keypoint_buf: self.keypoint_buf,
+            health: Arc::new(self.health.copied()),
+            last_error: self.last_error.clone(),
+            content_hash: self.content_hash.clone(),
+        }
+    }
+
     /// Wires the robot's local key-body positions (for `keybody_diff`).
     pub fn set_keypoint_provider(&mut self, provider: KeypointProvider) {
         self.keypoints = Some(provider);
@@ -613,25 +637,7 @@ impl Controller for OnnxPolicy {
     /// The copy has its own health (the counters as they are now): a [`HealthMonitor`] taken
     /// from this policy does not follow the copy.
     fn boxed_clone(&self) -> Option<Box<dyn Controller>> {
-        Some(Box::new(Self {
-            manifest: self.manifest.clone(),
-            state: self.state.clone(),
-            io: self.io.clone(),
-            metadata: self.metadata.clone(),
-            builder: self.builder.clone(),
-            map: self.map.clone(),
-            last_action: self.last_action.clone(),
-            action: self.action.clone(),
-            fallback_targets: self.fallback_targets,
-            wrist_joints: self.wrist_joints,
-            model_ref: self.model_ref.clone(),
-            motion_step: self.motion_step,
-            keypoints: self.keypoints.clone(),
-            keypoint_buf: self.keypoint_buf,
-            health: Arc::new(self.health.copied()),
-            last_error: self.last_error.clone(),
-            content_hash: self.content_hash.clone(),
-        }))
+        Some(Box::new(self.clone_policy()))
     }
 
     fn content_hash(&self) -> String {

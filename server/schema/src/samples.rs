@@ -93,6 +93,7 @@ pub fn twin_state() -> TwinState {
         fallen: false,
         rejected_msgs: 3,
         wrist_pos_rad: Some(ramp(crate::NUM_WRISTS, 0.3)),
+        reference_mode: Some("tracking".into()),
     }
 }
 

@@ -36,6 +36,10 @@ pub struct TwinState {
     /// (`wrists = "pd"`); `None` when they are welded.
     #[serde(default)]
     pub wrist_pos_rad: Option<Vec<f64>>,
+    /// What the loop does with the reference: `tracking`, `blending`, `holding (frame
+    /// refused)`, `standing (source silent)`, `waiting`; `None`: passed through unshaped.
+    #[serde(default)]
+    pub reference_mode: Option<String>,
 }
 
 impl Message for TwinState {

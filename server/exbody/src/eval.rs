@@ -1,0 +1,850 @@
+//! `exbody eval <policy> <clips...>`: the ExBody2 tracking protocol for any reference-tracking
+//! policy, in the twin and in MuJoCo with the same policy code.
+//!
+//! Each clip (any importable file, retargeted through the cached library; or a folder of
+//! them) is played `--loops` times (paper: 10). Each loop is an episode: the simulator starts
+//! upright at rest in the clip's first pose (loops after the first with a small seeded
+//! perturbation of the joints, ±0.02 rad, so the repeats of a deterministic simulator are not
+//! copies), the policy tracks the clip frame by frame (with the clip's look-ahead), and the
+//! episode ends at the clip's end or at a fall. Per step, after the physics:
+//!
+//! - `E_vel` (m/s): |robot − reference| root linear velocity, horizontal, heading frame;
+//! - MPKPE (m): mean key-body distance, upper (shoulders, elbows, hands) and lower (hips,
+//!   knees, ankles), both sides from the same forward kinematics in the heading frame;
+//! - MPJPE (rad): mean |q − q_ref| over the 23 body joints, upper (waist, arms) and lower (legs).
+//!
+//! The errors are per-step averages over every step of every loop (the paper's "per-step
+//! average over all repetitions"); falls are counted per loop with the time they happened.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use exbody_motion::player::{ClipPlayer, ClipTrack, PlayOptions};
+use exbody_schema::{ACTION_DIM, MotionFrame, NUM_KEY_BODIES};
+use exbody_twin::config::WristMode;
+use exbody_twin::{ControlInput, Controller, KeypointFk, RawState, Sensors, TwinConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::assets;
+use crate::fidelity::{MujocoSim, RapierSim, Sim};
+use crate::session::{load_model, load_twin_config};
+
+#[derive(Debug, Clone, Args)]
+pub struct EvalArgs {
+    /// The policy manifest (TOML) of a reference-tracking policy.
+    pub policy: PathBuf,
+    /// Motion files or folders (searched for importable files: .amc, .bvh, DeepMimic .txt,
+    /// .npz, .csv, .exmotion).
+    #[arg(required = true)]
+    pub clips: Vec<PathBuf>,
+    /// Loops (episodes) per clip.
+    #[arg(long, default_value_t = 10)]
+    pub loops: usize,
+    /// Simulators: twin, mujoco (comma separated).
+    #[arg(long, default_value = "twin,mujoco", value_delimiter = ',')]
+    pub sims: Vec<String>,
+    /// Parallel workers (default: the number of cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Clips longer than this are cut (seconds; default: whole clips).
+    #[arg(long)]
+    pub max_clip_secs: Option<f64>,
+    /// Write the results (every clip, every simulator) as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write the summary tables into this markdown file (e.g. policies/TRACKING.md).
+    #[arg(long)]
+    pub write: Option<PathBuf>,
+    /// Write the per-clip error CDF plot (PNG; made by policies/tools/tracking_plot.py).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Record the first loop of the first clip in the twin, tick by tick (states, reference,
+    /// last action, observation) as JSON lines, for an independent check of the observation.
+    #[arg(long)]
+    pub trace_obs: Option<PathBuf>,
+    /// Ticks of the trace (default 200).
+    #[arg(long, default_value_t = 200)]
+    pub trace_ticks: usize,
+    #[arg(long)]
+    pub twin_config: Option<PathBuf>,
+    #[arg(long)]
+    pub g1_urdf: Option<PathBuf>,
+    /// Python with mujoco installed (default: the project venv).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// Folder of the retargeting cache.
+    #[arg(long)]
+    pub cache_dir: Option<PathBuf>,
+    /// Category of a clip from its label (walk, dance, ...); `--category-from dir` uses the
+    /// parent folder name.
+    #[arg(long, default_value = "label")]
+    pub category_from: String,
+}
+
+/// Key bodies of the upper body ([`exbody_schema::KEY_BODIES`] indices).
+pub const UPPER_KEY_BODIES: [usize; 6] = [3, 4, 5, 9, 10, 11];
+pub const LOWER_KEY_BODIES: [usize; 6] = [0, 1, 2, 6, 7, 8];
+/// Joints of the upper body (waist and arms, ExBody2 order) and the legs.
+pub const UPPER_JOINTS: std::ops::Range<usize> = 12..ACTION_DIM;
+pub const LOWER_JOINTS: std::ops::Range<usize> = 0..12;
+
+/// One step's errors.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StepErrors {
+    pub vel_mps: f64,
+    pub mpkpe_upper_m: f64,
+    pub mpkpe_lower_m: f64,
+    pub mpjpe_upper_rad: f64,
+    pub mpjpe_lower_rad: f64,
+}
+
+impl StepErrors {
+    pub fn mpkpe_m(&self) -> f64 {
+        0.5 * (self.mpkpe_upper_m + self.mpkpe_lower_m)
+    }
+    pub fn mpjpe_rad(&self) -> f64 {
+        (self.mpjpe_upper_rad * UPPER_JOINTS.len() as f64 + self.mpjpe_lower_rad * LOWER_JOINTS.len() as f64)
+            / ACTION_DIM as f64
+    }
+}
+
+/// The robot's horizontal root velocity in its heading frame.
+fn heading_velocity(q: [f64; 4], v_world: [f64; 3]) -> [f64; 2] {
+    let rot = nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+    let yaw = exbody_twin::kinematics::heading_yaw(&rot);
+    let (s, c) = yaw.sin_cos();
+    [c * v_world[0] + s * v_world[1], -s * v_world[0] + c * v_world[1]]
+}
+
+/// A reference frame as the sensors of a robot standing in exactly that pose.
+pub fn reference_sensors(f: &MotionFrame, config: &TwinConfig) -> Sensors {
+    let mut q = [0.0; ACTION_DIM];
+    q.copy_from_slice(&f.joint_pos_rad[..ACTION_DIM]);
+    Sensors::from_state(
+        &RawState {
+            sim_time_secs: f.stamp_secs,
+            base_pos_m: f.root_pos_m,
+            base_quat_wxyz: f.root_quat_wxyz,
+            base_lin_vel_world_mps: [0.0; 3],
+            base_ang_vel_body_radps: [0.0; 3],
+            joint_pos_rad: q,
+            joint_vel_radps: [0.0; ACTION_DIM],
+            joint_torque_nm: [0.0; ACTION_DIM],
+            foot_contact: [false; 2],
+            wrists: None,
+        },
+        config,
+    )
+}
+
+/// The errors of the robot state `s` against the reference `f` (key bodies of both from `fk`).
+pub fn step_errors(s: &Sensors, f: &MotionFrame, fk: &KeypointFk, config: &TwinConfig) -> StepErrors {
+    let mut robot = [0.0; 3 * NUM_KEY_BODIES];
+    let mut reference = [0.0; 3 * NUM_KEY_BODIES];
+    fk.compute(s, &mut robot);
+    fk.compute(&reference_sensors(f, config), &mut reference);
+    let dist = |k: usize| {
+        let d: f64 = (0..3).map(|i| (robot[3 * k + i] - reference[3 * k + i]).powi(2)).sum();
+        d.sqrt()
+    };
+    let mean = |ix: &[usize]| ix.iter().map(|k| dist(*k)).sum::<f64>() / ix.len() as f64;
+    let jerr = |r: std::ops::Range<usize>| {
+        let n = r.len() as f64;
+        r.map(|i| (s.joint_pos_rad[i] - f.joint_pos_rad[i]).abs()).sum::<f64>() / n
+    };
+    // The reference velocity is in its own heading frame already.
+    let v_ref = f.root_lin_vel_mps.unwrap_or([0.0; 3]);
+    let v = heading_velocity(s.base_quat_wxyz, s.base_lin_vel_mps);
+    StepErrors {
+        vel_mps: ((v[0] - v_ref[0]).powi(2) + (v[1] - v_ref[1]).powi(2)).sqrt(),
+        mpkpe_upper_m: mean(&UPPER_KEY_BODIES),
+        mpkpe_lower_m: mean(&LOWER_KEY_BODIES),
+        mpjpe_upper_rad: jerr(UPPER_JOINTS),
+        mpjpe_lower_rad: jerr(LOWER_JOINTS),
+    }
+}
+
+/// Sums of step errors.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct ErrorSums {
+    pub steps: u64,
+    pub sum: StepErrors,
+}
+
+impl ErrorSums {
+    pub fn add(&mut self, e: &StepErrors) {
+        self.steps += 1;
+        self.sum.vel_mps += e.vel_mps;
+        self.sum.mpkpe_upper_m += e.mpkpe_upper_m;
+        self.sum.mpkpe_lower_m += e.mpkpe_lower_m;
+        self.sum.mpjpe_upper_rad += e.mpjpe_upper_rad;
+        self.sum.mpjpe_lower_rad += e.mpjpe_lower_rad;
+    }
+    pub fn merge(&mut self, o: &ErrorSums) {
+        self.steps += o.steps;
+        self.sum.vel_mps += o.sum.vel_mps;
+        self.sum.mpkpe_upper_m += o.sum.mpkpe_upper_m;
+        self.sum.mpkpe_lower_m += o.sum.mpkpe_lower_m;
+        self.sum.mpjpe_upper_rad += o.sum.mpjpe_upper_rad;
+        self.sum.mpjpe_lower_rad += o.sum.mpjpe_lower_rad;
+    }
+    pub fn mean(&self) -> StepErrors {
+        let n = self.steps.max(1) as f64;
+        StepErrors {
+            vel_mps: self.sum.vel_mps / n,
+            mpkpe_upper_m: self.sum.mpkpe_upper_m / n,
+            mpkpe_lower_m: self.sum.mpkpe_lower_m / n,
+            mpjpe_upper_rad: self.sum.mpjpe_upper_rad / n,
+            mpjpe_lower_rad: self.sum.mpjpe_lower_rad / n,
+        }
+    }
+}
+
+/// One clip in one simulator, every loop.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ClipResult {
+    pub clip: String,
+    pub file: String,
+    pub category: String,
+    pub sim: String,
+    pub clip_secs: f64,
+    pub loops: usize,
+    /// Time of the fall in each loop that fell (seconds into the loop).
+    pub falls_at_secs: Vec<f64>,
+    pub errors: ErrorSums,
+    /// The loop's mean errors, one per loop.
+    pub loop_means: Vec<StepErrors>,
+}
+
+/// A seeded ±`amp` perturbation (xorshift: no dependency, the same on every machine).
+fn perturbation(seed: u64, amp: f64) -> [f64; ACTION_DIM] {
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut out = [0.0; ACTION_DIM];
+    for v in &mut out {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        *v = amp * (2.0 * ((x >> 11) as f64 / (1u64 << 53) as f64) - 1.0);
+    }
+    out
+}
+
+/// A trace line: what the policy saw and was given at one tick.
+#[derive(Serialize)]
+struct TraceLine<'a> {
+    tick: u64,
+    sensors: TraceSensors,
+    reference: &'a MotionFrame,
+    last_action: Vec<f32>,
+    obs: Vec<f32>,
+}
+
+#[derive(Serialize)]
+struct TraceSensors {
+    base_quat_wxyz: [f64; 4],
+    base_ang_vel_radps: [f64; 3],
+    roll_pitch_yaw_rad: [f64; 3],
+    joint_pos_rad: Vec<f64>,
+    joint_vel_radps: Vec<f64>,
+    wrist_pos_rad: Option<Vec<f64>>,
+    wrist_vel_radps: Option<Vec<f64>>,
+}
+
+/// Runs every loop of one clip in `sim`. `trace`: write the first loop tick by tick.
+#[allow(clippy::too_many_arguments)]
+pub fn run_clip(
+    sim: &mut dyn Sim,
+    policy: &mut exbody_policy::OnnxPolicy,
+    player: &ClipPlayer,
+    fk: &KeypointFk,
+    config: &TwinConfig,
+    loops: usize,
+    mut trace: Option<(&mut dyn std::io::Write, usize)>,
+    mut on_loop: impl FnMut(),
+) -> Result<(Vec<f64>, ErrorSums, Vec<StepErrors>)> {
+    let hz = config.control_hz();
+    let dt = 1.0 / hz;
+    let ticks = (player.pass_secs() * hz).floor() as u64;
+    let mut falls = Vec::new();
+    let mut total = ErrorSums::default();
+    let mut per_loop = Vec::new();
+    for k in 0..loops {
+        let first = player.frame("eval", 0, 0.0);
+        let mut q0 = [0.0; ACTION_DIM];
+        q0.copy_from_slice(&first.joint_pos_rad[..ACTION_DIM]);
+        if k > 0 {
+            for (q, p) in q0.iter_mut().zip(perturbation(k as u64, 0.02)) {
+                *q += p;
+            }
+        }
+        policy.reset();
+        let mut s = sim.reset(&q0, &policy.gains(), policy.wrist_command().as_ref())?;
+        let mut sums = ErrorSums::default();
+        for tick in 0..ticks {
+            let f = player.frame("eval", tick, tick as f64 * dt);
+            let previous_action = if trace.is_some() { policy.last_action().to_vec() } else { Vec::new() };
+            let targets = policy.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3] });
+            if let Some((w, n)) = trace.as_mut()
+                && k == 0
+                && (tick as usize) < *n
+            {
+                let line = TraceLine {
+                    tick,
+                    sensors: TraceSensors {
+                        base_quat_wxyz: s.base_quat_wxyz,
+                        base_ang_vel_radps: s.base_ang_vel_radps,
+                        roll_pitch_yaw_rad: s.roll_pitch_yaw_rad,
+                        joint_pos_rad: s.joint_pos_rad.to_vec(),
+                        joint_vel_radps: s.joint_vel_radps.to_vec(),
+                        wrist_pos_rad: s.wrists.map(|w| w.pos_rad.to_vec()),
+                        wrist_vel_radps: s.wrists.map(|w| w.vel_radps.to_vec()),
+                    },
+                    reference: &f,
+                    last_action: previous_action,
+                    obs: policy.last_observation().to_vec(),
+                };
+                serde_json::to_writer(&mut *w, &line)?;
+                writeln!(w)?;
+            }
+            let wrists = policy.wrist_command();
+            s = sim.step(&targets, wrists.as_ref())?;
+            if s.fallen {
+                falls.push((tick + 1) as f64 * dt);
+                break;
+            }
+            let next = player.frame("eval", tick + 1, (tick + 1) as f64 * dt);
+            sums.add(&step_errors(&s, &next, fk, config));
+        }
+        per_loop.push(sums.mean());
+        total.merge(&sums);
+        on_loop();
+    }
+    Ok((falls, total, per_loop))
+}
+
+/// Every importable motion file under `paths` (folders searched recursively), sorted.
+pub fn collect_clips(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    fn importable(p: &Path) -> bool {
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        match ext.as_str() {
+            "amc" | "bvh" | "npz" | "exmotion" => true,
+            "csv" => name != "clips.csv",
+            // DeepMimic motions, not their character file or licenses.
+            "txt" => name.starts_with("humanoid3d_"),
+            _ => false,
+        }
+    }
+    fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+        for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+            let p = e?.path();
+            if p.is_dir() {
+                walk(&p, out)?;
+            } else if importable(&p) {
+                out.push(p);
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut found = Vec::new();
+            walk(p, &mut found)?;
+            found.sort();
+            out.extend(found);
+        } else if p.is_file() {
+            out.push(p.clone());
+        } else {
+            bail!("{}: no such file or folder", p.display());
+        }
+    }
+    if out.is_empty() {
+        bail!("no motion files found in {:?}", paths);
+    }
+    Ok(out)
+}
+
+fn category_of(track: &ClipTrack, file: &Path, how: &str) -> String {
+    let dir = file.parent().and_then(|d| d.file_name()).and_then(|n| n.to_str()).unwrap_or("").to_owned();
+    match how {
+        "dir" => dir,
+        _ => {
+            let label = track.label.clone().unwrap_or_else(|| "other".into());
+            // DeepMimic clips are labelled by their file names; prefix the data set.
+            if file.to_string_lossy().contains("deepmimic") {
+                format!("deepmimic/{label}")
+            } else if file.extension().is_some_and(|e| e == "csv" || e == "npz") {
+                format!("g1/{label}")
+            } else {
+                format!("cmu/{label}")
+            }
+        }
+    }
+}
+
+struct Job {
+    clip: usize,
+    sim: String,
+}
+
+pub fn eval(args: &EvalArgs) -> Result<()> {
+    anyhow::ensure!(args.loops >= 1, "--loops must be at least 1");
+    for s in &args.sims {
+        anyhow::ensure!(s == "twin" || s == "mujoco", "unknown simulator `{s}` (twin, mujoco)");
+    }
+    let policy = assets::load_policy(&args.policy)?;
+    let manifest = policy.manifest().clone();
+    // A 29-DoF policy that drives its wrists runs on a twin that simulates them.
+    let wrists = (manifest.joints.len() == 29).then_some(WristMode::Pd);
+    let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, wrists)?;
+    let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
+    let rmodel = crate::motion_cli::retarget_model(args.g1_urdf.as_deref())?;
+    let cache = args.cache_dir.clone().unwrap_or_else(crate::motion_cli::default_cache_dir);
+    let files = collect_clips(&args.clips)?;
+
+    eprintln!("[eval] {}: loading {} clips (retargeted through the cache {})", manifest.name, files.len(), cache.display());
+    let bar = crate::cli::progress_bar(files.len() as u64, "clips loaded");
+    let mut clips: Vec<(PathBuf, ClipPlayer, String)> = Vec::new();
+    for f in &files {
+        bar.set_message(f.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default());
+        let loaded = crate::motion_cli::load_track(f, &rmodel, &cache).and_then(|mut t| {
+            if let Some(max) = args.max_clip_secs {
+                let keep = ((max * t.fps).floor() as usize + 1).min(t.num_frames());
+                t.root_pos_m.truncate(keep);
+                t.root_rot.truncate(keep);
+                t.joint_pos_rad.truncate(keep);
+                if let Some(w) = &mut t.wrist_pos_rad {
+                    w.truncate(keep);
+                }
+                if let Some(k) = &mut t.keypoints_m {
+                    k.truncate(keep);
+                }
+                if let Some(c) = &mut t.contacts {
+                    c.truncate(keep);
+                }
+            }
+            let cat = category_of(&t, f, &args.category_from);
+            let p = ClipPlayer::new(t, PlayOptions { looping: false, ..Default::default() }).map_err(anyhow::Error::msg)?;
+            Ok((p, cat))
+        });
+        match loaded {
+            Ok((p, cat)) => clips.push((f.clone(), p, cat)),
+            Err(e) => bar.println(format!("[eval] skipped {}: {e:#}", f.display())),
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    anyhow::ensure!(!clips.is_empty(), "no clip could be loaded");
+
+    if let Some(path) = &args.trace_obs {
+        let mut sim = RapierSim::new(Arc::clone(&model), cfg.clone());
+        let fk = KeypointFk::new(Arc::clone(&model))?;
+        let mut p = policy.clone_policy();
+        let mut file = std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?);
+        run_clip(&mut sim, &mut p, &clips[0].1, &fk, &cfg, 1, Some((&mut file, args.trace_ticks)), || {})?;
+        file.flush()?;
+        eprintln!("[eval] wrote the observation trace of {} to {}", clips[0].0.display(), path.display());
+    }
+
+    let jobs: Vec<Job> =
+        args.sims.iter().flat_map(|s| (0..clips.len()).map(move |c| Job { clip: c, sim: s.clone() })).collect();
+    let total_loops = (jobs.len() * args.loops) as u64;
+    let bar = crate::cli::progress_bar(total_loops, "loops");
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<ClipResult>> = Mutex::new(Vec::new());
+    let workers = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+    let python = args.python.clone().unwrap_or_else(|| assets::repo_file(".venv/bin/python"));
+    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    // The policy is not shared between threads: each worker gets its own copy.
+    let copies: Vec<exbody_policy::OnnxPolicy> = (0..workers.min(jobs.len())).map(|_| policy.clone_policy()).collect();
+    std::thread::scope(|scope| {
+        for mut policy in copies {
+            let (model, jobs, clips, next, results, failure, bar, cfg, python) =
+                (&model, &jobs, &clips, &next, &results, &failure, &bar, &cfg, &python);
+            scope.spawn(move || {
+                let mut work = || -> Result<()> {
+                    let fk = KeypointFk::new(Arc::clone(model))?;
+                    let policy = &mut policy;
+                    let mut twin: Option<RapierSim> = None;
+                    let mut mujoco: Option<MujocoSim> = None;
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(job) = jobs.get(i) else { return Ok(()) };
+                        let (file, player, category) = &clips[job.clip];
+                        let sim: &mut dyn Sim = if job.sim == "twin" {
+                            twin.get_or_insert_with(|| RapierSim::new(Arc::clone(model), cfg.clone()))
+                        } else {
+                            if mujoco.is_none() {
+                                mujoco = Some(MujocoSim::spawn(python, Some("implicitfast"), cfg.clone())?);
+                            }
+                            mujoco.as_mut().context("mujoco")?
+                        };
+                        let (falls, errors, loop_means) =
+                            run_clip(sim, policy, player, &fk, cfg, args.loops, None, || bar.inc(1))?;
+                        if !falls.is_empty() {
+                            bar.println(format!(
+                                "[eval] {} ({}): {} of {} loops fell (first at {:.1} s)",
+                                player.track().name,
+                                job.sim,
+                                falls.len(),
+                                args.loops,
+                                falls[0]
+                            ));
+                        }
+                        results.lock().unwrap_or_else(|p| p.into_inner()).push(ClipResult {
+                            clip: player.track().name.clone(),
+                            file: file.display().to_string(),
+                            category: category.clone(),
+                            sim: job.sim.clone(),
+                            clip_secs: player.pass_secs(),
+                            loops: args.loops,
+                            falls_at_secs: falls,
+                            errors,
+                            loop_means,
+                        });
+                    }
+                };
+                if let Err(e) = work() {
+                    next.store(usize::MAX / 2, Ordering::Relaxed);
+                    *failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+        return Err(e.context("eval worker failed"));
+    }
+    let mut results = results.into_inner().unwrap_or_else(|p| p.into_inner());
+    results.sort_by(|a, b| (&a.category, &a.clip, &a.sim).cmp(&(&b.category, &b.clip, &b.sim)));
+
+    let command = format!(
+        "exbody eval {} {} --loops {}{}",
+        args.policy.display(),
+        args.clips.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" "),
+        args.loops,
+        args.max_clip_secs.map(|s| format!(" --max-clip-secs {s}")).unwrap_or_default()
+    );
+    let report = EvalReport { policy: manifest.name.clone(), command, host: crate::session::host_description(), results };
+    let md = report.markdown();
+    print!("{md}");
+    if let Some(p) = &args.json {
+        std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", p.display()))?;
+        eprintln!("[eval] wrote {}", p.display());
+    }
+    if let Some(p) = &args.write {
+        crate::fidelity::write_section(p, &manifest.name, &md)?;
+        eprintln!("[eval] wrote the `{}` section of {}", manifest.name, p.display());
+    }
+    if let Some(png) = &args.plot {
+        let json = match &args.json {
+            Some(p) => p.clone(),
+            None => {
+                let p = std::env::temp_dir().join(format!("exbody-eval-{}.json", std::process::id()));
+                std::fs::write(&p, serde_json::to_string(&report)?)?;
+                p
+            }
+        };
+        let status = std::process::Command::new(&python)
+            .arg(assets::repo_file("policies/tools/tracking_plot.py"))
+            .arg(&json)
+            .arg(png)
+            .status()
+            .with_context(|| format!("running {} policies/tools/tracking_plot.py", python.display()))?;
+        anyhow::ensure!(status.success(), "the plot script failed");
+        eprintln!("[eval] wrote {}", png.display());
+    }
+    Ok(())
+}
+
+/// Everything one `exbody eval` measured.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub policy: String,
+    pub command: String,
+    pub host: String,
+    pub results: Vec<ClipResult>,
+}
+
+/// The paper's ExBody2 row on D_CMU (Isaac Gym, Table 1).
+pub const PAPER_EXBODY2_CMU: StepErrors = StepErrors {
+    vel_mps: 0.2930,
+    mpkpe_upper_m: 0.0960,
+    mpkpe_lower_m: 0.1040,
+    mpjpe_upper_rad: 0.0953,
+    mpjpe_lower_rad: 0.1253,
+};
+
+/// Summary of one group of results (a category, one simulator).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Group {
+    pub clips: usize,
+    pub loops: usize,
+    pub falls: usize,
+    pub errors: ErrorSums,
+    pub mean_fall_secs: Option<f64>,
+}
+
+impl Group {
+    pub fn of<'a>(rs: impl Iterator<Item = &'a ClipResult>) -> Self {
+        let mut g = Group::default();
+        let mut fall_t = Vec::new();
+        for r in rs {
+            g.clips += 1;
+            g.loops += r.loops;
+            g.falls += r.falls_at_secs.len();
+            fall_t.extend(r.falls_at_secs.iter().copied());
+            g.errors.merge(&r.errors);
+        }
+        g.mean_fall_secs = (!fall_t.is_empty()).then(|| fall_t.iter().sum::<f64>() / fall_t.len() as f64);
+        g
+    }
+
+    pub fn survival(&self) -> f64 {
+        if self.loops == 0 { 0.0 } else { 1.0 - self.falls as f64 / self.loops as f64 }
+    }
+}
+
+fn row(name: &str, g: &Group) -> String {
+    let e = g.errors.mean();
+    format!(
+        "| {name} | {} | {:.1}% | {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |",
+        g.clips,
+        100.0 * g.survival(),
+        g.mean_fall_secs.map_or("-".into(), |t| format!("{t:.1}")),
+        e.vel_mps,
+        e.mpkpe_m(),
+        e.mpkpe_upper_m,
+        e.mpkpe_lower_m,
+        e.mpjpe_rad(),
+        e.mpjpe_upper_rad,
+        e.mpjpe_lower_rad
+    )
+}
+
+fn ratio(a: f64, b: f64) -> String {
+    if b > 0.0 { format!("{:.2}", a / b) } else { "-".into() }
+}
+
+impl EvalReport {
+    pub fn sims(&self) -> Vec<String> {
+        let mut s: Vec<String> = self.results.iter().map(|r| r.sim.clone()).collect();
+        s.sort();
+        s.dedup();
+        s.sort_by_key(|x| if x == "twin" { 0 } else { 1 });
+        s
+    }
+
+    pub fn categories(&self) -> Vec<String> {
+        let mut c: Vec<String> = self.results.iter().map(|r| r.category.clone()).collect();
+        c.sort();
+        c.dedup();
+        c
+    }
+
+    /// The markdown section: per simulator a per-category table with the paper's row, then
+    /// the twin/MuJoCo ratios per category, then the falls. Generated from `results` alone.
+    pub fn markdown(&self) -> String {
+        let mut md = String::new();
+        let header = "| category | clips | loops without a fall | mean time to fall (s) | E_vel (m/s) | MPKPE (m) | upper | lower | MPJPE (rad) | upper | lower |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n";
+        md.push_str(&format!("<!-- fidelity:{} -->\n## {}\n\n", self.policy, self.policy));
+        md.push_str(&format!("Made by `{}` on {}.\n\n", self.command, self.host));
+        for sim in self.sims() {
+            md.push_str(&format!("### {}\n\n{header}", if sim == "twin" { "rapier twin" } else { "MuJoCo (reference simulator)" }));
+            for c in self.categories() {
+                let g = Group::of(self.results.iter().filter(|r| r.sim == sim && r.category == c));
+                md.push_str(&row(&c, &g));
+                md.push('\n');
+            }
+            let all = Group::of(self.results.iter().filter(|r| r.sim == sim));
+            md.push_str(&row("**all**", &all));
+            md.push('\n');
+            let p = PAPER_EXBODY2_CMU;
+            md.push_str(&format!(
+                "| *ExBody2 paper, Isaac Gym, D_CMU (published)* | | | | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |\n\n",
+                p.vel_mps,
+                p.mpkpe_m(),
+                p.mpkpe_upper_m,
+                p.mpkpe_lower_m,
+                0.1079,
+                p.mpjpe_upper_rad,
+                p.mpjpe_lower_rad
+            ));
+        }
+        let sims = self.sims();
+        if sims.len() == 2 {
+            md.push_str("### Twin / MuJoCo ratios\n\n| category | E_vel | MPKPE | MPJPE | survival twin | survival MuJoCo |\n|---|---:|---:|---:|---:|---:|\n");
+            for c in self.categories() {
+                let t = Group::of(self.results.iter().filter(|r| r.sim == sims[0] && r.category == c));
+                let m = Group::of(self.results.iter().filter(|r| r.sim == sims[1] && r.category == c));
+                let (te, me) = (t.errors.mean(), m.errors.mean());
+                md.push_str(&format!(
+                    "| {c} | {} | {} | {} | {:.1}% | {:.1}% |\n",
+                    ratio(te.vel_mps, me.vel_mps),
+                    ratio(te.mpkpe_m(), me.mpkpe_m()),
+                    ratio(te.mpjpe_rad(), me.mpjpe_rad()),
+                    100.0 * t.survival(),
+                    100.0 * m.survival()
+                ));
+            }
+            md.push('\n');
+        }
+        let fell: Vec<&ClipResult> = self.results.iter().filter(|r| !r.falls_at_secs.is_empty()).collect();
+        if !fell.is_empty() {
+            md.push_str("### Clips with falls\n\n| clip | category | simulator | clip (s) | loops fell | first fall at (s) |\n|---|---|---|---:|---:|---:|\n");
+            for r in fell {
+                md.push_str(&format!(
+                    "| {} | {} | {} | {:.1} | {} / {} | {:.2} |\n",
+                    r.clip,
+                    r.category,
+                    r.sim,
+                    r.clip_secs,
+                    r.falls_at_secs.len(),
+                    r.loops,
+                    r.falls_at_secs.iter().copied().fold(f64::INFINITY, f64::min)
+                ));
+            }
+            md.push('\n');
+        }
+        md
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A "simulator" that puts the robot exactly on the clip's next frame (plus a constant
+    /// joint offset): the eval must report zero errors, or exactly that offset as MPJPE.
+    struct Oracle {
+        player: ClipPlayer,
+        config: TwinConfig,
+        tick: u64,
+        offset_rad: f64,
+    }
+
+    impl Oracle {
+        fn state(&self) -> Sensors {
+            let mut f = self.player.frame("oracle", self.tick, self.tick as f64 / self.config.control_hz());
+            for q in &mut f.joint_pos_rad {
+                *q += self.offset_rad;
+            }
+            let mut s = reference_sensors(&f, &self.config);
+            // The reference velocity (heading frame) back in the world frame.
+            let yaw = s.roll_pitch_yaw_rad[2];
+            let v = f.root_lin_vel_mps.unwrap_or_default();
+            let (sn, c) = exbody_twin::kinematics::heading_yaw(
+                &nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(
+                    f.root_quat_wxyz[0],
+                    f.root_quat_wxyz[1],
+                    f.root_quat_wxyz[2],
+                    f.root_quat_wxyz[3],
+                )),
+            )
+            .sin_cos();
+            let _ = yaw;
+            s.base_lin_vel_mps = [c * v[0] - sn * v[1], sn * v[0] + c * v[1], 0.0];
+            s
+        }
+    }
+
+    impl Sim for Oracle {
+        fn label(&self) -> String {
+            "oracle".into()
+        }
+        fn reset(&mut self, _q: &[f64; ACTION_DIM], _g: &exbody_twin::Gains, _w: Option<&exbody_twin::WristCommand>) -> Result<Sensors> {
+            self.tick = 0;
+            Ok(self.state())
+        }
+        fn step(&mut self, _t: &[f64; ACTION_DIM], _w: Option<&exbody_twin::WristCommand>) -> Result<Sensors> {
+            self.tick += 1;
+            Ok(self.state())
+        }
+    }
+
+    /// A turning walk with moving joints, 2 s at 50 fps.
+    fn clip() -> ClipPlayer {
+        let n = 101;
+        let track = ClipTrack {
+            name: "turn".into(),
+            label: Some("walk".into()),
+            fps: 50.0,
+            root_pos_m: (0..n).map(|i| [0.02 * i as f64, 0.005 * i as f64, 0.76]).collect(),
+            root_rot: (0..n).map(|i| nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.05, 0.01 * i as f64)).collect(),
+            joint_pos_rad: (0..n).map(|i| std::array::from_fn(|k| 0.3 * ((i + k) as f64 * 0.05).sin())).collect(),
+            wrist_pos_rad: None,
+            keypoints_m: None,
+            contacts: None,
+        };
+        ClipPlayer::new(track, PlayOptions { looping: false, ..Default::default() }).expect("player")
+    }
+
+    fn oracle_run(offset_rad: f64) -> Option<StepErrors> {
+        let config = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+        let Ok((model, _, _)) = load_model(&config, None) else {
+            assert!(std::env::var("EXBODY_REQUIRE_SHARED").as_deref() != Ok("1"), "no G1 description");
+            eprintln!("SKIP: the G1 description is not installed (./dev setup)");
+            return None;
+        };
+        let fk = KeypointFk::new(model).expect("fk");
+        let mut sim = Oracle { player: clip(), config: config.clone(), tick: 0, offset_rad };
+        let manifest = crate::assets::repo_file("policies/exbody2_student.toml");
+        let mut policy = crate::assets::load_policy(&manifest).expect("policy");
+        let (falls, sums, per_loop) = run_clip(&mut sim, &mut policy, &clip(), &fk, &config, 2, None, || {}).expect("run");
+        assert!(falls.is_empty());
+        assert_eq!(per_loop.len(), 2);
+        assert_eq!(sums.steps, 2 * 99, "every step of both loops is counted");
+        Some(sums.mean())
+    }
+
+    #[test]
+    fn a_reference_equal_to_the_robot_state_scores_zero() {
+        let Some(e) = oracle_run(0.0) else { return };
+        for (what, v) in [("E_vel", e.vel_mps), ("MPKPE", e.mpkpe_m()), ("MPJPE", e.mpjpe_rad())] {
+            assert!(v.abs() < 1e-9, "{what} = {v} against the robot's own states");
+        }
+    }
+
+    #[test]
+    fn a_constant_joint_offset_scores_exactly_that_mpjpe() {
+        let Some(e) = oracle_run(0.1) else { return };
+        assert!((e.mpjpe_upper_rad - 0.1).abs() < 1e-9 && (e.mpjpe_lower_rad - 0.1).abs() < 1e-9, "{e:?}");
+        assert!((e.mpjpe_rad() - 0.1).abs() < 1e-9);
+        // The key bodies move too (a 0.1 rad offset on every joint): centimetres, not zero.
+        assert!(e.mpkpe_m() > 0.01 && e.mpkpe_m() < 0.3, "MPKPE {}", e.mpkpe_m());
+        assert!(e.vel_mps < 1e-9, "the root did not move differently: {}", e.vel_mps);
+    }
+
+    #[test]
+    fn perturbations_are_small_seeded_and_differ() {
+        let a = perturbation(1, 0.02);
+        assert_eq!(a, perturbation(1, 0.02));
+        assert_ne!(a, perturbation(2, 0.02));
+        assert!(a.iter().all(|v| v.abs() <= 0.02));
+    }
+
+    #[test]
+    fn groups_count_falls_and_survival() {
+        let r = |falls: Vec<f64>| ClipResult {
+            clip: "c".into(),
+            file: "f".into(),
+            category: "walk".into(),
+            sim: "twin".into(),
+            clip_secs: 3.0,
+            loops: 10,
+            falls_at_secs: falls,
+            errors: ErrorSums::default(),
+            loop_means: vec![],
+        };
+        let rs = [r(vec![]), r(vec![1.0, 2.0])];
+        let g = Group::of(rs.iter());
+        assert_eq!((g.clips, g.loops, g.falls), (2, 20, 2));
+        assert!((g.survival() - 0.9).abs() < 1e-12);
+        assert_eq!(g.mean_fall_secs, Some(1.5));
+    }
+}
