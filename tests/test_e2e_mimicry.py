@@ -47,6 +47,12 @@ CLIP = REPO / CLIP_ARG
 WALK_TICKS = 400  # 8 s of the twin's time at 50 Hz: real time, so about 8 s of the test's
 MIN_TRAVEL_M = 1.0
 MIN_TWIN_PX = 300  # orange twin pixels in the 3D view: the robot is drawn
+# The page's camera, set as a viser share link sets it (URL parameters, which win over the
+# app's camera): side-on from -y and far back, so the whole walk (about 1 m/s along +x from the
+# origin, drifting to +y) stays in the view. The app's own camera looks at the origin from
+# +x: a twin walking the clip passes it within 2 s.
+WALK_VIEW = ("initialCameraPosition=7.5,-13,3&initialCameraLookAt=7.5,1,0.6&initialCameraUp=0,0,1"
+             "&initialCameraFov=0.8")
 
 
 def _require_shared() -> None:
@@ -134,7 +140,7 @@ def test_tracker_walks_the_twin_along_the_clip_in_the_browser(tmp_path):
         drivers.append(page)
         page.set_page_load_timeout(60)
         page.set_script_timeout(30)
-        page.get(viewer.url)
+        page.get(viewer.url + ("&" if "?" in viewer.url else "?") + WALK_VIEW)
         wait_hud(page, "server", lambda v: v == "waiting for server", 60, "the page waits for the server")
 
         server = Server(zport, prefix, rec_dir, "--policy", POLICY, "--controller", CONTROLLER,

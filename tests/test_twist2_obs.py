@@ -1,7 +1,7 @@
 """The TWIST2 tracker's 1432-value observation, Rust runtime vs an independent numpy build.
 
 - synthetic (no binary, no ../shared): hand-made trace lines land in the README's positions;
-- end to end: `exbody eval ... --sims twin --trace-obs` on CMU 02_01 for 150 ticks; every
+- end to end: `exbody eval ... --sims twin --trace-obs` on CMU 02_01 (up to 150 ticks); every
   observation the network got matches ``twist2_obs_reference`` (written from the README alone)
   within 1e-4, reported per block; the history starts at zero and fills; a deliberately wrong
   numpy layout (reference at t, or q and qd swapped) is caught, so the comparison can fail.
@@ -29,6 +29,9 @@ ONNX = REPO / "policies" / "third_party" / "twist2" / "twist2_1017_20k.onnx"
 CLIP = SHARED / "data" / "mocap" / "cmu" / "amc" / "02" / "02_01.amc"
 POLICY = "policies/twist2_g1_29dof_tracker.toml"
 TICKS = 150
+# 02_01 retargets to 143 frames: one pass is 142 ticks at 50 Hz, so the trace ends with the clip
+# (142 lines), a little before the 150-tick cap.
+MIN_LINES = 140
 TOL = 1e-4
 
 
@@ -204,8 +207,8 @@ def trace(tmp_path_factory) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def rust_obs(trace) -> np.ndarray:
-    assert len(trace) == TICKS, len(trace)
-    assert [l["tick"] for l in trace] == list(range(TICKS)), [l["tick"] for l in trace[:5]]
+    assert MIN_LINES <= len(trace) <= TICKS, len(trace)
+    assert [l["tick"] for l in trace] == list(range(len(trace))), [l["tick"] for l in trace[:5]]
     for l in trace:
         assert len(l["obs"]) == ref.OBS, (l["tick"], len(l["obs"]))
     return np.array([l["obs"] for l in trace], dtype=float)
@@ -219,7 +222,7 @@ def test_trace_has_the_lead_frame(trace):
 
 def test_rust_observation_matches_numpy(rust_obs, trace):
     mine = ref.observation_sequence(trace)
-    assert mine.shape == rust_obs.shape == (TICKS, ref.OBS)
+    assert mine.shape == rust_obs.shape == (len(trace), ref.OBS)
     worst, msg = block_report(rust_obs, mine)
     assert worst < TOL, f"max |rust - numpy| = {worst:.3g} >= {TOL}: {msg}"
 
@@ -227,7 +230,7 @@ def test_rust_observation_matches_numpy(rust_obs, trace):
 def test_history_starts_empty_then_fills(rust_obs):
     h0, h1 = ref.BLOCKS["history"]
     assert np.all(rust_obs[0, h0:h1] == 0.0), np.flatnonzero(rust_obs[0, h0:h1])[:10] + h0
-    for t in range(ref.HISTORY + 1, TICKS):
+    for t in range(ref.HISTORY + 1, len(rust_obs)):
         frames = rust_obs[t, h0:h1].reshape(ref.HISTORY, ref.FRAME)
         empty = [k for k in range(ref.HISTORY) if not np.any(frames[k])]
         assert not empty, f"tick {t}: history frames {empty} are all zero"

@@ -798,7 +798,7 @@ mod tests {
         let (falls, sums, per_loop) = run_clip(&mut sim, &mut policy, &clip(), &fk, &config, 2, None, || {}).expect("run");
         assert!(falls.is_empty());
         assert_eq!(per_loop.len(), 2);
-        assert_eq!(sums.steps, 2 * 99, "every step of both loops is counted");
+        assert_eq!(sums.steps, 2 * 100, "every step of both loops is counted (2 s at 50 Hz)");
         Some(sums.mean())
     }
 

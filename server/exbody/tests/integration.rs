@@ -837,7 +837,9 @@ fn the_tracker_follows_a_shared_walk_for_20_s_without_falling() {
         .sum::<f64>()
         / (recs.len() - 100) as f64;
     assert!(err < 0.25, "leg joints track poorly: mean error {err:.3} rad");
-    assert_eq!(recs[recs.len() - 1].reference_mode, Some("tracking"));
+    // Tracking after the first blend; the loop's wraps are speed-limited, not blended.
+    let tracking = recs.iter().filter(|r| r.reference_mode == Some("tracking")).count();
+    assert!(tracking as f64 > 0.95 * recs.len() as f64, "tracking in only {tracking} of {} ticks", recs.len());
 }
 
 #[test]

@@ -5,8 +5,10 @@
 //!
 //! - **Blends** from the robot's current pose into the motion over `blend_secs`: at the
 //!   first frame, after every source switch, after a reset and when a silent source speaks
-//!   again; and from the last reference into a frame that **jumps** (joints faster than
-//!   `max_joint_speed_radps`, the root faster than `max_root_speed_mps`), which is counted.
+//!   again; and from the last reference into a frame whose root **jumps** (faster than
+//!   `max_root_speed_mps`: a teleport), which is counted.
+//! - **Limits joint speed**: no reference joint moves faster than `max_joint_speed_radps`
+//!   (one-frame spikes of a retargeted clip, a looping clip's wrap); ticks limited are counted.
 //! - **Refuses** impossible frames (non-finite values, the root below `min_root_height_m`,
 //!   tilted past `max_tilt_rad`: lying down) and holds the last good reference; counted.
 //! - **Stands** when the source is stale (silent, stalled, or refusing for longer than its
@@ -34,7 +36,7 @@ impl Default for ShaperConfig {
     fn default() -> Self {
         Self {
             blend_secs: 0.5,
-            max_joint_speed_radps: 30.0,
+            max_joint_speed_radps: 25.0,
             max_root_speed_mps: 6.0,
             min_root_height_m: 0.35,
             max_tilt_rad: 1.0,
@@ -82,6 +84,8 @@ pub enum ShaperEvent {
 pub struct ShaperStats {
     pub blends: u64,
     pub jumps: u64,
+    /// Ticks where a reference joint was slowed to the speed limit.
+    pub speed_limited: u64,
     pub refused: u64,
     pub stands: u64,
 }
@@ -103,6 +107,7 @@ pub struct ReferenceShaper {
     standing: bool,
     /// A fresh start is pending (first frame, source switch, reset).
     restart: Option<&'static str>,
+    last_secs: Option<f64>,
     stats: ShaperStats,
 }
 
@@ -191,6 +196,7 @@ impl ReferenceShaper {
             mode: ShaperMode::Waiting,
             standing: false,
             restart: Some("start"),
+            last_secs: None,
             stats: ShaperStats::default(),
         }
     }
@@ -211,6 +217,9 @@ impl ReferenceShaper {
     pub fn restart(&mut self, reason: &'static str) {
         self.restart = Some(reason);
         self.last_in = None;
+        // The blend from the robot's pose is the transition: no speed limit against the
+        // reference from before.
+        self.last_secs = None;
     }
 
     /// Why `f` cannot be tracked at all, if it cannot.
@@ -229,14 +238,10 @@ impl ReferenceShaper {
         None
     }
 
-    /// A jump from the previous input frame to `f`, if there is one.
+    /// A root jump from the previous input frame to `f`, if there is one.
     fn jump(&self, f: &MotionFrame) -> Option<String> {
         let (_, stamp, prev) = self.last_in.as_ref()?;
         let dt = (f.stamp_secs - stamp).max(0.02);
-        let dq = prev.joint_pos_rad.iter().zip(&f.joint_pos_rad).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-        if dq / dt > self.config.max_joint_speed_radps {
-            return Some(format!("joints moved {dq:.2} rad in {dt:.3} s"));
-        }
         let dp = (Vector3::from(prev.root_pos_m) - Vector3::from(f.root_pos_m)).norm();
         if dp / dt > self.config.max_root_speed_mps {
             return Some(format!("root moved {dp:.2} m in {dt:.3} s"));
@@ -252,6 +257,47 @@ impl ReferenceShaper {
     /// yet), `stale` whether it went silent; `robot` is the robot's own pose as a frame and
     /// `standing` the pose to stand in. Events go to `events`.
     pub fn shape(
+        &mut self,
+        t_secs: f64,
+        frame: Option<&MotionFrame>,
+        stale: bool,
+        robot: &MotionFrame,
+        standing: &MotionFrame,
+        events: &mut Vec<ShaperEvent>,
+    ) -> MotionFrame {
+        let previous = self.last_out.clone();
+        let dt = self.last_secs.map_or(0.0, |t| (t_secs - t).max(0.0));
+        self.last_secs = Some(t_secs);
+        let mut out = self.shape_unlimited(t_secs, frame, stale, robot, standing, events);
+        if let Some(prev) = previous
+            && dt > 0.0
+        {
+            let step = self.config.max_joint_speed_radps * dt;
+            let mut limited = false;
+            let mut limit = |v: &mut f64, p: f64| {
+                let d = *v - p;
+                if d.abs() > step {
+                    *v = p + step.copysign(d);
+                    limited = true;
+                }
+            };
+            for (v, p) in out.joint_pos_rad.iter_mut().zip(&prev.joint_pos_rad) {
+                limit(v, *p);
+            }
+            if let (Some(w), Some(pw)) = (out.wrist_pos_rad.as_mut(), prev.wrist_pos_rad.as_ref()) {
+                for (v, p) in w.iter_mut().zip(pw) {
+                    limit(v, *p);
+                }
+            }
+            if limited {
+                self.stats.speed_limited += 1;
+                self.last_out = Some(out.clone());
+            }
+        }
+        out
+    }
+
+    fn shape_unlimited(
         &mut self,
         t_secs: f64,
         frame: Option<&MotionFrame>,
@@ -352,7 +398,8 @@ mod tests {
 
     fn run(sh: &mut ReferenceShaper, t: f64, f: Option<&MotionFrame>, stale: bool) -> (MotionFrame, Vec<ShaperEvent>) {
         let mut ev = Vec::new();
-        let out = sh.shape(t, f, stale, &pose(0.0, 0.75, 0, 0.0), &pose(0.1, 0.78, 0, 0.0), &mut ev);
+        let standing = MotionFrame { root_lin_vel_mps: Some([0.0; 3]), ..pose(0.1, 0.78, 0, 0.0) };
+        let out = sh.shape(t, f, stale, &pose(0.0, 0.75, 0, 0.0), &standing, &mut ev);
         (out, ev)
     }
 
@@ -378,15 +425,20 @@ mod tests {
         let mut cfg = sh.config();
         cfg.blend_secs = 0.5;
         sh.config = cfg;
-        // 2 rad in one tick, and a 3 m teleport.
+        // 2 rad in one tick: slowed to the speed limit (25 rad/s x 0.02 s), not a blend.
         let (out, ev) = run(&mut sh, 0.02, Some(&pose(2.0, 0.75, 2, 0.02)), false);
-        assert!(matches!(ev.as_slice(), [ShaperEvent::Jump { .. }]), "{ev:?}");
-        assert_eq!(out.joint_pos_rad[0], 0.0);
-        let mut tele = pose(2.0, 0.75, 3, 0.04);
+        assert!(ev.is_empty(), "{ev:?}");
+        assert!((out.joint_pos_rad[0] - 0.5).abs() < 1e-12, "{}", out.joint_pos_rad[0]);
+        assert_eq!(sh.stats().speed_limited, 1);
+        let (out, _) = run(&mut sh, 0.04, Some(&pose(2.0, 0.75, 3, 0.04)), false);
+        assert!((out.joint_pos_rad[0] - 1.0).abs() < 1e-12);
+        // A 3 m teleport is a jump: blended from the last reference.
+        let mut tele = pose(2.0, 0.75, 3, 0.06);
+        tele.seq = 4;
         tele.root_pos_m = [3.0, 0.0, 0.75];
-        let (_, ev) = run(&mut sh, 0.04, Some(&tele), false);
+        let (_, ev) = run(&mut sh, 0.06, Some(&tele), false);
         assert!(matches!(ev.as_slice(), [ShaperEvent::Jump { .. }]), "{ev:?}");
-        assert_eq!(sh.stats().jumps, 2);
+        assert_eq!(sh.stats().jumps, 1);
     }
 
     #[test]
