@@ -27,7 +27,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from builtin_motion import BuiltinProgram  # noqa: E402
-from exbody_msgs import DEFAULT_PREFIX, Keys, MotionFrame, encode, validate  # noqa: E402
+from exbody_msgs import DEFAULT_PREFIX, Keys, LookaheadFrame, MotionFrame, encode, validate  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -100,10 +100,19 @@ def make_frame(program: BuiltinProgram, source: str, seq: int, t: float) -> Moti
         root_pos_m=[0.0, 0.0, f.root_z],
         root_quat_wxyz=[1.0, 0.0, 0.0, 0.0],
         joint_pos_rad=f.joint_pos_rad,
-        root_lin_vel_mps=None,
-        root_ang_vel_radps=None,
+        # The program stands in place; it knows its future (look-ahead, as the Rust source).
+        root_lin_vel_mps=[0.0, 0.0, 0.0],
+        root_ang_vel_radps=[0.0, 0.0, 0.0],
         keypoints_m=None,
+        lookahead=[_ahead(program, t, dt) for dt in (0.02, 0.1)],
     )
+
+
+def _ahead(program: BuiltinProgram, t: float, dt: float) -> LookaheadFrame:
+    a = program.frame_at(t + dt)
+    return LookaheadFrame(dt_secs=dt, root_pos_m=[0.0, 0.0, a.root_z], root_quat_wxyz=[1.0, 0.0, 0.0, 0.0],
+                          joint_pos_rad=a.joint_pos_rad, wrist_pos_rad=None,
+                          root_lin_vel_mps=[0.0, 0.0, 0.0], root_ang_vel_radps=[0.0, 0.0, 0.0])
 
 
 def publish(args: argparse.Namespace, program: BuiltinProgram) -> int:

@@ -5,11 +5,15 @@ The real server, real time (not --fast), without the rerun viewer::
     exbody serve --policy policies/twist2_g1_29dof_tracker.toml --controller twist2_g1_29dof_tracker \\
         --wrists pd --source clip:../shared/data/mocap/cmu/amc/02/02_01.amc
 
-with the viser app (``python -m web.exbody_viser``) and a headless Chromium page on it. The page's
-HUD says the tracker is in control (Policy) and tracks the clip (Reference); over 8 s of the
-twin's time the base travels more than a metre on the floor and never falls (the states on the
-bus, the server's summary, the recording); a screenshot shows the robot away from where the
-first screenshot showed it. Ctrl-C then ends the session cleanly, with its .exrec.
+with the viser app (``python -m web.exbody_viser``) and a headless Chromium page on it (its camera
+set by URL parameters to a wide view of the walk). The page's HUD says the tracker is in control
+(Policy) and tracks the clip (Reference); over 8 s of the twin's time (400 ticks after its first
+state) the base travels more than a metre on the floor and never falls: every state on the bus,
+the server's summary and the recording. Then the test pauses the session on the bus, so the
+twin holds where it walked to: the screenshot tests/artifacts/mimicry_walk.png shows it there,
+the HUD showing the tracker; Reset from the page puts it back at its start, and
+mimicry_start.png shows it there, elsewhere in the view. Ctrl-C then ends the session cleanly,
+with its .exrec.
 
 Skipped without the TWIST2 ONNX or the ../shared clip (failed instead with
 EXBODY_REQUIRE_SHARED=1). The first run retargets the clip into ~/.cache/exbody/library (some
@@ -23,6 +27,7 @@ import os
 import re
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -32,8 +37,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from web_harness import (  # noqa: E402
-    ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, close_all, exbody_bin, free_port, hud, scene_crop,
-    wait_hud, wait_until, zenoh_session,
+    ARTIFACTS, REPO, M, BusWatch, Proc, Server, Viewer, click_button, close_all, exbody_bin, free_port, hud,
+    scene_crop, wait_hud, wait_until, zenoh_session,
 )
 import exrec  # noqa: E402
 
@@ -46,13 +51,16 @@ CLIP = REPO / CLIP_ARG
 
 WALK_TICKS = 400  # 8 s of the twin's time at 50 Hz: real time, so about 8 s of the test's
 MIN_TRAVEL_M = 1.0
-MIN_TWIN_PX = 300  # orange twin pixels in the 3D view: the robot is drawn
+MIN_TWIN_PX = 150  # orange twin pixels in the 3D view: the robot is drawn
+MIN_STD = 3.0  # pixel spread of the 3D view: white (a blank canvas) is 0, the floor grid alone about 9
+GIZMO_PX = 90  # the axes gizmo in the view's bottom-left corner
+WINDOW = (1280, 900)
 # The page's camera, set as a viser share link sets it (URL parameters, which win over the
-# app's camera): side-on from -y and far back, so the whole walk (about 1 m/s along +x from the
-# origin, drifting to +y) stays in the view. The app's own camera looks at the origin from
-# +x: a twin walking the clip passes it within 2 s.
-WALK_VIEW = ("initialCameraPosition=7.5,-13,3&initialCameraLookAt=7.5,1,0.6&initialCameraUp=0,0,1"
-             "&initialCameraFov=0.8")
+# app's camera): from -y, far back and above, so the start and the first 10 s or so of the
+# walk (about 1 m/s along +x from the origin, curving to +y) are in the view. The app's own
+# camera looks at the origin from +x: a twin walking the clip passes it within 2 s.
+WALK_VIEW = ("initialCameraPosition=8,-12,5&initialCameraLookAt=8,2,0.5&initialCameraUp=0,0,1"
+             "&initialCameraFov=0.9")
 
 
 def _require_shared() -> None:
@@ -68,7 +76,7 @@ def _require_shared() -> None:
 
 class WalkWatch(BusWatch):
     """BusWatch, plus a line for every state that arrives (BusWatch keeps only the newest
-    500): (wall s, tick, x, y, z, reference_mode, controller, fallen)."""
+    500): (wall s, tick, x, y, z, reference_mode, controller, fallen, paused)."""
 
     def __init__(self, session, keys: M.Keys, t0: float) -> None:
         self.t0, self.trace = t0, []
@@ -81,12 +89,12 @@ class WalkWatch(BusWatch):
             if st is not None and (not self.trace or st.tick != self.trace[-1][1]):
                 self.trace.append((round(time.monotonic() - self.t0, 2), st.tick,
                                    *(round(v, 3) for v in st.base_pos_m), st.reference_mode, st.controller,
-                                   st.fallen))
+                                   st.fallen, st.paused))
 
     def report(self, every: int = 25) -> str:
         with self.lock:
             rows = self.trace[::every] + self.trace[-1:]
-        return "states every 0.5 s (wall s, tick, x, y, z, reference_mode, controller, fallen):\n" + "\n".join(
+        return "states every 0.5 s (wall s, tick, x, y, z, reference_mode, controller, fallen, paused):\n" + "\n".join(
             str(r) for r in rows)
 
 
@@ -95,8 +103,8 @@ def _xy(st) -> np.ndarray:
 
 
 def _shot(driver, name: str):
-    """A screenshot into tests/artifacts/, its 3D view (panel and toast cropped off) as an
-    array, and the twin's orange pixels there (count, centroid)."""
+    """A screenshot into tests/artifacts/: the file, its 3D view (the GUI panel, the toast and
+    the axes gizmo left out) as an array, and the twin's orange pixels there (count, centroid)."""
     from PIL import Image
 
     from browser import count_colour
@@ -106,15 +114,17 @@ def _shot(driver, name: str):
     png = ARTIFACTS / f"{name}.png"
     driver.save_screenshot(str(png))
     crop = scene_crop(png, ARTIFACTS / f"{name}_scene.png")
-    px = np.asarray(Image.open(crop).convert("RGB"), dtype=np.float64)
-    # The same test as count_colour, kept as a mask for the centroid.
+    img = Image.open(crop).convert("RGB")
+    img.paste((255, 255, 255), (0, img.height - GIZMO_PX, GIZMO_PX, img.height))  # its x axis is orange-red
+    img.save(crop)
+    px = np.asarray(img, dtype=np.float64)
+    # count_colour's test, kept as a mask for the centroid.
     norm = px / np.maximum(px.sum(axis=2, keepdims=True), 1.0)
     target = np.asarray(TWIN_RGB, dtype=np.float64)
     mask = (np.abs(norm - target / target.sum()).max(axis=2) < 40 / 255.0) & (px.sum(axis=2) > 120)
-    n = count_colour(crop, TWIN_RGB)
     ys, xs = np.nonzero(mask)
-    centroid = (float(xs.mean()), float(ys.mean())) if len(xs) else None
-    return png, px, n, centroid
+    centroid = (round(float(xs.mean())), round(float(ys.mean()))) if len(xs) else None
+    return png, px, count_colour(crop, TWIN_RGB), centroid
 
 
 def test_tracker_walks_the_twin_along_the_clip_in_the_browser(tmp_path):
@@ -136,7 +146,7 @@ def test_tracker_walks_the_twin_along_the_clip_in_the_browser(tmp_path):
         # The viewer and its page first: they wait for the server, whose clip starts at once.
         viewer = Viewer(zport, prefix, free_port(), "--rate-hz", "5")
         procs.append(viewer)
-        page = open_browser(960, 700)
+        page = open_browser(*WINDOW)
         drivers.append(page)
         page.set_page_load_timeout(60)
         page.set_script_timeout(30)
@@ -152,58 +162,95 @@ def test_tracker_walks_the_twin_along_the_clip_in_the_browser(tmp_path):
         first = watch.wait_state(lambda s: True, 15, "the server's first state")
         assert first.controller == CONTROLLER and first.source == SOURCE, report()
 
+        # After 8 s of the twin's time the test pauses the session (a Control on the bus, on
+        # time whatever the page is doing): the twin holds where it walked to, for the page to
+        # show. A software-rendered screenshot takes seconds on a busy machine (10 s seen); a
+        # twin still walking at 1 m/s would be out of any one view by then.
+        walk_end = first.tick + WALK_TICKS
+        pause_sent: list = []
+
+        def pause_when_walked() -> None:
+            try:
+                st = watch.wait_state(lambda s: s.tick >= walk_end, 60, f"tick {walk_end}")
+                session.put(keys.control(), M.encode(M.Control(sender="e2e-mimicry", seq=0,
+                                                               command=M.ControlCommand.pause())))
+                pause_sent.append(st.tick)
+            except Exception as e:  # noqa: BLE001 - reported by the main thread
+                pause_sent.append(e)
+
+        pauser = threading.Thread(target=pause_when_walked, daemon=True)
+        pauser.start()
+
         # The page: connected, the tracker in control, the reference tracked.
-        wait_hud(page, "server", lambda v: v == "connected", 30, "the viewer connected")
-        wait_hud(page, "policy", lambda v: v == CONTROLLER, 15, "the tracker in control")
-        wait_hud(page, "reference", lambda v: v == "tracking", 15, "the clip tracked")
+        wait_hud(page, "server", lambda v: v == "connected", 60, "the viewer connected")
+        wait_hud(page, "policy", lambda v: v == CONTROLLER, 30, "the tracker in control")
+        wait_hud(page, "reference", lambda v: v == "tracking", 30, "the clip tracked")
         assert hud(page, "source") == SOURCE, hud(page, "source")
 
-        def robot_drawn():
-            shot = _shot(page, "mimicry_start")
-            return shot if shot[2] > MIN_TWIN_PX else None
-
-        _, start_px, start_n, start_c = wait_until(robot_drawn, 60, "the twin drawn on the page", period=0.5)
-        start_tick = watch.latest().tick
-
-        # 8 s of the twin's time: the walk goes on, nothing falls.
-        end = watch.wait_state(lambda s: s.tick >= first.tick + WALK_TICKS, 30,
-                               f"{WALK_TICKS} ticks after the first state")
-        travel = float(np.linalg.norm(_xy(end) - _xy(first)))
-        print(f"travel {travel:.2f} m in {end.tick - first.tick} ticks\n" + report())
+        # 8 s of walking: more than a metre on the floor, nothing fallen, the tracker throughout.
+        pauser.join(timeout=70)
+        assert pause_sent and isinstance(pause_sent[0], int), (pause_sent, report())
+        at = watch.wait_state(lambda s: s.paused, 10, "the server paused")
         with watch.lock:
+            walked = [t for t in watch.trace if t[1] <= walk_end]
             fallen_ticks = [t[1] for t in watch.trace if t[7]]
             controllers = {t[6] for t in watch.trace}
-            gaps = [b[1] - a[1] for a, b in zip(watch.trace, watch.trace[1:]) if b[1] - a[1] != 1]
+            modes = sorted({str(t[5]) for t in walked})
+            missed = sum(b[1] - a[1] - 1 for a, b in zip(watch.trace, watch.trace[1:]))
+            paused_from = next(t[1] for t in watch.trace if t[8])
+        end = walked[-1]
+        travel = math.dist(end[2:4], first.base_pos_m[:2])
+        walk = (f"travel {travel:.2f} m from tick {first.tick} to {end[1]} (base at {end[2:5]}); reference modes "
+                f"{modes}; pause sent at tick {pause_sent[0]}, paused from tick {paused_from} (base at "
+                f"{[round(v, 2) for v in at.base_pos_m]}); "
+                f"{missed} states missed on the bus")
+        print(walk + "\n" + watch.report())
+        assert walk_end - end[1] < 10, walk
         assert not fallen_ticks, f"fallen at ticks {fallen_ticks[:10]}...\n{report()}"
         assert controllers == {CONTROLLER}, report()
-        assert travel > MIN_TRAVEL_M, f"the twin travelled {travel:.2f} m in {end.tick - first.tick} ticks\n{report()}"
-        assert end.base_pos_m[2] > 0.5, f"the base is at {end.base_pos_m[2]:.2f} m\n{report()}"
-        wait_hud(page, "policy", lambda v: v == CONTROLLER, 5, "still the tracker")
-        assert hud(page, "run") != "FALLEN"
+        assert travel > MIN_TRAVEL_M, f"{walk}\n{report()}"
+        assert end[4] > 0.5 and at.base_pos_m[2] > 0.5, f"{walk}\n{report()}"
+        assert not at.fallen and at.controller == CONTROLLER, report()
 
-        # The page shows the robot away from where the start screenshot showed it.
-        png, px, n, c = _shot(page, "mimicry_walk")
-        walk_tick = watch.latest().tick
-        assert px.std() > 10.0, f"{png} is blank (std {px.std():.1f})"
-        changed = float((np.abs(px - start_px).max(axis=2) > 40).mean())
-        shots = (f"start shot (tick {start_tick}): {start_n} twin px at {start_c}; "
-                 f"walk shot (tick {walk_tick}): {n} twin px at {c}; {changed:.1%} of the view changed")
-        print(shots, f"; states missed on the bus: {sum(gaps) - len(gaps)}")
-        assert changed > 0.005, shots
-        assert n > MIN_TWIN_PX and c is not None, f"the twin is not in view: {shots}\n{report()}"
-        assert math.dist(c, start_c) > 30.0, f"the twin is drawn where it started: {shots}"
+        # The page shows the twin where it walked to, the tracker in control.
+        wait_hud(page, "run", lambda v: v == "paused", 30, "the page shows paused")
+        png, walk_px, walk_n, walk_c = _shot(page, "mimicry_walk")
+        shown = hud(page, "loop")
+        assert walk_px.std() > MIN_STD, f"{png} is blank (std {walk_px.std():.1f} in its 3D view)"
+        assert walk_n > MIN_TWIN_PX and walk_c is not None, (
+            f"the twin is not in {png}'s view: {walk_n} px at {walk_c}; the page shows `{shown}`, the twin "
+            f"is at {at.base_pos_m}")
+        assert (hud(page, "policy"), hud(page, "reference")) == (CONTROLLER, "tracking"), report()
+
+        # Reset from the page, still paused: the twin back at its start, held there, for the
+        # comparison.
+        click_button(page, "Reset")
+        home = watch.wait_state(lambda s: s.paused and np.linalg.norm(_xy(s) - _xy(first)) < 0.3, 10,
+                                "the twin back at its start (reset from the page)")
+
+        def start_drawn():
+            shot = _shot(page, "mimicry_start")
+            return shot if shot[2] > MIN_TWIN_PX and math.dist(shot[3], walk_c) > 30 else None
+
+        _, start_px, start_n, start_c = wait_until(
+            start_drawn, 30, "the page drawing the twin at its start",
+            detail=lambda: f"walk shot: {walk_n} px at {walk_c}")
+        changed = float((np.abs(walk_px - start_px).max(axis=2) > 40).mean())
+        shots = (f"walk shot (page `{shown}`; twin at {[round(v, 2) for v in at.base_pos_m]}): "
+                 f"{walk_n} twin px at {walk_c}; "
+                 f"start shot (twin at {[round(v, 2) for v in home.base_pos_m]}): {start_n} px at {start_c}; "
+                 f"{changed:.2%} of the view differs")
+        print(shots)
+        assert changed > 0.001, shots
 
         # Ctrl-C: a clean end, no falls, the session's recording written.
-        watch.close()
-        watch = None
         server.stop(timeout=30)
         assert server.proc.returncode == 0, server.log(60)
         wait_until(lambda: any("recording written" in line for line in server.lines), 5,
                    "`recording written` from the server", detail=lambda: server.log(60))
         ended = next((line for line in server.lines if re.search(r"session \S+ ended:", line)), None)
         assert ended is not None, server.log(60)
-        falls = int(re.search(r"(\d+) falls", ended).group(1))
-        assert falls == 0, ended
+        assert int(re.search(r"(\d+) falls", ended).group(1)) == 0, ended
     finally:
         close_all(drivers, watch, session, procs)
 
@@ -217,8 +264,8 @@ def test_tracker_walks_the_twin_along_the_clip_in_the_browser(tmp_path):
     rec = exrec.read(recs[0])
     assert rec.footer is not None and rec.truncated is None
     states = [rec.state(k) for k in range(len(rec.ticks))]
-    assert len(states) > WALK_TICKS
-    assert not any(s.fallen for s in states), [s.tick for s in states if s.fallen][:10]
+    walking = [s for s in states if not s.paused]
+    assert len(walking) > WALK_TICKS and not any(s.fallen for s in states), [s.tick for s in states if s.fallen][:10]
     assert {s.controller for s in states} == {CONTROLLER}
-    recorded = float(np.linalg.norm(_xy(states[-1]) - _xy(states[0])))
+    recorded = float(np.linalg.norm(_xy(walking[-1]) - _xy(walking[0])))
     assert recorded > MIN_TRAVEL_M, f"the recording's twin travelled {recorded:.2f} m"

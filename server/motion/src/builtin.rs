@@ -185,9 +185,26 @@ impl BuiltinProgram {
             root_pos_m: [0.0, 0.0, s.root_z_m],
             root_quat_wxyz: [1.0, 0.0, 0.0, 0.0],
             joint_pos_rad: s.joint_pos_rad.to_vec(),
-            root_lin_vel_mps: None,
-            root_ang_vel_radps: None,
+            // The program stands in place: zero root velocity.
+            root_lin_vel_mps: Some([0.0; 3]),
+            root_ang_vel_radps: Some([0.0; 3]),
             keypoints_m: None,
+            // It knows its own future: the look-ahead trackers read (0.02 s: one tick).
+            lookahead: [0.02, 0.1]
+                .into_iter()
+                .map(|dt| {
+                    let a = self.sample(t_secs + dt);
+                    exbody_schema::LookaheadFrame {
+                        dt_secs: dt,
+                        root_pos_m: [0.0, 0.0, a.root_z_m],
+                        root_quat_wxyz: [1.0, 0.0, 0.0, 0.0],
+                        joint_pos_rad: a.joint_pos_rad.to_vec(),
+                        wrist_pos_rad: None,
+                        root_lin_vel_mps: Some([0.0; 3]),
+                        root_ang_vel_radps: Some([0.0; 3]),
+                    }
+                })
+                .collect(),
             ..Default::default()
         }
     }
