@@ -734,7 +734,15 @@ impl RtLoop {
     fn apply_control(&mut self, c: &Control) -> bool {
         match &c.command {
             ControlCommand::Pause => self.book.paused = true,
-            ControlCommand::Resume => self.book.paused = false,
+            ControlCommand::Resume => {
+                // The twin stood still while the reference moved on: blend back in.
+                if self.book.paused
+                    && let Some(sh) = &mut self.book.shaper
+                {
+                    sh.restart("resume");
+                }
+                self.book.paused = false;
+            }
             ControlCommand::Reset => self.reset_twin(),
             ControlCommand::SelectSource { name } => {
                 self.book.active_source = name.as_str().into();
