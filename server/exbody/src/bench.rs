@@ -32,6 +32,118 @@ pub struct BenchArgs {
     /// Also time whole loop ticks (controller + twin) with these policy manifests.
     #[arg(long = "policy")]
     pub policies: Vec<PathBuf>,
+    /// Instead: the mimicry loop. This tracker (29-DoF, wrists simulated, reference shaping
+    /// on) follows `--clip` in the loop, reference_pd on the same clip in the same run as the
+    /// reference, and the live retargeter's time per frame on the clip's human motion.
+    #[arg(long)]
+    pub tracking: Option<PathBuf>,
+    /// The clip for `--tracking` (a human motion file).
+    #[arg(long)]
+    pub clip: Option<PathBuf>,
+    /// Repeats for `--tracking` (alternated: tracker, reference_pd, retargeter).
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
+}
+
+fn percentiles(mut us: Vec<f64>) -> (f64, f64, f64) {
+    us.sort_by(f64::total_cmp);
+    let pct = |p: f64| us.get(((us.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(0.0);
+    (pct(0.5), pct(0.99), us.last().copied().unwrap_or(0.0))
+}
+
+/// Loop ticks following a clip with shaping on: compute µs percentiles.
+fn clip_loop_ticks(
+    cfg: &TwinConfig,
+    controller: &str,
+    policies: &[PathBuf],
+    player: &exbody_motion::player::ClipPlayer,
+    seconds: f64,
+) -> Result<(f64, f64, f64)> {
+    use crate::rt::{Inputs, LiveInputs, LoopOptions, RtLoop, SimClock, SinkQueue};
+    let (model, _, _) = crate::session::load_model(cfg, None)?;
+    let (ctrls, _) = crate::session::controllers(cfg, &model, policies)?;
+    let twin = Twin::new(model, cfg.clone())?;
+    let builtin = exbody_motion::BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m)?;
+    let ticks = (seconds * cfg.control_hz()).round() as u64;
+    let q = SinkQueue::new("bench", ticks as usize + 1);
+    let rx = q.receiver();
+    let mut live = LiveInputs::new(std::sync::Arc::new(Inputs::default()), builtin);
+    live.add_clip("clip:bench", player.clone());
+    let mut rt = RtLoop::new(twin, ctrls, "clip:bench", Box::new(live), vec![q])?;
+    rt.set_options(LoopOptions { shaper: Some(Default::default()), balance_controller: None })?;
+    rt.select_controller(controller)?;
+    let summary = rt.run(&mut SimClock::default(), &std::sync::atomic::AtomicBool::new(false), Some(ticks));
+    if summary.falls > 0 {
+        eprintln!("[bench] note: {controller} fell {} times on the clip", summary.falls);
+    }
+    Ok(percentiles(rx.try_iter().skip(1).map(|r| r.compute_us).collect()))
+}
+
+fn fmt_spread(v: &[f64]) -> String {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    format!("{:.0} ({:.0}-{:.0})", s[s.len() / 2], s[0], s[s.len() - 1])
+}
+
+/// `exbody bench --tracking <manifest> --clip <file>`.
+fn bench_tracking(args: &BenchArgs, manifest: &std::path::Path) -> Result<()> {
+    let clip = args.clip.as_deref().context("--tracking needs --clip <human motion file>")?;
+    let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, Some(exbody_twin::config::WristMode::Pd))?;
+    let rmodel = crate::motion_cli::retarget_model(args.g1_urdf.as_deref())?;
+    let track = crate::motion_cli::load_track(clip, &rmodel, &crate::motion_cli::default_cache_dir())?;
+    let player = exbody_motion::player::ClipPlayer::new(track, Default::default()).map_err(anyhow::Error::msg)?;
+    let positions = crate::motion_cli::load_human_positions(clip)?;
+    let policy = assets::load_policy(manifest)?;
+    let name = exbody_twin::Controller::name(&policy).to_owned();
+    let (mut tr, mut pd, mut rt) = (Vec::new(), Vec::new(), Vec::new());
+    for k in 0..args.repeats.max(1) {
+        eprintln!("[bench] repeat {}/{}: {name}, reference_pd, live retargeter", k + 1, args.repeats);
+        tr.push(clip_loop_ticks(&cfg, &name, std::slice::from_ref(&manifest.to_path_buf()), &player, args.seconds)?);
+        pd.push(clip_loop_ticks(&cfg, "reference_pd", &[], &player, args.seconds)?);
+        let map = positions.canonical();
+        let mut r = exbody_motion::Retargeter::new(&rmodel, map, positions.fps, exbody_motion::RetargetConfig::default())?;
+        let mut us = Vec::new();
+        for f in &positions.positions_m {
+            let t0 = Instant::now();
+            r.push(f)?;
+            us.push(t0.elapsed().as_secs_f64() * 1e6);
+        }
+        rt.push(percentiles(us));
+    }
+    let col = |v: &[(f64, f64, f64)], i: usize| -> Vec<f64> { v.iter().map(|t| [t.0, t.1, t.2][i]).collect() };
+    println!(
+        "| {} s headless, {} repeats, clip {} | p50 µs median (min-max) | p99 µs median (min-max) | max µs | p99 / reference_pd p99 |",
+        args.seconds,
+        args.repeats,
+        clip.display()
+    );
+    println!("|---|---|---|---|---|");
+    let ratios: Vec<f64> = tr.iter().zip(&pd).map(|(a, b)| a.1 / b.1).collect();
+    println!(
+        "| loop tick: {name} (wrists simulated, shaping on) | {} | {} | {} | {} |",
+        fmt_spread(&col(&tr, 0)),
+        fmt_spread(&col(&tr, 1)),
+        fmt_spread(&col(&tr, 2)),
+        {
+            let mut r = ratios.clone();
+            r.sort_by(f64::total_cmp);
+            format!("{:.2} ({:.2}-{:.2})", r[r.len() / 2], r[0], r[r.len() - 1])
+        }
+    );
+    println!(
+        "| loop tick: reference_pd (same loop, same clip) | {} | {} | {} | 1.00 |",
+        fmt_spread(&col(&pd, 0)),
+        fmt_spread(&col(&pd, 1)),
+        fmt_spread(&col(&pd, 2))
+    );
+    println!(
+        "| live retargeter, per human frame ({} fps source; own thread, not in the tick) | {} | {} | {} | |",
+        positions.fps,
+        fmt_spread(&col(&rt, 0)),
+        fmt_spread(&col(&rt, 1)),
+        fmt_spread(&col(&rt, 2))
+    );
+    Ok(())
 }
 
 /// Loop tick compute time (µs) percentiles over a headless run with the given controller.
@@ -83,6 +195,9 @@ fn run_variant(name: &str, urdf: &str, cfg: &TwinConfig, seconds: f64) -> Result
 }
 
 pub fn bench(args: &BenchArgs) -> Result<()> {
+    if let Some(m) = &args.tracking {
+        return bench_tracking(args, m);
+    }
     let base = load_twin_config(args.twin_config.as_deref())?;
     let urdf_path = assets::find_g1_urdf(args.g1_urdf.as_deref())?;
     let urdf = assets::read_text(&urdf_path)?;

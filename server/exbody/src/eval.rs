@@ -39,8 +39,12 @@ pub struct EvalArgs {
     pub policy: PathBuf,
     /// Motion files or folders (searched for importable files: .amc, .bvh, DeepMimic .txt,
     /// .npz, .csv, .exmotion).
-    #[arg(required = true)]
+    #[arg(required_unless_present = "report_from")]
     pub clips: Vec<PathBuf>,
+    /// Do not run: make the tables (and the plot) again from a JSON report an earlier
+    /// `--json` wrote.
+    #[arg(long)]
+    pub report_from: Option<PathBuf>,
     /// Loops (episodes) per clip.
     #[arg(long, default_value_t = 10)]
     pub loops: usize,
@@ -393,6 +397,11 @@ struct Job {
 }
 
 pub fn eval(args: &EvalArgs) -> Result<()> {
+    if let Some(path) = &args.report_from {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let report: EvalReport = serde_json::from_str(&text).with_context(|| format!("{}: not an eval report", path.display()))?;
+        return write_outputs(args, &report, Some(path));
+    }
     anyhow::ensure!(args.loops >= 1, "--loops must be at least 1");
     for s in &args.sims {
         anyhow::ensure!(s == "twin" || s == "mujoco", "unknown simulator `{s}` (twin, mujoco)");
@@ -531,19 +540,25 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         args.max_clip_secs.map(|s| format!(" --max-clip-secs {s}")).unwrap_or_default()
     );
     let report = EvalReport { policy: manifest.name.clone(), command, host: crate::session::host_description(), results };
-    let md = report.markdown();
-    print!("{md}");
     if let Some(p) = &args.json {
         std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", p.display()))?;
         eprintln!("[eval] wrote {}", p.display());
     }
+    write_outputs(args, &report, args.json.as_deref())
+}
+
+/// The markdown tables (printed, and into `--write`) and the plot, from the report alone.
+fn write_outputs(args: &EvalArgs, report: &EvalReport, json: Option<&Path>) -> Result<()> {
+    let python = args.python.clone().unwrap_or_else(|| assets::repo_file(".venv/bin/python"));
+    let md = report.markdown();
+    print!("{md}");
     if let Some(p) = &args.write {
-        crate::fidelity::write_section(p, &manifest.name, &md)?;
-        eprintln!("[eval] wrote the `{}` section of {}", manifest.name, p.display());
+        crate::fidelity::write_section(p, &report.policy, &md)?;
+        eprintln!("[eval] wrote the `{}` section of {}", report.policy, p.display());
     }
     if let Some(png) = &args.plot {
-        let json = match &args.json {
-            Some(p) => p.clone(),
+        let json = match json {
+            Some(p) => p.to_path_buf(),
             None => {
                 let p = std::env::temp_dir().join(format!("exbody-eval-{}.json", std::process::id()));
                 std::fs::write(&p, serde_json::to_string(&report)?)?;
@@ -711,6 +726,7 @@ impl EvalReport {
             }
             md.push('\n');
         }
+        md.push_str(&format!("<!-- /fidelity:{} -->\n", self.policy));
         md
     }
 }

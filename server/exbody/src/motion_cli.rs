@@ -481,6 +481,14 @@ pub fn load_track(path: &Path, model: &RobotModel, cache_dir: &Path) -> Result<e
     })
 }
 
+/// The human joint positions of a human motion file (for timing the live retargeter).
+pub fn load_human_positions(path: &Path) -> Result<HumanPositions> {
+    match Loader::new().load(path, &SourceArgs::default())?.loaded {
+        Loaded::Human(p) => Ok(p),
+        _ => bail!("{}: not a human motion file", path.display()),
+    }
+}
+
 /// The G1 model the retargeter uses (`urdf`: default the installed description).
 pub fn retarget_model(urdf: Option<&Path>) -> Result<RobotModel> {
     robot_model(urdf)

@@ -961,3 +961,36 @@ fn a_velocity_command_expires_and_a_repeating_source_is_stale() {
     inputs.offer_motion("exbody/motion/cam", &encode(&f));
     assert!(!live.reference(4, 0.08, "cam").1);
 }
+
+#[test]
+fn a_balance_controller_takes_over_before_a_fall_and_hands_back() {
+    // The random-weight ExBody2 student cannot stand: it tips the twin over within seconds.
+    let run = |balance: Option<&str>| {
+        let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+        let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+        let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+        let (ctrls, _) =
+            exbody::session::controllers(&cfg, &model, &[repo_root().join("policies/exbody2_student.toml")]).expect("controllers");
+        let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+        let sink = SinkQueue::new("t", 1600);
+        let rx = sink.receiver();
+        let live = LiveInputs::new(Arc::new(Inputs::default()), builtin);
+        let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(live), vec![sink]).expect("loop");
+        lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: balance.map(str::to_owned) })
+            .expect("options");
+        lp.select_controller("exbody2_student").expect("student");
+        let summary = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(1500));
+        (summary, rx.try_iter().collect::<Vec<_>>())
+    };
+    let (alone, recs_alone) = run(None);
+    assert!(alone.falls > 0, "the random student stood for 30 s: the test needs a policy that falls");
+    assert!(recs_alone.iter().all(|r| &*r.controller == "exbody2_student"));
+
+    let (_, recs) = run(Some("reference_pd"));
+    let first_fall = recs.iter().position(|r| r.sensors.fallen);
+    let takeover = recs.iter().position(|r| &*r.controller == "reference_pd").expect("no balance takeover");
+    assert!(first_fall.is_none_or(|f| takeover < f), "the takeover (tick {takeover}) came after the fall ({first_fall:?})");
+    assert!(recs[takeover].info_changed, "the handover is not announced to viewers");
+    let back = recs[takeover..].iter().position(|r| &*r.controller == "exbody2_student").expect("never handed back");
+    assert!(back >= 50, "handed back after {back} ticks: sooner than a second upright");
+}
