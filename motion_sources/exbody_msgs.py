@@ -396,6 +396,8 @@ CONTROL_OPS: tuple[str, ...] = (
     "stop_recording",
     "seek",
     "set_speed",
+    "estop",
+    "release",
 )
 """Every ``op`` of ``ControlCommand`` (Rust variant names in snake_case)."""
 
@@ -430,6 +432,15 @@ class ControlCommand:
     @classmethod
     def set_speed(cls, factor: float) -> "ControlCommand":
         return cls("set_speed", factor=factor)
+
+    @classmethod
+    def estop(cls) -> "ControlCommand":
+        """The twin stands whatever the sources send, until ``release``."""
+        return cls("estop")
+
+    @classmethod
+    def release(cls) -> "ControlCommand":
+        return cls("release")
 
     @classmethod
     def resume(cls) -> "ControlCommand":
@@ -1264,6 +1275,8 @@ def sample_controls() -> list[Control]:
         ControlCommand.stop_recording(),
         ControlCommand.seek(321),
         ControlCommand.set_speed(2.5),
+        ControlCommand.estop(),
+        ControlCommand.release(),
     ]
     return [Control(sender="viewer-1", seq=i, command=c) for i, c in enumerate(commands)]
 
@@ -1315,7 +1328,7 @@ def sample_session_info() -> SessionInfo:
 
 
 def sample_messages() -> list[Any]:
-    """One of every message (all ten controls), in the Rust ``samples::all_encoded`` order."""
+    """One of every message (all twelve controls), in the Rust ``samples::all_encoded`` order."""
     return [
         sample_motion_frame(),
         sample_human_pose_frame(),

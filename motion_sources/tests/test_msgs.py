@@ -53,7 +53,7 @@ def test_all_kinds_and_names():
     assert (M.MAX_LOOKAHEAD_FRAMES, M.MAX_LOOKAHEAD_SECS) == (16, 5.0)
     # The Rust `samples::all_encoded` order.
     assert [type(m).KIND for m in M.sample_messages()] == (
-        ["motion_frame", "human_pose_frame", "velocity_command"] + ["control"] * 10
+        ["motion_frame", "human_pose_frame", "velocity_command"] + ["control"] * 12
         + ["twin_state", "session_info"]
     )
     assert M.SCHEMA_VERSION == 1

@@ -586,6 +586,52 @@ pub struct EvalReport {
     pub results: Vec<ClipResult>,
 }
 
+/// Categories held to the no-fall target (walk- and gesture-like motion).
+pub const TARGET_CATEGORIES: [&str; 6] = ["cmu/walk", "cmu/squat", "cmu/balance", "deepmimic/walk", "deepmimic/run", "deepmimic/dance"];
+/// Loops without a fall required in those categories (twin).
+pub const TARGET_SURVIVAL: f64 = 0.95;
+/// Twin/MuJoCo error ratios accepted, both ways: a twin much easier than MuJoCo is as wrong
+/// as one much harder.
+pub const TARGET_RATIO: (f64, f64) = (0.8, 1.25);
+
+impl EvalReport {
+    /// The verdicts against the targets, generated from the results.
+    fn targets(&self, sims: &[String]) -> String {
+        let mut md = format!(
+            "### Targets\n\nTwin: no fall in ≥ {:.0}% of loops in {}; twin/MuJoCo ratio of MPKPE and E_vel in [{}, {}] in every category.\n\n| check | category | value | verdict |\n|---|---|---:|---|\n",
+            100.0 * TARGET_SURVIVAL,
+            TARGET_CATEGORIES.join(", "),
+            TARGET_RATIO.0,
+            TARGET_RATIO.1
+        );
+        let (mut pass, mut total) = (0, 0);
+        let mut line = |md: &mut String, check: &str, cat: &str, value: String, ok: bool| {
+            total += 1;
+            pass += usize::from(ok);
+            md.push_str(&format!("| {check} | {cat} | {value} | {} |\n", if ok { "pass" } else { "**fail**" }));
+        };
+        for c in TARGET_CATEGORIES {
+            let g = Group::of(self.results.iter().filter(|r| r.sim == "twin" && r.category == c));
+            if g.clips == 0 {
+                continue;
+            }
+            line(&mut md, "loops without a fall (twin)", c, format!("{:.1}%", 100.0 * g.survival()), g.survival() >= TARGET_SURVIVAL);
+        }
+        if sims.len() == 2 {
+            for c in self.categories() {
+                let t = Group::of(self.results.iter().filter(|r| r.sim == sims[0] && r.category == c)).errors.mean();
+                let m = Group::of(self.results.iter().filter(|r| r.sim == sims[1] && r.category == c)).errors.mean();
+                for (what, a, b) in [("MPKPE twin/MuJoCo", t.mpkpe_m(), m.mpkpe_m()), ("E_vel twin/MuJoCo", t.vel_mps, m.vel_mps)] {
+                    let r = if b > 0.0 { a / b } else { f64::NAN };
+                    line(&mut md, what, &c, format!("{r:.2}"), (TARGET_RATIO.0..=TARGET_RATIO.1).contains(&r));
+                }
+            }
+        }
+        md.push_str(&format!("\n**{pass} of {total} checks pass.**\n\n"));
+        md
+    }
+}
+
 /// The paper's ExBody2 row on D_CMU (Isaac Gym, Table 1).
 pub const PAPER_EXBODY2_CMU: StepErrors = StepErrors {
     vel_mps: 0.2930,
@@ -708,6 +754,9 @@ impl EvalReport {
                 ));
             }
             md.push('\n');
+        }
+        if sims.first().is_some_and(|s| s == "twin") {
+            md.push_str(&self.targets(&sims));
         }
         let fell: Vec<&ClipResult> = self.results.iter().filter(|r| !r.falls_at_secs.is_empty()).collect();
         if !fell.is_empty() {

@@ -553,6 +553,8 @@ struct Bookkeeping {
     shutdown_requested: bool,
     clip_from: Option<u64>,
     shaper: Option<ReferenceShaper>,
+    /// An `estop` holds until a `release`.
+    estop: bool,
     /// The tracker a balance takeover will hand back to, and since when it is upright.
     balancing: Option<(usize, Option<u64>)>,
 }
@@ -618,6 +620,7 @@ impl RtLoop {
             shutdown_requested: false,
             clip_from: None,
             shaper: None,
+            estop: false,
             balancing: None,
         };
         let standing_pose = twin.config().default_pose();
@@ -775,6 +778,21 @@ impl RtLoop {
                     return false;
                 }
             }
+            ControlCommand::Estop => {
+                if !self.book.estop {
+                    tracing::warn!(sender = c.sender, tick = self.book.tick, "E-STOP: the twin stands until a release");
+                }
+                self.book.estop = true;
+            }
+            ControlCommand::Release => {
+                if self.book.estop {
+                    tracing::warn!(sender = c.sender, tick = self.book.tick, "e-stop released: tracking resumes");
+                    if let Some(sh) = &mut self.book.shaper {
+                        sh.restart("e-stop released");
+                    }
+                }
+                self.book.estop = false;
+            }
             ControlCommand::Seek { .. } | ControlCommand::SetSpeed { .. } => {
                 tracing::warn!(sender = c.sender, op = ?c.command, "only a replay seeks or changes speed: request ignored");
                 return false;
@@ -917,17 +935,21 @@ impl RtLoop {
         };
 
         let sensors_before = self.twin.sensors();
-        let velocity_cmd = self.inputs.velocity_cmd(self.book.tick);
+        // An e-stop wins over every input: no command, no source (the twin stands).
+        let velocity_cmd = if self.book.estop { [0.0; 3] } else { self.inputs.velocity_cmd(self.book.tick) };
+        let stale = stale || self.book.estop;
         // What the controller tracks: the source's frame, shaped when the loop shapes.
         let (tracked, reference_mode) = match self.book.shaper.take() {
             Some(mut sh) => {
                 let robot = self.robot_frame(&sensors_before);
                 let standing = self.standing_frame(&sensors_before);
                 let out = sh.shape(sim_time, self.book.last_reference.as_deref(), stale, &robot, &standing, &mut self.events);
-                let mode = sh.mode().as_str();
+                let mode = if self.book.estop { "e-stop (standing)" } else { sh.mode().as_str() };
                 self.book.shaper = Some(sh);
                 (Some(Arc::new(out)), Some(mode))
             }
+            // Unshaped: an e-stop stands at once.
+            None if self.book.estop => (Some(Arc::new(self.standing_frame(&sensors_before))), Some("e-stop (standing)")),
             None => (self.book.last_reference.clone(), None),
         };
         for e in self.events.drain(..) {

@@ -994,3 +994,37 @@ fn a_balance_controller_takes_over_before_a_fall_and_hands_back() {
     let back = recs[takeover..].iter().position(|r| &*r.controller == "exbody2_student").expect("never handed back");
     assert!(back >= 50, "handed back after {back} ticks: sooner than a second upright");
 }
+
+#[test]
+fn an_estop_stands_the_twin_whatever_the_inputs_until_a_release() {
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("t", 800);
+    let rx = sink.receiver();
+    let mut lp = make_loop(Arc::clone(&inputs), vec![sink]);
+    lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: None }).expect("options");
+    let (clock, stop) = (&mut SimClock::default(), AtomicBool::new(false));
+    let control = |command| Control { sender: "operator".into(), seq: 0, command };
+    lp.run(clock, &stop, Some(300)); // into the wave
+    inputs.push_control(control(ControlCommand::Estop));
+    let cmd = VelocityCommand { source: "joy".into(), seq: 1, vx_mps: 0.5, vy_mps: 0.0, wz_radps: 0.0 };
+    for _ in 0..100 {
+        inputs.offer_velocity("exbody/cmd_vel/joy", &encode(&cmd));
+        lp.run(clock, &stop, Some(1));
+    }
+    inputs.push_control(control(ControlCommand::Release));
+    lp.run(clock, &stop, Some(100));
+    let recs: Vec<_> = rx.try_iter().collect();
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let during: Vec<_> = recs.iter().filter(|r| (300..400).contains(&r.tick)).collect();
+    assert!(during.iter().all(|r| r.reference_mode == Some("e-stop (standing)")));
+    assert!(during.iter().all(|r| r.velocity_cmd == [0.0; 3]), "the e-stop let a velocity command through");
+    // Standing by the end of the blend.
+    let last = during.last().expect("e-stop ticks");
+    let standing = last.tracked.as_ref().expect("tracked");
+    let off = standing.joint_pos_rad.iter().zip(cfg.default_pose()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    assert!(off < 1e-9, "not the standing pose after 2 s of e-stop: {off}");
+    let after: Vec<_> = recs.iter().filter(|r| r.tick >= 400).collect();
+    assert_eq!(after[0].reference_mode, Some("blending"), "no blend back after the release");
+    assert_eq!(after.last().expect("after").reference_mode, Some("tracking"));
+    assert_eq!(recs.iter().filter(|r| r.sensors.fallen).count(), 0);
+}

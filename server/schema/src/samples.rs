@@ -65,6 +65,8 @@ pub fn controls() -> Vec<Control> {
         ControlCommand::StopRecording,
         ControlCommand::Seek { tick: 321 },
         ControlCommand::SetSpeed { factor: 2.5 },
+        ControlCommand::Estop,
+        ControlCommand::Release,
     ]
     .into_iter()
     .enumerate()

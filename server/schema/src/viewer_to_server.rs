@@ -41,6 +41,11 @@ pub enum ControlCommand {
     Seek { tick: u64 },
     /// Replay: play at this many times real time, in (0, [`MAX_REPLAY_SPEED`]].
     SetSpeed { factor: f64 },
+    /// Emergency stop: the twin stands (reference blended to standing, velocity zero) whatever
+    /// the sources send, until `Release`.
+    Estop,
+    /// Ends an `Estop`: tracking resumes (blending back into the source).
+    Release,
 }
 
 /// Fastest replay speed a viewer may ask for (`set_speed`).
