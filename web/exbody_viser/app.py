@@ -103,6 +103,9 @@ class ClientPanel:
             self.pause = gui.add_button("Pause", disabled=True, hint="Hold the twin (pause)")
             self.resume = gui.add_button("Resume", disabled=True, hint="Step the twin again (resume)")
             self.reset = gui.add_button("Reset", disabled=True, hint="Twin back to its default pose (reset)")
+            self.estop = gui.add_button("E-stop", disabled=True, color="red",
+                                        hint="The twin stands whatever the sources send, until Release (estop)")
+            self.release = gui.add_button("Release", disabled=True, hint="End the e-stop: tracking resumes (release)")
         self.rec_folder = gui.add_folder("Recording")
         with self.rec_folder:
             self.rec_start = gui.add_button("Start recording", disabled=True,
@@ -129,6 +132,8 @@ class ClientPanel:
         self.pause.on_click(lambda e: self._send(e, M.ControlCommand.pause()))
         self.resume.on_click(lambda e: self._send(e, M.ControlCommand.resume()))
         self.reset.on_click(lambda e: self._send(e, M.ControlCommand.reset()))
+        self.estop.on_click(lambda e: self._send(e, M.ControlCommand.estop()))
+        self.release.on_click(lambda e: self._send(e, M.ControlCommand.release()))
         self.rec_start.on_click(lambda e: self._send(e, M.ControlCommand.start_recording()))
         self.rec_stop.on_click(lambda e: self._send(e, M.ControlCommand.stop_recording()))
         self.play.on_click(lambda e: self._send(e, M.ControlCommand.resume()))
@@ -280,6 +285,9 @@ class ClientPanel:
             self.pause.disabled = not session_live or bool(st and st.paused)
             self.resume.disabled = not session_live or not bool(st and st.paused)
             self.reset.disabled = not session_live
+            stopped = bool(st and (st.reference_mode or "").startswith("e-stop"))
+            self.estop.disabled = not session_live or stopped
+            self.release.disabled = not session_live or not stopped
             recording = bool(info and info.clip_from_tick is not None)
             self.rec_start.disabled = not session_live or info is None or recording
             self.rec_stop.disabled = not session_live or not recording
