@@ -115,9 +115,11 @@ fn stats(states: &[TwinState]) -> RunStats {
     RunStats { falls, mpjpe_rad: [mean(0), mean(1), mean(2)], mean_base_height_m: height / states.len().max(1) as f64 }
 }
 
-/// The first field that differs between two states, bit for bit.
+/// The first field that differs between two states, bit for bit (every field of the state).
 fn first_difference(a: &TwinState, b: &TwinState) -> Option<String> {
-    let vecs: [(&str, &[f64], &[f64]); 8] = [
+    let none: &[f64] = &[];
+    let vecs: [(&str, &[f64], &[f64]); 11] = [
+        ("sim_time_secs", std::slice::from_ref(&a.sim_time_secs), std::slice::from_ref(&b.sim_time_secs)),
         ("base_pos_m", &a.base_pos_m, &b.base_pos_m),
         ("base_quat_wxyz", &a.base_quat_wxyz, &b.base_quat_wxyz),
         ("base_lin_vel_mps", &a.base_lin_vel_mps, &b.base_lin_vel_mps),
@@ -126,6 +128,8 @@ fn first_difference(a: &TwinState, b: &TwinState) -> Option<String> {
         ("joint_vel_radps", &a.joint_vel_radps, &b.joint_vel_radps),
         ("joint_torque_nm", &a.joint_torque_nm, &b.joint_torque_nm),
         ("joint_target_rad", &a.joint_target_rad, &b.joint_target_rad),
+        ("ref_joint_pos_rad", &a.ref_joint_pos_rad, &b.ref_joint_pos_rad),
+        ("wrist_pos_rad", a.wrist_pos_rad.as_deref().unwrap_or(none), b.wrist_pos_rad.as_deref().unwrap_or(none)),
     ];
     for (name, x, y) in vecs {
         if x.len() != y.len() {
@@ -141,6 +145,17 @@ fn first_difference(a: &TwinState, b: &TwinState) -> Option<String> {
             a.foot_contact, a.source, a.controller, a.paused, a.fallen, b.foot_contact, b.source, b.controller, b.paused, b.fallen
         ));
     }
+    if a.tick != b.tick {
+        return Some(format!("tick: recorded {} vs replayed {}", a.tick, b.tick));
+    }
+    if a.label != b.label || a.reference_mode != b.reference_mode {
+        return Some(format!(
+            "reference: recorded {:?}/{:?} vs replayed {:?}/{:?}",
+            a.label, a.reference_mode, b.label, b.reference_mode
+        ));
+    }
+    // Not compared: `rejected_msgs` counts payloads the bus refused; a replay has no bus and
+    // takes the count from the recording (an input, equal by construction).
     None
 }
 

@@ -1028,3 +1028,23 @@ fn an_estop_stands_the_twin_whatever_the_inputs_until_a_release() {
     assert_eq!(after.last().expect("after").reference_mode, Some("tracking"));
     assert_eq!(recs.iter().filter(|r| r.sensors.fallen).count(), 0);
 }
+
+#[test]
+fn a_replay_reports_a_tampered_reference_joint_label_or_time_at_its_tick() {
+    let base = exbody::recording::read_recording(&repo_root().join("recordings/samples/demo.exrec")).expect("sample");
+    let (clean, _) = exbody::replay::replay_headless(&base, None, None, None).expect("replay");
+    assert_eq!(clean.first_divergence, None);
+    let cases: [(&str, fn(&mut TwinState)); 3] = [
+        ("ref_joint_pos_rad", |s| s.ref_joint_pos_rad[7] += 1e-12),
+        ("reference", |s| s.label = Some("tampered".into())),
+        ("sim_time_secs", |s| s.sim_time_secs += 1e-9),
+    ];
+    for (field, tamper) in cases {
+        let mut rec = base.clone();
+        tamper(&mut rec.ticks[123].state);
+        let (outcome, _) = exbody::replay::replay_headless(&rec, None, None, None).expect("replay");
+        let (tick, what) = outcome.first_divergence.unwrap_or_else(|| panic!("{field}: the tampered state was not reported"));
+        assert_eq!(tick, rec.ticks[123].tick, "{field}: reported at the wrong tick");
+        assert!(what.starts_with(field), "{field}: reported as `{what}`");
+    }
+}
