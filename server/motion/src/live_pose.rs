@@ -15,10 +15,19 @@ use crate::retarget::{RetargetConfig, RetargetError, Retargeter, RobotModel};
 /// Joints less certain than this hold their last trusted position.
 pub const MIN_CONFIDENCE: f64 = 0.3;
 
-/// The canonical map of an SMPL-24 joint list.
+/// The canonical map of a live SMPL-24 stream.
+///
+/// SMPL's spine joints are not above each other in its rest pose: pelvis → spine1 leans 15°
+/// back and spine3 → neck 16° forward (`SMPL_NEUTRAL_REST_M`), so an upright person read with
+/// the importers' map has a pelvis tilted back, and a still-standing reference asks the robot to
+/// lean back on straight legs (it falls; found with `motion_sources/human_pose_source.py`).
+/// Live streams therefore take the pelvis' up axis from pelvis → spine3 (0.2° in the rest pose),
+/// not from spine1.
 pub fn smpl_canonical_map() -> CanonicalMap {
     let names: Vec<String> = SMPL_JOINTS.iter().map(|s| (*s).to_owned()).collect();
-    crate::canon::canonical_map(crate::SourceFormat::Smpl, &names, &[], &[])
+    let mut map = crate::canon::canonical_map(crate::SourceFormat::Smpl, &names, &[], &[]);
+    map.set(crate::Canon::Spine, SMPL_JOINTS.iter().position(|j| *j == "spine3"));
+    map
 }
 
 /// One live human source's retargeting state.
@@ -85,5 +94,10 @@ mod tests {
         assert!(map.missing().is_empty() || map.len() >= 13, "missing {:?}", map.missing());
         assert_eq!(map.get(crate::Canon::Pelvis), Some(0));
         assert_eq!(map.get(crate::Canon::LeftKnee), Some(4));
+        // The rest pose's spine is upright through pelvis → spine3, not through spine1.
+        assert_eq!(map.get(crate::Canon::Spine), Some(9));
+        let rest = crate::import::smpl::SMPL_NEUTRAL_REST_M;
+        let lean = |a: usize, b: usize| ((rest[b][2] - rest[a][2]) / (rest[b][1] - rest[a][1])).atan().to_degrees().abs();
+        assert!(lean(0, 9) < 1.0 && lean(0, 3) > 10.0);
     }
 }

@@ -217,6 +217,12 @@ impl ReferenceShaper {
     pub fn restart(&mut self, reason: &'static str) {
         self.restart = Some(reason);
         self.last_in = None;
+        if reason == "reset" {
+            // The twin was put back in its default pose: nothing before it counts (a blend into
+            // standing from the pose it fell in would pull the upright twin over again).
+            self.last_out = None;
+            self.blend = None;
+        }
         // The blend from the robot's pose is the transition: no speed limit against the
         // reference from before.
         self.last_secs = None;
@@ -314,7 +320,8 @@ impl ReferenceShaper {
         };
         let Some(f) = frame else {
             if self.last_out.is_none() {
-                self.mode = ShaperMode::Waiting;
+                // Nothing tracked yet (the start, or a reset): the standing pose itself.
+                self.mode = if self.standing { ShaperMode::Standing } else { ShaperMode::Waiting };
                 self.restart.get_or_insert("start");
                 let out = blend_frames(robot, standing, 1.0, |_| 1.0);
                 return out;
@@ -454,6 +461,21 @@ mod tests {
         assert_eq!(held, good);
         assert_eq!(sh.stats().refused, 2);
         assert_eq!(sh.mode(), ShaperMode::Holding);
+    }
+
+    #[test]
+    fn a_reset_while_standing_stands_at_once_instead_of_blending_from_the_fall() {
+        let mut sh = ReferenceShaper::new(ShaperConfig::default());
+        for k in 0..30 {
+            run(&mut sh, k as f64 * 0.02, Some(&pose(1.0, 0.75, k + 1, k as f64 * 0.02)), false);
+        }
+        run(&mut sh, 0.6, None, true);
+        let (mid, _) = run(&mut sh, 0.7, None, true);
+        assert!(mid.joint_pos_rad[0] > 0.2, "still blending from the motion: {}", mid.joint_pos_rad[0]);
+        sh.restart("reset");
+        let (s, _) = run(&mut sh, 0.72, None, true);
+        assert!((s.joint_pos_rad[0] - 0.1).abs() < 1e-12, "after the reset: {}", s.joint_pos_rad[0]);
+        assert_eq!(sh.mode(), ShaperMode::Standing);
     }
 
     #[test]
