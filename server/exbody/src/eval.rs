@@ -391,6 +391,15 @@ fn category_of(track: &ClipTrack, file: &Path, how: &str) -> String {
     }
 }
 
+/// A line above the progress bar, or on stderr when there is none (not a terminal).
+fn say(bar: &indicatif::ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
 struct Job {
     clip: usize,
     sim: String,
@@ -419,6 +428,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     eprintln!("[eval] {}: loading {} clips (retargeted through the cache {})", manifest.name, files.len(), cache.display());
     let bar = crate::cli::progress_bar(files.len() as u64, "clips loaded");
     let mut clips: Vec<(PathBuf, ClipPlayer, String)> = Vec::new();
+    let mut skipped: Vec<(String, String)> = Vec::new();
     for f in &files {
         bar.set_message(f.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default());
         let loaded = crate::motion_cli::load_track(f, &rmodel, &cache).and_then(|mut t| {
@@ -443,7 +453,10 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         });
         match loaded {
             Ok((p, cat)) => clips.push((f.clone(), p, cat)),
-            Err(e) => bar.println(format!("[eval] skipped {}: {e:#}", f.display())),
+            Err(e) => {
+                say(&bar, format!("[eval] skipped {}: {e:#}", f.display()));
+                skipped.push((f.display().to_string(), format!("{e:#}")));
+            }
         }
         bar.inc(1);
     }
@@ -496,7 +509,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
                         let (falls, errors, loop_means) =
                             run_clip(sim, policy, player, &fk, cfg, args.loops, None, || bar.inc(1))?;
                         if !falls.is_empty() {
-                            bar.println(format!(
+                            say(bar, format!(
                                 "[eval] {} ({}): {} of {} loops fell (first at {:.1} s)",
                                 player.track().name,
                                 job.sim,
@@ -539,7 +552,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         args.loops,
         args.max_clip_secs.map(|s| format!(" --max-clip-secs {s}")).unwrap_or_default()
     );
-    let report = EvalReport { policy: manifest.name.clone(), command, host: crate::session::host_description(), results };
+    let report = EvalReport { policy: manifest.name.clone(), command, host: crate::session::host_description(), results, skipped };
     if let Some(p) = &args.json {
         std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", p.display()))?;
         eprintln!("[eval] wrote {}", p.display());
@@ -584,6 +597,9 @@ pub struct EvalReport {
     pub command: String,
     pub host: String,
     pub results: Vec<ClipResult>,
+    /// Files that could not be loaded, with why.
+    #[serde(default)]
+    pub skipped: Vec<(String, String)>,
 }
 
 /// Categories held to the no-fall target (walk- and gesture-like motion).
@@ -629,6 +645,38 @@ impl EvalReport {
         }
         md.push_str(&format!("\n**{pass} of {total} checks pass.**\n\n"));
         md
+    }
+}
+
+impl EvalReport {
+    /// Whether the two simulators fall on the same clips at the same moments.
+    fn fall_agreement(&self, sims: &[String]) -> String {
+        let first = |r: &ClipResult| r.falls_at_secs.iter().copied().fold(f64::INFINITY, f64::min);
+        let (mut both, mut only_a, mut only_b, mut loops_a, mut loops_b) = (0, 0, 0, 0, 0);
+        let mut dt = Vec::new();
+        for a in self.results.iter().filter(|r| r.sim == sims[0]) {
+            let Some(b) = self.results.iter().find(|r| r.sim == sims[1] && r.file == a.file) else { continue };
+            loops_a += a.falls_at_secs.len();
+            loops_b += b.falls_at_secs.len();
+            match (a.falls_at_secs.is_empty(), b.falls_at_secs.is_empty()) {
+                (false, false) => {
+                    both += 1;
+                    dt.push((first(a) - first(b)).abs());
+                }
+                (false, true) => only_a += 1,
+                (true, false) => only_b += 1,
+                (true, true) => {}
+            }
+        }
+        dt.sort_by(f64::total_cmp);
+        let q = |p: f64| dt.get(((dt.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(f64::NAN);
+        format!(
+            "Falls, {a} vs {b}: {both} clips fall in both, {only_a} only in {a}, {only_b} only in {b}; falling loops {loops_a} vs {loops_b}; where both fall, the first falls are {:.2} s apart at the median, {:.2} s at the 90th percentile.\n\n",
+            q(0.5),
+            q(0.9),
+            a = sims[0],
+            b = sims[1],
+        )
     }
 }
 
@@ -754,6 +802,7 @@ impl EvalReport {
                 ));
             }
             md.push('\n');
+            md.push_str(&self.fall_agreement(&sims));
         }
         if sims.first().is_some_and(|s| s == "twin") {
             md.push_str(&self.targets(&sims));
@@ -772,6 +821,13 @@ impl EvalReport {
                     r.loops,
                     r.falls_at_secs.iter().copied().fold(f64::INFINITY, f64::min)
                 ));
+            }
+            md.push('\n');
+        }
+        if !self.skipped.is_empty() {
+            md.push_str(&format!("### Not evaluated ({} files)\n\n| file | why |\n|---|---|\n", self.skipped.len()));
+            for (f, why) in &self.skipped {
+                md.push_str(&format!("| {f} | {} |\n", why.replace('|', "/")));
             }
             md.push('\n');
         }
