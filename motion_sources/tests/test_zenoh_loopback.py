@@ -175,7 +175,9 @@ def test_builtin_source_publishes(listener):
         assert f.source == "builtin_py" and f.label == "idle"
         assert f.root_quat_wxyz == [1.0, 0.0, 0.0, 0.0]
         assert f.root_pos_m[:2] == [0.0, 0.0] and f.root_pos_m[2] == 0.8
-        assert f.root_lin_vel_mps is None and f.keypoints_m is None
+        # The program stands in place (zero root velocity) and sends its own look-ahead.
+        assert f.root_lin_vel_mps == [0.0, 0.0, 0.0] and f.keypoints_m is None
+        assert [a.dt_secs for a in f.lookahead] == [0.02, 0.1]
     assert f"stopped after {seqs[-1] + 1} frames" in out
 
 

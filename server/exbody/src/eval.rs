@@ -910,6 +910,11 @@ mod tests {
         let Ok((model, _, _)) = load_model(&config, None) else {
             assert!(std::env::var("EXBODY_REQUIRE_SHARED").as_deref() != Ok("1"), "no G1 description");
             eprintln!("SKIP: the G1 description is not installed (./dev setup)");
+            if let Some(log) = std::env::var_os("EXBODY_SKIP_LOG")
+                && let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(log)
+            {
+                let _ = writeln!(f, "exbody (eval): the G1 description is not installed (./dev setup)");
+            }
             return None;
         };
         let fk = KeypointFk::new(model).expect("fk");

@@ -772,6 +772,12 @@ fn needed(rel_to_repo: &str, what: &str) -> Option<PathBuf> {
     let msg = format!("SKIP: {} not found ({what})", p.display());
     assert!(std::env::var("EXBODY_REQUIRE_SHARED").as_deref() != Ok("1"), "EXBODY_REQUIRE_SHARED=1 but {msg}");
     eprintln!("{msg}");
+    if let Some(log) = std::env::var_os("EXBODY_SKIP_LOG")
+        && let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(log)
+    {
+        use std::io::Write as _;
+        let _ = writeln!(f, "exbody (integration): {}", msg.trim_start_matches("SKIP: "));
+    }
     None
 }
 

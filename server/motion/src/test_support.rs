@@ -19,6 +19,13 @@ pub(crate) fn shared_path(rel: &str, what: &str) -> Option<PathBuf> {
     };
     assert!(!required, "EXBODY_REQUIRE_SHARED=1 but {}", msg.trim_start_matches("SKIP: "));
     eprintln!("{msg}");
+    // `./dev test` prints every skip after the Rust tests.
+    if let Some(log) = std::env::var_os("EXBODY_SKIP_LOG")
+        && let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(log)
+    {
+        use std::io::Write as _;
+        let _ = writeln!(f, "exbody-motion: {}", msg.trim_start_matches("SKIP: "));
+    }
     None
 }
 

@@ -36,7 +36,18 @@ fn skip<T>(why: &str) -> Option<T> {
         panic!("EXBODY_REQUIRE_SHARED=1 but {why}");
     }
     println!("SKIP: {why}");
+    log_skip(why);
     None
+}
+
+/// Appends a skip to `$EXBODY_SKIP_LOG` (`./dev test` prints them all after the Rust tests).
+fn log_skip(why: &str) {
+    use std::io::Write as _;
+    if let Some(path) = std::env::var_os("EXBODY_SKIP_LOG")
+        && let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(path)
+    {
+        let _ = writeln!(f, "exbody-policy: {why}");
+    }
 }
 
 /// `<repo>/../shared/<rel>`, when present.
@@ -814,7 +825,8 @@ fn holosoma_policies_load_cross_check_metadata_and_run() {
         "policies/holosoma_g1_29dof_wbt_ppo.toml",
     ] {
         let m = manifest(rel);
-        let Some(path) = model_path(&m) else { return };
+        // One missing model skips that model only (each is reported), not the rest.
+        let Some(path) = model_path(&m) else { continue };
         let bytes = read_bytes(&path);
         let mut p = OnnxPolicy::load(&bytes, m.clone()).unwrap_or_else(|e| panic!("{rel}: {e}"));
         for key in ["dof_names", "kp", "kd"] {
