@@ -41,6 +41,7 @@ from web_harness import (  # noqa: E402
     scene_crop, wait_hud, wait_until, zenoh_session,
 )
 import exrec  # noqa: E402
+from test_e2e_serve import require  # noqa: E402
 
 POLICY = "policies/twist2_g1_29dof_tracker.toml"
 CONTROLLER = "twist2_g1_29dof_tracker"
@@ -64,14 +65,7 @@ WALK_VIEW = ("initialCameraPosition=8,-12,5&initialCameraLookAt=8,2,0.5&initialC
 
 
 def _require_shared() -> None:
-    missing = [str(p) for p in (ONNX, CLIP) if not p.is_file()]
-    if missing:
-        msg = f"TWIST2 ONNX or ../shared clip not found: {', '.join(missing)} (run ./dev setup)"
-        if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
-            pytest.fail(msg)
-        pytest.skip(msg)
-    if not exbody_bin().exists():
-        pytest.fail(f"exbody binary not found at {exbody_bin()} (build it or set EXBODY_BIN)")
+    require([ONNX, CLIP], "the TWIST2 ONNX or the ../shared clip")
 
 
 class WalkWatch(BusWatch):

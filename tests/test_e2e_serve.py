@@ -38,6 +38,19 @@ def exbody_bin() -> Path:
     return target / "release" / "exbody"
 
 
+def require(paths: list[Path], what: str) -> None:
+    """Skips (or, with EXBODY_REQUIRE_SHARED=1, fails) when a file the test needs is missing;
+    fails when the server binary is (every e2e test needs it)."""
+    missing = [str(p) for p in paths if not Path(p).exists()]
+    if missing:
+        msg = f"{what} not found: {', '.join(missing)} (run ./dev setup; ../shared for the data)"
+        if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    if not exbody_bin().exists():
+        pytest.fail(f"exbody binary not found at {exbody_bin()} (build it or set EXBODY_BIN)")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -22,6 +22,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import twist2_obs_reference as ref  # noqa: E402
+from test_e2e_serve import exbody_bin, require  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -33,17 +34,6 @@ TICKS = 150
 # (142 lines), a little before the 150-tick cap.
 MIN_LINES = 140
 TOL = 1e-4
-
-
-def exbody_bin() -> Path:
-    if os.environ.get("EXBODY_BIN"):
-        return Path(os.environ["EXBODY_BIN"])
-    if os.environ.get("CARGO_TARGET_DIR"):
-        return Path(os.environ["CARGO_TARGET_DIR"]) / "release" / "exbody"
-    for target in (REPO / "target", REPO.parent / "target"):
-        if (target / "release" / "exbody").exists():
-            return target / "release" / "exbody"
-    return REPO.parent / "target" / "release" / "exbody"
 
 
 def block_report(rust: np.ndarray, numpy_obs: np.ndarray) -> tuple[float, str]:
@@ -188,14 +178,7 @@ def test_missing_lookahead_is_an_error():
 
 @pytest.fixture(scope="module")
 def trace(tmp_path_factory) -> list[dict]:
-    missing = [str(p) for p in (ONNX, CLIP) if not p.is_file()]
-    if missing:
-        msg = f"TWIST2 ONNX or ../shared clip not found: {', '.join(missing)} (run ./dev setup)"
-        if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
-            pytest.fail(msg)
-        pytest.skip(msg)
-    if not exbody_bin().exists():
-        pytest.fail(f"exbody binary not found at {exbody_bin()} (build it or set EXBODY_BIN)")
+    require([ONNX, CLIP], "the TWIST2 ONNX or the ../shared clip")
     out = tmp_path_factory.mktemp("twist2_obs") / "trace.jsonl"
     cmd = [str(exbody_bin()), "eval", POLICY, str(CLIP), "--sims", "twin", "--loops", "1",
            "--max-clip-secs", "4", "--trace-obs", str(out), "--trace-ticks", str(TICKS)]

@@ -160,10 +160,7 @@ fn loop_ticks(cfg: &TwinConfig, controller: &str, policies: &[PathBuf], seconds:
     let mut rt = RtLoop::new(twin, ctrls, crate::rt::BUILTIN_SOURCE, Box::new(live), vec![q])?;
     rt.select_controller(controller)?;
     rt.run(&mut SimClock::default(), &std::sync::atomic::AtomicBool::new(false), Some(ticks));
-    let mut us: Vec<f64> = rx.try_iter().skip(1).map(|r| r.compute_us).collect();
-    us.sort_by(f64::total_cmp);
-    let pct = |p: f64| us.get(((us.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(0.0);
-    Ok((pct(0.5), pct(0.99), us.last().copied().unwrap_or(0.0)))
+    Ok(percentiles(rx.try_iter().skip(1).map(|r| r.compute_us).collect()))
 }
 
 struct Row {
