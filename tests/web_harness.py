@@ -309,6 +309,12 @@ def slider_drag(driver, label: str, fraction: float, timeout: float = 20.0) -> N
             return False
         root = thumb.find_element(By.XPATH, "ancestor::*[contains(@class,'mantine-Slider-root')][1]")
         track = root.find_element(By.XPATH, ".//*[contains(@class,'mantine-Slider-track')]")
+        # The thumb must be at rest (the app may still be moving it to the server's tick, or
+        # the page reflowing): a drag planned from a stale position lands elsewhere.
+        t = thumb.rect
+        time.sleep(0.4)
+        if thumb.rect != t:
+            return False
         t, tr = thumb.rect, track.rect
         x0 = t["x"] + t["width"] / 2
         x1 = tr["x"] + fraction * tr["width"]
