@@ -134,6 +134,12 @@ def test_hud_says_what_the_state_says():
     assert waiting["server"] == "waiting for server" and waiting["source"] == "-"
     lost = {r.key: r.value for r in hudmod.rows(_snap(st, info, age=STATE_TIMEOUT_S + 2))}
     assert lost["server"].startswith("server lost") and "waiting for server" in lost["server"]
+    # What the loop does with the reference: ok while tracking, a warning otherwise.
+    assert rows["reference"].value == "tracking" and rows["reference"].level == "ok"
+    standing = {r.key: r for r in hudmod.rows(_snap(M.replace(st, reference_mode="standing (source silent)"), info))}
+    assert standing["reference"].value == "standing (source silent)" and standing["reference"].level == "warn"
+    unshaped = {r.key: r for r in hudmod.rows(_snap(M.replace(st, reference_mode=None), info))}
+    assert unshaped["reference"].value == "as sent" and unshaped["reference"].level == "idle"
     evil = M.replace(st, source="<img src=x onerror=alert(1)>")
     html = hudmod.to_html(hudmod.rows(_snap(evil, info)))
     assert "<img" not in html and "&lt;img" in html
