@@ -913,7 +913,7 @@ mod tests {
             if let Some(log) = std::env::var_os("EXBODY_SKIP_LOG")
                 && let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(log)
             {
-                let _ = writeln!(f, "exbody (eval): the G1 description is not installed (./dev setup)");
+                let _ = f.write_all(format!("exbody {}\tthe G1 description is not installed (./dev setup)\n", std::thread::current().name().unwrap_or("?")).as_bytes()); // one write: tests run in parallel
             }
             return None;
         };

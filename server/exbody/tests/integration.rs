@@ -776,7 +776,7 @@ fn needed(rel_to_repo: &str, what: &str) -> Option<PathBuf> {
         && let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(log)
     {
         use std::io::Write as _;
-        let _ = writeln!(f, "exbody (integration): {}", msg.trim_start_matches("SKIP: "));
+        let _ = f.write_all(format!("exbody {}\t{}\n", std::thread::current().name().unwrap_or("?"), msg.trim_start_matches("SKIP: ")).as_bytes()); // one write: tests run in parallel
     }
     None
 }

@@ -24,7 +24,7 @@ pub(crate) fn shared_path(rel: &str, what: &str) -> Option<PathBuf> {
         && let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(log)
     {
         use std::io::Write as _;
-        let _ = writeln!(f, "exbody-motion: {}", msg.trim_start_matches("SKIP: "));
+        let _ = f.write_all(format!("exbody-motion {}\t{}\n", std::thread::current().name().unwrap_or("?"), msg.trim_start_matches("SKIP: ")).as_bytes()); // one write: tests run in parallel
     }
     None
 }

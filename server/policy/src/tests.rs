@@ -46,7 +46,7 @@ fn log_skip(why: &str) {
     if let Some(path) = std::env::var_os("EXBODY_SKIP_LOG")
         && let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(path)
     {
-        let _ = writeln!(f, "exbody-policy: {why}");
+        let _ = f.write_all(format!("exbody-policy {}\t{why}\n", std::thread::current().name().unwrap_or("?")).as_bytes()); // one write: tests run in parallel
     }
 }
 
