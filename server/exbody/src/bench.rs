@@ -51,12 +51,13 @@ fn percentiles(mut us: Vec<f64>) -> (f64, f64, f64) {
     (pct(0.5), pct(0.99), us.last().copied().unwrap_or(0.0))
 }
 
-/// Loop ticks following a clip with shaping on: compute µs percentiles.
-fn clip_loop_ticks(
+/// Loop tick compute time (µs) percentiles over a headless run with the given controller:
+/// on the built-in program as shipped, or following `clip` with reference shaping on.
+fn loop_ticks(
     cfg: &TwinConfig,
     controller: &str,
     policies: &[PathBuf],
-    player: &exbody_motion::player::ClipPlayer,
+    clip: Option<&exbody_motion::player::ClipPlayer>,
     seconds: f64,
 ) -> Result<(f64, f64, f64)> {
     use crate::rt::{Inputs, LiveInputs, LoopOptions, RtLoop, SimClock, SinkQueue};
@@ -68,13 +69,21 @@ fn clip_loop_ticks(
     let q = SinkQueue::new("bench", ticks as usize + 1);
     let rx = q.receiver();
     let mut live = LiveInputs::new(std::sync::Arc::new(Inputs::default()), builtin);
-    live.add_clip("clip:bench", player.clone());
-    let mut rt = RtLoop::new(twin, ctrls, "clip:bench", Box::new(live), vec![q])?;
-    rt.set_options(LoopOptions { shaper: Some(Default::default()), balance_controller: None })?;
+    let source = match clip {
+        Some(p) => {
+            live.add_clip("clip:bench", p.clone());
+            "clip:bench"
+        }
+        None => crate::rt::BUILTIN_SOURCE,
+    };
+    let mut rt = RtLoop::new(twin, ctrls, source, Box::new(live), vec![q])?;
+    if clip.is_some() {
+        rt.set_options(LoopOptions { shaper: Some(Default::default()), balance_controller: None })?;
+    }
     rt.select_controller(controller)?;
     let summary = rt.run(&mut SimClock::default(), &std::sync::atomic::AtomicBool::new(false), Some(ticks));
     if summary.falls > 0 {
-        eprintln!("[bench] note: {controller} fell {} times on the clip", summary.falls);
+        eprintln!("[bench] note: {controller} fell {} times", summary.falls);
     }
     Ok(percentiles(rx.try_iter().skip(1).map(|r| r.compute_us).collect()))
 }
@@ -89,7 +98,7 @@ fn fmt_spread(v: &[f64]) -> String {
 fn bench_tracking(args: &BenchArgs, manifest: &std::path::Path) -> Result<()> {
     let clip = args.clip.as_deref().context("--tracking needs --clip <human motion file>")?;
     let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, Some(exbody_twin::config::WristMode::Pd))?;
-    let rmodel = crate::motion_cli::retarget_model(args.g1_urdf.as_deref())?;
+    let rmodel = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
     let track = crate::motion_cli::load_track(clip, &rmodel, &crate::motion_cli::default_cache_dir())?;
     let player = exbody_motion::player::ClipPlayer::new(track, Default::default()).map_err(anyhow::Error::msg)?;
     let positions = crate::motion_cli::load_human_positions(clip)?;
@@ -98,8 +107,8 @@ fn bench_tracking(args: &BenchArgs, manifest: &std::path::Path) -> Result<()> {
     let (mut tr, mut pd, mut rt) = (Vec::new(), Vec::new(), Vec::new());
     for k in 0..args.repeats.max(1) {
         eprintln!("[bench] repeat {}/{}: {name}, reference_pd, live retargeter", k + 1, args.repeats);
-        tr.push(clip_loop_ticks(&cfg, &name, std::slice::from_ref(&manifest.to_path_buf()), &player, args.seconds)?);
-        pd.push(clip_loop_ticks(&cfg, "reference_pd", &[], &player, args.seconds)?);
+        tr.push(loop_ticks(&cfg, &name, std::slice::from_ref(&manifest.to_path_buf()), Some(&player), args.seconds)?);
+        pd.push(loop_ticks(&cfg, "reference_pd", &[], Some(&player), args.seconds)?);
         let map = positions.canonical();
         let mut r = exbody_motion::Retargeter::new(&rmodel, map, positions.fps, exbody_motion::RetargetConfig::default())?;
         let mut us = Vec::new();
@@ -143,25 +152,17 @@ fn bench_tracking(args: &BenchArgs, manifest: &std::path::Path) -> Result<()> {
         fmt_spread(&col(&rt, 1)),
         fmt_spread(&col(&rt, 2))
     );
+    let under = tr.iter().filter(|t| t.1 <= TRACKING_P99_TARGET_US).count();
+    println!(
+        "\nTarget: tracker loop tick p99 ≤ {:.0} ms: met in {under} of {} repeats.",
+        TRACKING_P99_TARGET_US / 1000.0,
+        tr.len()
+    );
     Ok(())
 }
 
-/// Loop tick compute time (µs) percentiles over a headless run with the given controller.
-fn loop_ticks(cfg: &TwinConfig, controller: &str, policies: &[PathBuf], seconds: f64) -> Result<(f64, f64, f64)> {
-    use crate::rt::{Inputs, LiveInputs, RtLoop, SimClock, SinkQueue};
-    let (model, _, _) = crate::session::load_model(cfg, None)?;
-    let (ctrls, _) = crate::session::controllers(cfg, &model, policies)?;
-    let twin = Twin::new(model, cfg.clone())?;
-    let builtin = exbody_motion::BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m)?;
-    let ticks = (seconds * cfg.control_hz()).round() as u64;
-    let q = SinkQueue::new("bench", ticks as usize + 1);
-    let rx = q.receiver();
-    let live = LiveInputs::new(std::sync::Arc::new(Inputs::default()), builtin);
-    let mut rt = RtLoop::new(twin, ctrls, crate::rt::BUILTIN_SOURCE, Box::new(live), vec![q])?;
-    rt.select_controller(controller)?;
-    rt.run(&mut SimClock::default(), &std::sync::atomic::AtomicBool::new(false), Some(ticks));
-    Ok(percentiles(rx.try_iter().skip(1).map(|r| r.compute_us).collect()))
-}
+/// The mimicry loop's tick p99 target (issue: tracker + live retargeting).
+const TRACKING_P99_TARGET_US: f64 = 5000.0;
 
 struct Row {
     name: String,
@@ -223,12 +224,12 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         rows.push(run_variant(name, &urdf, cfg, args.seconds).with_context(|| name.clone())?);
     }
 
-    let mut loop_rows = vec![("reference_pd".to_owned(), loop_ticks(&base, "reference_pd", &[], args.seconds)?)];
+    let mut loop_rows = vec![("reference_pd".to_owned(), loop_ticks(&base, "reference_pd", &[], None, args.seconds)?)];
     for p in &args.policies {
         let policy = assets::load_policy(p)?;
         let name = exbody_twin::Controller::name(&policy).to_owned();
         eprintln!("[bench] loop ticks with {name}");
-        loop_rows.push((name.clone(), loop_ticks(&base, &name, std::slice::from_ref(p), args.seconds)?));
+        loop_rows.push((name.clone(), loop_ticks(&base, &name, std::slice::from_ref(p), None, args.seconds)?));
     }
 
     let python = args.python.clone().unwrap_or_else(|| PathBuf::from(".venv/bin/python"));

@@ -116,14 +116,6 @@ impl StepErrors {
     }
 }
 
-/// The robot's horizontal root velocity in its heading frame.
-fn heading_velocity(q: [f64; 4], v_world: [f64; 3]) -> [f64; 2] {
-    let rot = nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
-    let yaw = exbody_twin::kinematics::heading_yaw(&rot);
-    let (s, c) = yaw.sin_cos();
-    [c * v_world[0] + s * v_world[1], -s * v_world[0] + c * v_world[1]]
-}
-
 /// A reference frame as the sensors of a robot standing in exactly that pose.
 pub fn reference_sensors(f: &MotionFrame, config: &TwinConfig) -> Sensors {
     let mut q = [0.0; ACTION_DIM];
@@ -145,12 +137,18 @@ pub fn reference_sensors(f: &MotionFrame, config: &TwinConfig) -> Sensors {
     )
 }
 
-/// The errors of the robot state `s` against the reference `f` (key bodies of both from `fk`).
-pub fn step_errors(s: &Sensors, f: &MotionFrame, fk: &KeypointFk, config: &TwinConfig) -> StepErrors {
+/// The reference's key bodies (heading frame), from the same forward kinematics as the robot's.
+fn reference_keypoints(f: &MotionFrame, fk: &KeypointFk, config: &TwinConfig) -> [f64; 3 * NUM_KEY_BODIES] {
+    let mut out = [0.0; 3 * NUM_KEY_BODIES];
+    fk.compute(&reference_sensors(f, config), &mut out);
+    out
+}
+
+/// The errors of the robot state `s` against the reference `f` whose key bodies are
+/// `reference` (both sides from the same forward kinematics `fk`).
+fn errors_against(s: &Sensors, f: &MotionFrame, reference: &[f64; 3 * NUM_KEY_BODIES], fk: &KeypointFk) -> StepErrors {
     let mut robot = [0.0; 3 * NUM_KEY_BODIES];
-    let mut reference = [0.0; 3 * NUM_KEY_BODIES];
     fk.compute(s, &mut robot);
-    fk.compute(&reference_sensors(f, config), &mut reference);
     let dist = |k: usize| {
         let d: f64 = (0..3).map(|i| (robot[3 * k + i] - reference[3 * k + i]).powi(2)).sum();
         d.sqrt()
@@ -162,7 +160,7 @@ pub fn step_errors(s: &Sensors, f: &MotionFrame, fk: &KeypointFk, config: &TwinC
     };
     // The reference velocity is in its own heading frame already.
     let v_ref = f.root_lin_vel_mps.unwrap_or([0.0; 3]);
-    let v = heading_velocity(s.base_quat_wxyz, s.base_lin_vel_mps);
+    let v = crate::fidelity::heading_velocity(s);
     StepErrors {
         vel_mps: ((v[0] - v_ref[0]).powi(2) + (v[1] - v_ref[1]).powi(2)).sqrt(),
         mpkpe_upper_m: mean(&UPPER_KEY_BODIES),
@@ -273,11 +271,15 @@ pub fn run_clip(
     let hz = config.control_hz();
     let dt = 1.0 / hz;
     let ticks = (player.pass_secs() * hz).floor() as u64;
+    // The reference of every tick and its key bodies, once for all loops (the perturbation
+    // changes the start, not the reference).
+    let frames: Vec<MotionFrame> = (0..=ticks).map(|t| player.frame("eval", t, t as f64 * dt)).collect();
+    let ref_keys: Vec<[f64; 3 * NUM_KEY_BODIES]> = frames.iter().map(|f| reference_keypoints(f, fk, config)).collect();
     let mut falls = Vec::new();
     let mut total = ErrorSums::default();
     let mut per_loop = Vec::new();
     for k in 0..loops {
-        let first = player.frame("eval", 0, 0.0);
+        let first = &frames[0];
         let mut q0 = [0.0; ACTION_DIM];
         q0.copy_from_slice(&first.joint_pos_rad[..ACTION_DIM]);
         if k > 0 {
@@ -289,9 +291,9 @@ pub fn run_clip(
         let mut s = sim.reset(&q0, &policy.gains(), policy.wrist_command().as_ref())?;
         let mut sums = ErrorSums::default();
         for tick in 0..ticks {
-            let f = player.frame("eval", tick, tick as f64 * dt);
+            let f = &frames[tick as usize];
             let previous_action = if trace.is_some() { policy.last_action().to_vec() } else { Vec::new() };
-            let targets = policy.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3] });
+            let targets = policy.act(&ControlInput { sensors: &s, reference: Some(f), velocity_cmd: [0.0; 3] });
             if let Some((w, n)) = trace.as_mut()
                 && k == 0
                 && (tick as usize) < *n
@@ -307,7 +309,7 @@ pub fn run_clip(
                         wrist_pos_rad: s.wrists.map(|w| w.pos_rad.to_vec()),
                         wrist_vel_radps: s.wrists.map(|w| w.vel_radps.to_vec()),
                     },
-                    reference: &f,
+                    reference: f,
                     last_action: previous_action,
                     obs: policy.last_observation().to_vec(),
                 };
@@ -320,8 +322,8 @@ pub fn run_clip(
                 falls.push((tick + 1) as f64 * dt);
                 break;
             }
-            let next = player.frame("eval", tick + 1, (tick + 1) as f64 * dt);
-            sums.add(&step_errors(&s, &next, fk, config));
+            let next = tick as usize + 1;
+            sums.add(&errors_against(&s, &frames[next], &ref_keys[next], fk));
         }
         per_loop.push(sums.mean());
         total.merge(&sums);
@@ -421,7 +423,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let wrists = (manifest.joints.len() == 29).then_some(WristMode::Pd);
     let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, wrists)?;
     let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
-    let rmodel = crate::motion_cli::retarget_model(args.g1_urdf.as_deref())?;
+    let rmodel = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
     let cache = args.cache_dir.clone().unwrap_or_else(crate::motion_cli::default_cache_dir);
     let files = collect_clips(&args.clips)?;
 
@@ -433,19 +435,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         bar.set_message(f.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default());
         let loaded = crate::motion_cli::load_track(f, &rmodel, &cache).and_then(|mut t| {
             if let Some(max) = args.max_clip_secs {
-                let keep = ((max * t.fps).floor() as usize + 1).min(t.num_frames());
-                t.root_pos_m.truncate(keep);
-                t.root_rot.truncate(keep);
-                t.joint_pos_rad.truncate(keep);
-                if let Some(w) = &mut t.wrist_pos_rad {
-                    w.truncate(keep);
-                }
-                if let Some(k) = &mut t.keypoints_m {
-                    k.truncate(keep);
-                }
-                if let Some(c) = &mut t.contacts {
-                    c.truncate(keep);
-                }
+                t.truncate((max * t.fps).floor() as usize + 1);
             }
             let cat = category_of(&t, f, &args.category_from);
             let p = ClipPlayer::new(t, PlayOptions { looping: false, ..Default::default() }).map_err(anyhow::Error::msg)?;
@@ -479,6 +469,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let bar = crate::cli::progress_bar(total_loops, "loops");
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<ClipResult>> = Mutex::new(Vec::new());
+    let started = std::time::Instant::now();
     let workers = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
     let python = args.python.clone().unwrap_or_else(|| assets::repo_file(".venv/bin/python"));
     let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
@@ -552,7 +543,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         args.loops,
         args.max_clip_secs.map(|s| format!(" --max-clip-secs {s}")).unwrap_or_default()
     );
-    let report = EvalReport { policy: manifest.name.clone(), command, host: crate::session::host_description(), results, skipped };
+    let report = EvalReport { policy: manifest.name.clone(), command, host: crate::session::host_description(), results, skipped, wall_secs: Some(started.elapsed().as_secs_f64()) };
     if let Some(p) = &args.json {
         std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", p.display()))?;
         eprintln!("[eval] wrote {}", p.display());
@@ -600,6 +591,9 @@ pub struct EvalReport {
     /// Files that could not be loaded, with why.
     #[serde(default)]
     pub skipped: Vec<(String, String)>,
+    /// Wall time of the runs (loading excluded), seconds.
+    #[serde(default)]
+    pub wall_secs: Option<f64>,
 }
 
 /// Categories held to the no-fall target (walk- and gesture-like motion).
@@ -763,6 +757,16 @@ impl EvalReport {
         let header = "| category | clips | loops without a fall | mean time to fall (s) | E_vel (m/s) | MPKPE (m) | upper | lower | MPJPE (rad) | upper | lower |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n";
         md.push_str(&format!("<!-- fidelity:{} -->\n## {}\n\n", self.policy, self.policy));
         md.push_str(&format!("Made by `{}` on {}.\n\n", self.command, self.host));
+        if let Some(w) = self.wall_secs.filter(|w| *w > 0.0) {
+            let steps: u64 = self.results.iter().map(|r| r.errors.steps).sum();
+            md.push_str(&format!(
+                "Ran in {:.1} min: {} clip runs (every loop of one clip in one simulator), {:.1} per minute; {steps} control steps simulated, {:.0} per wall second.\n\n",
+                w / 60.0,
+                self.results.len(),
+                self.results.len() as f64 / (w / 60.0),
+                steps as f64 / w
+            ));
+        }
         for sim in self.sims() {
             md.push_str(&format!("### {}\n\n{header}", if sim == "twin" { "rapier twin" } else { "MuJoCo (reference simulator)" }));
             for c in self.categories() {
@@ -857,7 +861,6 @@ mod tests {
             }
             let mut s = reference_sensors(&f, &self.config);
             // The reference velocity (heading frame) back in the world frame.
-            let yaw = s.roll_pitch_yaw_rad[2];
             let v = f.root_lin_vel_mps.unwrap_or_default();
             let (sn, c) = exbody_twin::kinematics::heading_yaw(
                 &nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(
@@ -868,7 +871,6 @@ mod tests {
                 )),
             )
             .sin_cos();
-            let _ = yaw;
             s.base_lin_vel_mps = [c * v[0] - sn * v[1], sn * v[0] + c * v[1], 0.0];
             s
         }

@@ -392,7 +392,8 @@ impl RunMetrics {
 }
 
 /// Heading-frame (vx, vy) and world yaw rate from the sensors.
-fn heading_velocity(s: &Sensors) -> [f64; 3] {
+/// The base velocity in the heading frame: (vx, vy, yaw rate).
+pub fn heading_velocity(s: &Sensors) -> [f64; 3] {
     let [w, x, y, z] = s.base_quat_wxyz;
     let rot = UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z));
     let yaw = s.roll_pitch_yaw_rad[2];

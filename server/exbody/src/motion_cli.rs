@@ -359,7 +359,8 @@ fn import(a: &ImportArgs) -> Result<()> {
 
 // ---------------------------------------------------------------- retarget
 
-fn robot_model(urdf: Option<&Path>) -> Result<RobotModel> {
+/// The G1 model the retargeter uses (`urdf`: default the installed description).
+pub fn robot_model(urdf: Option<&Path>) -> Result<RobotModel> {
     let p = assets::find_g1_urdf(urdf)?;
     let text = assets::read_text(&p)?;
     RobotModel::from_urdf(&text).with_context(|| format!("G1 model from {}", p.display()))
@@ -489,10 +490,6 @@ pub fn load_human_positions(path: &Path) -> Result<HumanPositions> {
     }
 }
 
-/// The G1 model the retargeter uses (`urdf`: default the installed description).
-pub fn retarget_model(urdf: Option<&Path>) -> Result<RobotModel> {
-    robot_model(urdf)
-}
 
 fn row_line(r: &Row) -> String {
     let m = match &r.metrics {

@@ -863,11 +863,7 @@ impl RtLoop {
     /// back once the twin has been upright for a while. True when the controller changed.
     fn balance_handover(&mut self, s: &Sensors, reference: Option<&MotionFrame>) -> bool {
         let Some(b) = self.balance else { return false };
-        let tilt = |q: [f64; 4]| {
-            let [_, x, y, _] = q;
-            // The body z axis' angle from the world's: acos(1 - 2(x² + y²)).
-            (1.0 - 2.0 * (x * x + y * y)).clamp(-1.0, 1.0).acos()
-        };
+        let tilt = exbody_motion::shaper::tilt_rad;
         let robot_tilt = tilt(s.base_quat_wxyz);
         match self.book.balancing {
             None => {

@@ -258,10 +258,9 @@ impl Clock for ProgressClock {
 pub fn load_clip_player(
     file: &std::path::Path,
     args: &ServeArgs,
-    urdf: Option<&std::path::Path>,
+    model: &exbody_motion::RobotModel,
 ) -> Result<exbody_motion::player::ClipPlayer> {
-    let model = crate::motion_cli::retarget_model(urdf)?;
-    let track = crate::motion_cli::load_track(file, &model, &crate::motion_cli::default_cache_dir())
+    let track = crate::motion_cli::load_track(file, model, &crate::motion_cli::default_cache_dir())
         .with_context(|| format!("file source {}", file.display()))?;
     let options = exbody_motion::player::PlayOptions {
         looping: !args.clip_once,
@@ -281,7 +280,7 @@ pub fn load_clip_player(
 
 /// Loads file sources selected at run time (`select_source clip:<file>`) on a thread of
 /// their own, so the loop never waits for a retarget.
-fn clip_loader(args: &ServeArgs) -> crate::rt::ClipLoader {
+fn clip_loader(args: &ServeArgs, model: exbody_motion::RobotModel) -> crate::rt::ClipLoader {
     let (req_tx, req_rx) = crossbeam_channel::bounded::<String>(8);
     let (done_tx, done_rx) = crossbeam_channel::bounded(8);
     let args = args.clone();
@@ -290,7 +289,7 @@ fn clip_loader(args: &ServeArgs) -> crate::rt::ClipLoader {
         .spawn(move || {
             for name in req_rx {
                 let Some(file) = name.strip_prefix(crate::rt::CLIP_PREFIX) else { continue };
-                let result = load_clip_player(std::path::Path::new(file), &args, args.g1_urdf.as_deref()).map_err(|e| format!("{e:#}"));
+                let result = load_clip_player(std::path::Path::new(file), &args, &model).map_err(|e| format!("{e:#}"));
                 if done_tx.send((name, result)).is_err() {
                     return;
                 }
@@ -340,9 +339,11 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         }),
         balance_controller: args.balance.clone(),
     };
+    // The retargeter's G1 model, parsed once: file sources and human pose frames share it.
+    let retarget_model = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
     // A file source named on the command line must load before the session starts.
     let initial_clip = match args.source.strip_prefix(crate::rt::CLIP_PREFIX) {
-        Some(file) => Some(load_clip_player(std::path::Path::new(file), args, args.g1_urdf.as_deref())?),
+        Some(file) => Some(load_clip_player(std::path::Path::new(file), args, &retarget_model)?),
         None => None,
     };
 
@@ -351,8 +352,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let inputs = Arc::new(Inputs::default());
     let _subs = bus::subscribe(&zsession, &keys, &inputs)?;
     // Human pose frames (RGB pose estimation, VR) are retargeted live, off the loop's thread.
-    let (human_q, _human_thread) =
-        bus::spawn_human_retargeter(Arc::clone(&inputs), crate::motion_cli::retarget_model(args.g1_urdf.as_deref())?, 30.0)?;
+    let (human_q, _human_thread) = bus::spawn_human_retargeter(Arc::clone(&inputs), retarget_model.clone(), 30.0)?;
     let _human_sub = bus::subscribe_human(&zsession, &keys, &inputs, human_q)?;
 
     let id = session_id();
@@ -423,7 +423,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     }
     let mut live = LiveInputs::new(Arc::clone(&inputs), builtin);
     live.set_timeout_secs(args.source_timeout_secs);
-    live.set_clip_loader(clip_loader(args));
+    live.set_clip_loader(clip_loader(args, retarget_model));
     if let Some(player) = initial_clip {
         live.add_clip(&args.source, player);
     }

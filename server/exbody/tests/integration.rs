@@ -808,7 +808,7 @@ fn tracker_loop(sinks: Vec<SinkQueue>, inputs: Arc<Inputs>, clips: &[(&str, exbo
 
 fn walk_player(looping: bool) -> Option<exbody_motion::player::ClipPlayer> {
     let amc = needed(WALK_AMC, "the CMU walk clip")?;
-    let model = exbody::motion_cli::retarget_model(None).expect("retarget model");
+    let model = exbody::motion_cli::robot_model(None).expect("retarget model");
     let cache = std::env::temp_dir().join("exbody-test-library");
     let track = exbody::motion_cli::load_track(&amc, &model, &cache).expect("track");
     let opts = exbody_motion::player::PlayOptions { looping, ..Default::default() };

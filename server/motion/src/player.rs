@@ -86,6 +86,22 @@ impl ClipTrack {
         self.joint_pos_rad.len()
     }
 
+    /// Keeps the first `frames` frames (all of them when the track is shorter).
+    pub fn truncate(&mut self, frames: usize) {
+        self.root_pos_m.truncate(frames);
+        self.root_rot.truncate(frames);
+        self.joint_pos_rad.truncate(frames);
+        if let Some(w) = &mut self.wrist_pos_rad {
+            w.truncate(frames);
+        }
+        if let Some(k) = &mut self.keypoints_m {
+            k.truncate(frames);
+        }
+        if let Some(c) = &mut self.contacts {
+            c.truncate(frames);
+        }
+    }
+
     pub fn duration_secs(&self) -> f64 {
         if self.num_frames() < 2 { 0.0 } else { (self.num_frames() - 1) as f64 / self.fps }
     }
@@ -205,6 +221,23 @@ impl ClipPlayer {
         if d <= 0.0 { 0 } else { (t_secs * self.options.speed / d).floor().max(0.0) as u64 }
     }
 
+    /// The root offset after `k` completed loops, in closed form (constant time however long
+    /// the session): yaw `kθ`, shift `Σ_{i<k} R(θ)^i s` = `s (1 - e^{ikθ}) / (1 - e^{iθ})` in
+    /// the ground plane as complex numbers (`k s` when the loop does not turn).
+    fn loop_offset(&self, k: f64) -> (f64, Vector3<f64>) {
+        let th = self.loop_yaw_rad;
+        let (sx, sy) = (self.loop_shift_m.x, self.loop_shift_m.y);
+        if th.abs() < 1e-9 {
+            return (0.0, Vector3::new(k * sx, k * sy, 0.0));
+        }
+        // num = 1 - e^{ikθ}, den = 1 - e^{iθ}; shift = s · num / den.
+        let (num_re, num_im) = (1.0 - (k * th).cos(), -(k * th).sin());
+        let (den_re, den_im) = (1.0 - th.cos(), -th.sin());
+        let d = den_re * den_re + den_im * den_im;
+        let (q_re, q_im) = ((num_re * den_re + num_im * den_im) / d, (num_im * den_re - num_re * den_im) / d);
+        (k * th, Vector3::new(sx * q_re - sy * q_im, sx * q_im + sy * q_re, 0.0))
+    }
+
     fn sample(&self, clip_t: f64) -> Sample {
         let tr = &self.track;
         let d = tr.duration_secs();
@@ -240,12 +273,7 @@ impl ClipPlayer {
         let root_pos = Vector3::from(tr.root_pos_m[i]).lerp(&Vector3::from(tr.root_pos_m[j]), a);
         let root_rot = tr.root_rot[i].slerp(&tr.root_rot[j], a);
         let (lin, ang) = tr.velocity(i);
-        // The loop offset of `pass` completed loops.
-        let (mut yaw, mut shift) = (0.0, Vector3::zeros());
-        for _ in 0..(pass as u64) {
-            shift = UnitQuaternion::from_euler_angles(0.0, 0.0, self.loop_yaw_rad) * shift + self.loop_shift_m;
-            yaw += self.loop_yaw_rad;
-        }
+        let (yaw, shift) = self.loop_offset(pass);
         let turn = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
         let s = self.options.speed;
         Sample {
@@ -344,6 +372,20 @@ mod tests {
         assert_eq!(p.loops_done(1.05), 1);
         // Joints restart.
         assert!((f.joint_pos_rad[0] - 0.005).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_loop_offset_of_a_turning_clip_is_the_sum_of_its_loops() {
+        let mut t = walk(11);
+        t.root_rot = (0..11).map(|i| UnitQuaternion::from_euler_angles(0.0, 0.0, 0.03 * i as f64)).collect();
+        let p = ClipPlayer::new(t, PlayOptions::default()).expect("player");
+        let (mut yaw, mut shift) = (0.0, Vector3::zeros());
+        for k in 0..40 {
+            let (y, s) = p.loop_offset(k as f64);
+            assert!((y - yaw).abs() < 1e-9 && (s - shift).norm() < 1e-9, "loop {k}: {s:?} vs {shift:?}");
+            shift = UnitQuaternion::from_euler_angles(0.0, 0.0, p.loop_yaw_rad) * shift + p.loop_shift_m;
+            yaw += p.loop_yaw_rad;
+        }
     }
 
     #[test]

@@ -101,7 +101,8 @@ struct Blend {
 pub struct ReferenceShaper {
     config: ShaperConfig,
     last_out: Option<MotionFrame>,
-    last_in: Option<(u64, f64, MotionFrame)>,
+    /// The last input frame seen: seq, stamp, root position (what a jump is measured from).
+    last_in: Option<(u64, f64, [f64; 3])>,
     blend: Option<Blend>,
     mode: ShaperMode,
     standing: bool,
@@ -119,7 +120,8 @@ fn wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
     [q.w, q.i, q.j, q.k]
 }
 
-fn tilt_rad(q: [f64; 4]) -> f64 {
+/// Angle between the body's z axis and the world's (0 upright), rad.
+pub fn tilt_rad(q: [f64; 4]) -> f64 {
     let up = quat(q) * Vector3::z();
     up.z.clamp(-1.0, 1.0).acos()
 }
@@ -246,9 +248,9 @@ impl ReferenceShaper {
 
     /// A root jump from the previous input frame to `f`, if there is one.
     fn jump(&self, f: &MotionFrame) -> Option<String> {
-        let (_, stamp, prev) = self.last_in.as_ref()?;
+        let (_, stamp, prev_root) = self.last_in.as_ref()?;
         let dt = (f.stamp_secs - stamp).max(0.02);
-        let dp = (Vector3::from(prev.root_pos_m) - Vector3::from(f.root_pos_m)).norm();
+        let dp = (Vector3::from(*prev_root) - Vector3::from(f.root_pos_m)).norm();
         if dp / dt > self.config.max_root_speed_mps {
             return Some(format!("root moved {dp:.2} m in {dt:.3} s"));
         }
@@ -271,11 +273,17 @@ impl ReferenceShaper {
         standing: &MotionFrame,
         events: &mut Vec<ShaperEvent>,
     ) -> MotionFrame {
-        let previous = self.last_out.clone();
+        // The last reference's joints, copied (no allocation on the loop's thread).
+        let previous = self.last_out.as_ref().filter(|p| p.joint_pos_rad.len() == ACTION_DIM).map(|p| {
+            let mut q = [0.0; ACTION_DIM];
+            q.copy_from_slice(&p.joint_pos_rad);
+            let w = p.wrist_pos_rad.as_deref().and_then(|w| <[f64; NUM_WRISTS]>::try_from(w).ok());
+            (q, w)
+        });
         let dt = self.last_secs.map_or(0.0, |t| (t_secs - t).max(0.0));
         self.last_secs = Some(t_secs);
         let mut out = self.shape_unlimited(t_secs, frame, stale, robot, standing, events);
-        if let Some(prev) = previous
+        if let Some((prev_q, prev_w)) = previous
             && dt > 0.0
         {
             let step = self.config.max_joint_speed_radps * dt;
@@ -287,17 +295,21 @@ impl ReferenceShaper {
                     limited = true;
                 }
             };
-            for (v, p) in out.joint_pos_rad.iter_mut().zip(&prev.joint_pos_rad) {
+            for (v, p) in out.joint_pos_rad.iter_mut().zip(&prev_q) {
                 limit(v, *p);
             }
-            if let (Some(w), Some(pw)) = (out.wrist_pos_rad.as_mut(), prev.wrist_pos_rad.as_ref()) {
+            if let (Some(w), Some(pw)) = (out.wrist_pos_rad.as_mut(), prev_w.as_ref()) {
                 for (v, p) in w.iter_mut().zip(pw) {
                     limit(v, *p);
                 }
             }
             if limited {
                 self.stats.speed_limited += 1;
-                self.last_out = Some(out.clone());
+                // The limited reference is what the next tick is limited against.
+                if let Some(last) = self.last_out.as_mut().filter(|l| l.joint_pos_rad.len() == out.joint_pos_rad.len()) {
+                    last.joint_pos_rad.copy_from_slice(&out.joint_pos_rad);
+                    last.wrist_pos_rad.clone_from(&out.wrist_pos_rad);
+                }
             }
         }
         out
@@ -367,7 +379,7 @@ impl ReferenceShaper {
             self.blend = Some(Blend { from: start_from(self), start_secs: t_secs });
         }
         if fresh {
-            self.last_in = Some((f.seq, f.stamp_secs, f.clone()));
+            self.last_in = Some((f.seq, f.stamp_secs, f.root_pos_m));
         }
         let out = match &self.blend {
             Some(b) if self.blend_weight(b, t_secs) < 1.0 => {
