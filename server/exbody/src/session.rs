@@ -201,7 +201,7 @@ pub fn controllers(
     model: &Arc<exbody_twin::G1Model>,
     policy_manifests: &[PathBuf],
 ) -> Result<(Vec<Box<dyn Controller>>, Vec<Option<String>>)> {
-    let mut out: Vec<Box<dyn Controller>> = vec![Box::new(ReferencePd::new(config.reference_gains(), config.default_pose()))];
+    let mut out: Vec<Box<dyn Controller>> = vec![Box::new(ReferencePd::from_config(config))];
     let mut manifests = vec![None];
     for path in policy_manifests {
         let mut policy = assets::load_policy(path)?;

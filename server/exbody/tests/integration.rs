@@ -30,7 +30,7 @@ fn make_loop(inputs: Arc<Inputs>, sinks: Vec<SinkQueue>) -> RtLoop {
     let model = Arc::new(exbody_twin::prepare_model(&text, &cfg).expect("model"));
     let twin = Twin::new(model, cfg.clone()).expect("twin");
     let controllers: Vec<Box<dyn Controller>> =
-        vec![Box::new(ReferencePd::new(cfg.reference_gains(), cfg.default_pose()))];
+        vec![Box::new(ReferencePd::from_config(&cfg))];
     let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
     RtLoop::new(twin, controllers, "builtin", Box::new(LiveInputs::new(inputs, builtin)), sinks).expect("loop")
 }
@@ -329,7 +329,7 @@ fn fidelity_command_clip_section_and_verdict() {
 fn fidelity_scenario_runs_in_both_simulators() {
     let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
     let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
-    let mut pd = ReferencePd::new(cfg.reference_gains(), cfg.default_pose());
+    let mut pd = ReferencePd::from_config(&cfg);
     let initial = cfg.default_pose();
     let mut rapier = RapierSim::new(Arc::clone(&model), cfg.clone());
     let r = fidelity::run_scenario(&mut rapier, &mut pd, &initial, [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("rapier");
@@ -510,7 +510,7 @@ fn stop_recording_writes_a_clip_that_replays_exactly() {
             name: "reference_pd".into(),
             hash: {
                 let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
-                ReferencePd::new(cfg.reference_gains(), cfg.default_pose()).content_hash()
+                ReferencePd::from_config(&cfg).content_hash()
             },
             manifest: None,
         }],

@@ -83,13 +83,23 @@ impl Canon {
     }
 }
 
-/// The skeleton joint index of each canonical joint a source provides.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// The skeleton joint index of each canonical joint a source provides, and how far the
+/// format's own rest pose tilts the pelvis and torso frames the retargeter builds from them.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct CanonicalMap {
     index: [Option<usize>; Canon::COUNT],
+    rest_tilt_rad: [f64; 2],
 }
 
 impl CanonicalMap {
+    /// Forward pitch (rad, about the lateral axis; negative: leaning back) of the pelvis frame
+    /// and of the torso frame when the source stands in its format's rest pose; the retargeter
+    /// removes it, so a person standing as the format's rest skeleton maps to an upright robot.
+    /// Zero for formats whose rest skeleton is not known here (the frames are used as built).
+    pub fn rest_tilt_rad(&self) -> [f64; 2] {
+        self.rest_tilt_rad
+    }
+
     pub fn get(&self, c: Canon) -> Option<usize> {
         self.index[c.slot()]
     }
@@ -184,6 +194,11 @@ const SMPL_NAMES: [(Canon, &str); Canon::COUNT] = [
     (Canon::RightWrist, "right_wrist"),
 ];
 
+/// SMPL's joint of each canonical joint, without its rest tilt.
+pub(crate) fn smpl_joint_map(names: &[String]) -> CanonicalMap {
+    from_table(names, &SMPL_NAMES)
+}
+
 fn from_table(names: &[String], table: &[(Canon, &str)]) -> CanonicalMap {
     let mut map = CanonicalMap::default();
     for (c, name) in table {
@@ -203,7 +218,11 @@ pub(crate) fn canonical_map(
     match format {
         SourceFormat::CmuAsf => from_table(names, &CMU_NAMES),
         SourceFormat::DeepMimic => from_table(names, &DEEPMIMIC_NAMES),
-        SourceFormat::Smpl => from_table(names, &SMPL_NAMES),
+        SourceFormat::Smpl => {
+            let mut map = smpl_joint_map(names);
+            map.rest_tilt_rad = crate::import::smpl::rest_tilt_rad();
+            map
+        }
         SourceFormat::Bvh => guess(names, parents, bone_lengths_m),
     }
 }

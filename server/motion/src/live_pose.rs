@@ -15,19 +15,12 @@ use crate::retarget::{RetargetConfig, RetargetError, Retargeter, RobotModel};
 /// Joints less certain than this hold their last trusted position.
 pub const MIN_CONFIDENCE: f64 = 0.3;
 
-/// The canonical map of a live SMPL-24 stream.
-///
-/// SMPL's spine joints are not above each other in its rest pose: pelvis → spine1 leans 15°
-/// back and spine3 → neck 16° forward (`SMPL_NEUTRAL_REST_M`), so an upright person read with
-/// the importers' map has a pelvis tilted back, and a still-standing reference asks the robot to
-/// lean back on straight legs (it falls; found with `motion_sources/human_pose_source.py`).
-/// Live streams therefore take the pelvis' up axis from pelvis → spine3 (0.2° in the rest pose),
-/// not from spine1.
+/// The canonical map of a live SMPL-24 stream: the importers' SMPL map, rest tilt included
+/// (SMPL's spine is not straight in its rest pose; the retargeter removes the tilt so an
+/// upright person maps to an upright robot, [`crate::CanonicalMap::rest_tilt_rad`]).
 pub fn smpl_canonical_map() -> CanonicalMap {
     let names: Vec<String> = SMPL_JOINTS.iter().map(|s| (*s).to_owned()).collect();
-    let mut map = crate::canon::canonical_map(crate::SourceFormat::Smpl, &names, &[], &[]);
-    map.set(crate::Canon::Spine, SMPL_JOINTS.iter().position(|j| *j == "spine3"));
-    map
+    crate::canon::canonical_map(crate::SourceFormat::Smpl, &names, &[], &[])
 }
 
 /// One live human source's retargeting state.
@@ -94,10 +87,54 @@ mod tests {
         assert!(map.missing().is_empty() || map.len() >= 13, "missing {:?}", map.missing());
         assert_eq!(map.get(crate::Canon::Pelvis), Some(0));
         assert_eq!(map.get(crate::Canon::LeftKnee), Some(4));
-        // The rest pose's spine is upright through pelvis → spine3, not through spine1.
-        assert_eq!(map.get(crate::Canon::Spine), Some(9));
+        // SMPL's rest spine leans back (pelvis → spine1 15°, spine3 → neck 16°): the map carries
+        // that tilt for the retargeter to remove (measured independently from the rest joints).
         let rest = crate::import::smpl::SMPL_NEUTRAL_REST_M;
-        let lean = |a: usize, b: usize| ((rest[b][2] - rest[a][2]) / (rest[b][1] - rest[a][1])).atan().to_degrees().abs();
-        assert!(lean(0, 9) < 1.0 && lean(0, 3) > 10.0);
+        let lean = |a: usize, b: usize| -((rest[a][2] - rest[b][2]) / (rest[b][1] - rest[a][1])).atan();
+        let [pelvis, torso] = map.rest_tilt_rad();
+        assert!((pelvis - lean(0, 3)).abs() < 0.02, "pelvis tilt {pelvis} vs pelvis → spine1 {}", lean(0, 3));
+        assert!((torso - lean(9, 12)).abs() < 0.02, "torso tilt {torso} vs spine3 → neck {}", lean(9, 12));
+        assert!(pelvis < -0.2 && torso < -0.2, "{pelvis} {torso}");
+    }
+
+    /// A person standing still as SMPL's neutral rest skeleton (arms down is not needed: the
+    /// frames depend on the trunk) is retargeted to an upright robot: torso and pelvis within 3°
+    /// of vertical. Before the rest tilt was removed the waist pitched back 16° (the twin fell).
+    #[test]
+    fn an_upright_rest_pose_person_gives_an_upright_robot() {
+        use exbody_schema::EXBODY2_JOINTS;
+        let body = crate::rot::world_from_y_up();
+        let mut joints_m = Vec::with_capacity(3 * HUMAN_POSE_JOINTS);
+        let pelvis = Vector3::from(crate::import::smpl::SMPL_NEUTRAL_REST_M[0]);
+        for p in crate::import::smpl::SMPL_NEUTRAL_REST_M {
+            let v = body * (Vector3::from(p) - pelvis);
+            joints_m.extend([v.x, v.y, v.z]);
+        }
+        let mut live = LivePose::new(crate::test_support::g1_model(), 30.0).expect("live pose");
+        let mut last = None;
+        for k in 0..30 {
+            let h = HumanPoseFrame {
+                source: "rest".into(),
+                seq: k,
+                capture_stamp_secs: k as f64 / 30.0,
+                label: None,
+                root_pos_m: [0.0, 0.0, 0.93],
+                joints_m: joints_m.clone(),
+                joint_rot_wxyz: None,
+                confidence: None,
+                camera_frame: false,
+            };
+            last = Some(live.push(&h).expect("retarget"));
+        }
+        let f = last.expect("frames");
+        let j = |n: &str| f.joint_pos_rad[EXBODY2_JOINTS.iter().position(|x| *x == n).expect("joint")];
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            f.root_quat_wxyz[0], f.root_quat_wxyz[1], f.root_quat_wxyz[2], f.root_quat_wxyz[3]));
+        let up = q * Vector3::z();
+        let root_pitch = up.x.atan2(up.z);
+        let lim = 3f64.to_radians();
+        assert!(j("waist_pitch_joint").abs() < lim, "waist pitch {:.3} rad", j("waist_pitch_joint"));
+        assert!(root_pitch.abs() < lim, "root pitch {root_pitch:.3} rad");
+        assert!((root_pitch + j("waist_pitch_joint")).abs() < lim, "torso pitch {:.3} rad", root_pitch + j("waist_pitch_joint"));
     }
 }

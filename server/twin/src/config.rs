@@ -106,6 +106,24 @@ pub struct ReferenceControllerConfig {
     pub leg_kd_scale: f64,
     pub waist_kp_scale: f64,
     pub arm_kp_scale: f64,
+    /// The ankle strategy (absent: off, as in configs written before it existed, so their
+    /// recordings replay unchanged).
+    #[serde(default)]
+    pub ankle_balance: Option<AnkleBalanceConfig>,
+}
+
+/// The reference controller's ankle strategy: both ankle pitch targets move by
+/// `clamp(pitch_gain · (pitch − reference pitch) + pitch_rate_gain · pitch rate, ±max_offset_rad)`,
+/// so a body leaning forward of its reference pushes itself back with its feet (a puppet on
+/// straight legs otherwise tips over its toes).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnkleBalanceConfig {
+    /// rad of ankle target per rad of base pitch error.
+    pub pitch_gain: f64,
+    /// rad of ankle target per rad/s of base pitch rate.
+    pub pitch_rate_gain: f64,
+    pub max_offset_rad: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

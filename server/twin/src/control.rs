@@ -3,7 +3,7 @@
 
 use exbody_schema::{ACTION_DIM, MotionFrame, NUM_WRISTS};
 
-use crate::config::Gains;
+use crate::config::{AnkleBalanceConfig, Gains, TwinConfig};
 use crate::twin::Sensors;
 
 /// What a controller sees each tick.
@@ -70,19 +70,49 @@ pub trait Controller: Send {
 }
 
 /// PD straight to the reference joints (default pose without a reference), with the stiffened
-/// reference gains: the stand-in until a balancing policy runs.
+/// reference gains, and optionally an ankle strategy ([`AnkleBalanceConfig`]): the stand-in
+/// until a balancing policy runs. It cannot take a step.
 #[derive(Clone)]
 pub struct ReferencePd {
     gains: Gains,
     default_pose: [f64; ACTION_DIM],
+    ankle_balance: Option<AnkleBalanceConfig>,
 }
+
+/// The ankle pitch joints, ExBody2 order.
+const ANKLE_PITCH: [usize; 2] = [4, 10];
 
 impl ReferencePd {
     pub const NAME: &'static str = "reference_pd";
 
+    /// Without the ankle strategy.
     pub fn new(gains: Gains, default_pose: [f64; ACTION_DIM]) -> Self {
-        Self { gains, default_pose }
+        Self { gains, default_pose, ankle_balance: None }
     }
+
+    /// As a twin config says: its reference gains, default pose and ankle strategy.
+    pub fn from_config(config: &TwinConfig) -> Self {
+        Self {
+            gains: config.reference_gains(),
+            default_pose: config.default_pose(),
+            ankle_balance: config.reference_controller.ankle_balance,
+        }
+    }
+
+    /// The ankle pitch offset for this tick (0 without the ankle strategy).
+    fn ankle_offset_rad(&self, input: &ControlInput<'_>) -> f64 {
+        let Some(b) = self.ankle_balance else { return 0.0 };
+        let s = input.sensors;
+        let ref_pitch = input.reference.map_or(0.0, |r| pitch_of(&r.root_quat_wxyz));
+        let u = b.pitch_gain * (s.roll_pitch_yaw_rad[1] - ref_pitch) + b.pitch_rate_gain * s.base_ang_vel_radps[1];
+        if u.is_finite() { u.clamp(-b.max_offset_rad, b.max_offset_rad) } else { 0.0 }
+    }
+}
+
+/// Pitch (rad, positive: nose down) of a wxyz quaternion, ZYX Euler as the twin reports it.
+fn pitch_of(q: &[f64; 4]) -> f64 {
+    let [w, x, y, z] = *q;
+    (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin()
 }
 
 impl Controller for ReferencePd {
@@ -95,12 +125,31 @@ impl Controller for ReferencePd {
     }
 
     fn act(&mut self, input: &ControlInput<'_>) -> [f64; ACTION_DIM] {
-        match input.reference {
-            Some(r) if r.joint_pos_rad.len() == ACTION_DIM => {
-                std::array::from_fn(|i| r.joint_pos_rad[i])
-            }
+        let mut out = match input.reference {
+            Some(r) if r.joint_pos_rad.len() == ACTION_DIM => std::array::from_fn(|i| r.joint_pos_rad[i]),
             _ => self.default_pose,
+        };
+        if self.ankle_balance.is_some() {
+            let d = self.ankle_offset_rad(input);
+            for i in ANKLE_PITCH {
+                out[i] += d;
+            }
         }
+        out
+    }
+
+    fn content_hash(&self) -> String {
+        let g = self.gains();
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let balance = self.ankle_balance.map(|b| [b.pitch_gain, b.pitch_rate_gain, b.max_offset_rad]);
+        // Without the ankle strategy: the trait's gains-only hash (recordings made before it).
+        for v in g.kp.iter().chain(g.kd.iter()).chain(balance.iter().flatten()) {
+            for b in v.to_le_bytes() {
+                h ^= u64::from(b);
+                h = h.wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+        format!("gains:{h:016x}")
     }
 
     fn boxed_clone(&self) -> Option<Box<dyn Controller>> {

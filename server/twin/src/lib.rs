@@ -8,7 +8,7 @@ pub mod kinematics;
 pub mod model;
 pub mod twin;
 
-pub use config::{Gains, TwinConfig};
+pub use config::{AnkleBalanceConfig, Gains, TwinConfig};
 pub use control::{ControlInput, Controller, ReferencePd, WristCommand};
 pub use kinematics::{Kinematics, KeypointFk, heading_yaw};
 pub use model::G1Model;

@@ -273,3 +273,47 @@ fn wrists_pd_follow_their_command() {
     let err = TwinConfig::from_toml(&bad).expect_err("pd with welded wrists").to_string();
     assert!(err.contains("locked_joints welds"), "{err}");
 }
+
+/// A person standing still as SMPL's rest skeleton, retargeted live (the reference the server
+/// produced for `motion_sources/human_pose_source.py --motion stand`: straight legs, toes out,
+/// arms hanging), reached from the default pose over 0.5 s as the reference shaper does, then
+/// held for 8 s by `ReferencePd`. With the shipped ankle strategy the twin stands upright;
+/// without it the same puppet tips over its toes (found when a live person standing still made
+/// the twin fall).
+#[test]
+fn a_puppet_on_straight_legs_stands_with_the_ankle_strategy_and_tips_over_without() {
+    use crate::control::{ControlInput, Controller, ReferencePd};
+    const STANDING_PERSON: [f64; 23] = [
+        0.002, 0.088, 0.241, 0.106, -0.096, -0.044, 0.002, -0.088, -0.241, 0.106, -0.096, 0.044, -0.0, -0.0, -0.001,
+        -0.018, 0.149, -0.121, 1.297, -0.018, -0.149, 0.121, 1.297,
+    ];
+    let cfg = default_config();
+    assert!(cfg.reference_controller.ankle_balance.is_some(), "the shipped config turns the ankle strategy on");
+    let model = Arc::new(prepare_model(&g1_urdf(), &cfg).expect("model"));
+    let run = |mut pd: ReferencePd| -> (bool, f64) {
+        let mut twin = Twin::new(model.clone(), cfg.clone()).expect("twin");
+        twin.set_gains(pd.gains());
+        let start = *twin.default_pose();
+        let mut frame = exbody_schema::samples::motion_frame();
+        frame.root_quat_wxyz = [1.0, 0.0, 0.0, 0.0];
+        let hz = cfg.control_hz();
+        let mut max_pitch: f64 = 0.0;
+        for k in 0..(8.5 * hz) as usize {
+            let a = ((k as f64 / hz) / 0.5).min(1.0);
+            frame.joint_pos_rad = start.iter().zip(STANDING_PERSON).map(|(s, t)| s + a * (t - s)).collect();
+            let s = twin.sensors().clone();
+            let targets = pd.act(&ControlInput { sensors: &s, reference: Some(&frame), velocity_cmd: [0.0; 3] });
+            twin.step(&targets);
+            let s = twin.sensors();
+            if s.fallen {
+                return (true, max_pitch);
+            }
+            max_pitch = max_pitch.max(s.roll_pitch_yaw_rad[1].abs());
+        }
+        (false, max_pitch)
+    };
+    let (fell, pitch) = run(ReferencePd::from_config(&cfg));
+    assert!(!fell && pitch < 0.1, "with the ankle strategy: fell {fell}, max |pitch| {pitch:.3} rad");
+    let (fell, pitch) = run(ReferencePd::new(cfg.reference_gains(), cfg.default_pose()));
+    assert!(fell || pitch > 0.3, "without it the puppet should tip: fell {fell}, max |pitch| {pitch:.3} rad");
+}

@@ -160,6 +160,31 @@ impl SmplImport {
     }
 }
 
+/// The forward pitch of the pelvis and torso frames of [`SMPL_NEUTRAL_REST_M`] standing upright
+/// (see [`crate::CanonicalMap::rest_tilt_rad`]): SMPL's spine is not straight in its rest pose
+/// (pelvis → spine1 leans back, spine3 → neck leans back), so an upright person's frames tilt.
+pub(crate) fn rest_tilt_rad() -> [f64; 2] {
+    static TILT: std::sync::OnceLock<[f64; 2]> = std::sync::OnceLock::new();
+    *TILT.get_or_init(|| {
+        let body = world_from_y_up();
+        let rest: Vec<[f64; 3]> = SMPL_NEUTRAL_REST_M
+            .iter()
+            .map(|p| {
+                let v = body * Vector3::from(*p);
+                [v.x, v.y, v.z]
+            })
+            .collect();
+        let names: Vec<String> = SMPL_JOINTS.iter().map(|s| (*s).to_owned()).collect();
+        let map = crate::canon::smpl_joint_map(&names);
+        let pose = crate::retarget::human::extract(&rest, &map, 0).expect("the SMPL rest pose has every canonical joint");
+        let pitch = |q: UnitQuaternion<f64>| {
+            let up = q * Vector3::z();
+            up.x.atan2(up.z)
+        };
+        [pitch(crate::retarget::human::pelvis_frame(&pose)), pitch(crate::retarget::human::torso_frame(&pose))]
+    })
+}
+
 /// The neutral SMPL skeleton in the crate's rest convention.
 pub fn smpl_skeleton() -> Skeleton {
     let body = world_from_y_up();

@@ -222,6 +222,7 @@ pub fn retarget_clip_with_reference(
         leg_scale: ClipParams::leg_scale(model, &human),
         height_offset_m: 0.0,
         foot_pitch_rad: foot_pitch(&poses, &flags, config.foot_rest_pitch_rad),
+        rest_tilt_rad: map.rest_tilt_rad(),
     };
     let ankle_height = model.proportions.ankle_height_m;
     let mut targets: Vec<FrameTargets> =

@@ -150,6 +150,7 @@ impl Retargeter {
             leg_scale: ClipParams::leg_scale(&self.model, &self.human),
             height_offset_m: 0.0,
             foot_pitch_rad: self.foot_pitch_rad.unwrap_or(0.0),
+            rest_tilt_rad: self.map.rest_tilt_rad(),
         };
         let mut t = targets::build(&self.model, &pose, &params, self.config.scaling);
         let ankle_height = self.model.proportions.ankle_height_m;

@@ -31,7 +31,7 @@
 mod batch;
 mod contact;
 mod filter;
-mod human;
+pub(crate) mod human;
 mod ik;
 mod live;
 pub mod metrics;
@@ -56,7 +56,8 @@ pub use model::{G1Proportions, RobotModel};
 
 /// Version of the retargeting algorithm and its defaults; part of every cache key and stored
 /// with every library clip. Bump it whenever the output for a given input changes.
-pub const RETARGET_VERSION: u32 = 1;
+/// 2: SMPL sources lose their rest pose's pelvis and torso tilt ([`crate::CanonicalMap::rest_tilt_rad`]).
+pub const RETARGET_VERSION: u32 = 2;
 
 /// The output rate of retargeted clips.
 pub const OUTPUT_FPS: f64 = 50.0;

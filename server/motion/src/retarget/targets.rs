@@ -21,6 +21,9 @@ pub(crate) struct ClipParams {
     pub height_offset_m: f64,
     /// The human foot's ankle→toe slope when flat (rad, positive = toes lower).
     pub foot_pitch_rad: f64,
+    /// The pelvis and torso frames' pitch in the format's rest pose, removed from every frame
+    /// ([`crate::CanonicalMap::rest_tilt_rad`]).
+    pub rest_tilt_rad: [f64; 2],
 }
 
 impl ClipParams {
@@ -70,8 +73,9 @@ pub(crate) fn build(model: &RobotModel, pose: &CanonPose, params: &ClipParams, s
     let mut hip_mid_t = hip_mid_h * s;
     hip_mid_t.z += params.height_offset_m;
 
-    let pelvis_rot = human::pelvis_frame(pose);
-    let torso_rot = human::torso_frame(pose);
+    let untilt = |k: usize| UnitQuaternion::from_axis_angle(&Vector3::y_axis(), -params.rest_tilt_rad[k]);
+    let pelvis_rot = human::pelvis_frame(pose) * untilt(0);
+    let torso_rot = human::torso_frame(pose) * untilt(1);
     let hip_mid_g1 = 0.5 * (g.hip_in_pelvis_m[0] + g.hip_in_pelvis_m[1]);
     let root_pos = hip_mid_t + pelvis_rot * (-hip_mid_g1);
 
