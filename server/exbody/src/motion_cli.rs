@@ -383,21 +383,7 @@ fn metrics_json(m: &ClipMetrics) -> String {
 }
 
 fn metrics_from_json(text: &str) -> Option<ClipMetrics> {
-    let v: serde_json::Value = serde_json::from_str(text).ok()?;
-    let f = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
-    Some(ClipMetrics {
-        frames: f("frames")? as usize,
-        key_body_error_m: f("key_body_error_m")?,
-        lower_key_body_error_m: f("lower_key_body_error_m").unwrap_or(0.0),
-        upper_key_body_error_m: f("upper_key_body_error_m").unwrap_or(0.0),
-        joint_limit_violations: f("joint_limit_violations")? as usize,
-        contact_foot_frames: f("contact_foot_frames").unwrap_or(0.0) as usize,
-        foot_penetration_m: f("foot_penetration_m").unwrap_or(0.0),
-        foot_penetration_max_m: f("foot_penetration_max_m").unwrap_or(0.0),
-        foot_height_error_m: f("foot_height_error_m").unwrap_or(0.0),
-        foot_skating_mps: f("foot_skating_mps").unwrap_or(0.0),
-        frames_per_sec: f("frames_per_sec").unwrap_or(0.0),
-    })
+    serde_json::from_str(text).ok()
 }
 
 /// Writes via a temporary file and a rename, so a crash never leaves a half clip.
@@ -550,19 +536,22 @@ fn retarget(a: &RetargetArgs) -> Result<()> {
     let wall = start.elapsed().as_secs_f64();
 
     println!();
-    println!("| clip | label | frames (50 Hz) | key-body error (cm) | limit violations | frames/s | cache |");
-    println!("|---|---|---:|---:|---:|---:|---|");
+    // The IK residual is the solver's distance to its own targets: a convergence diagnostic,
+    // not fidelity to the human. The joint speed is measured on the output frames.
+    println!("| clip | label | frames (50 Hz) | IK residual (cm, convergence) | max joint speed (rad/s) | / URDF limit | frames/s | cache |");
+    println!("|---|---|---:|---:|---:|---:|---:|---|");
     for r in &rows {
-        let (err, lim, fps) = match &r.metrics {
+        let (err, speed, ratio, fps) = match &r.metrics {
             Some(m) => (
                 format!("{:.2}", m.key_body_error_m * 100.0),
-                m.joint_limit_violations.to_string(),
+                format!("{:.1}", m.max_joint_speed_radps),
+                format!("{:.2}", m.max_joint_speed_ratio),
                 format!("{:.0}", m.frames_per_sec),
             ),
-            None => ("-".into(), "-".into(), "-".into()),
+            None => ("-".into(), "-".into(), "-".into(), "-".into()),
         };
         println!(
-            "| {} | {} | {} | {err} | {lim} | {fps} | {} |",
+            "| {} | {} | {} | {err} | {speed} | {ratio} | {fps} | {} |",
             r.name,
             r.label.as_str(),
             r.frames,
@@ -574,10 +563,11 @@ fn retarget(a: &RetargetArgs) -> Result<()> {
     let frames: usize = rows.iter().map(|r| r.frames).sum();
     let cached = rows.iter().filter(|r| r.cached).count();
     println!(
-        "| **total** ({} clips, {cached} cached) | | {frames} | {:.2} | {} | {:.0} (wall) | |",
+        "| **total** ({} clips, {cached} cached) | | {frames} | {:.2} | {:.1} | {:.2} | {:.0} (wall) | |",
         rows.len(),
         agg.key_body_error_m * 100.0,
-        agg.joint_limit_violations,
+        agg.max_joint_speed_radps,
+        agg.max_joint_speed_ratio,
         if wall > 0.0 { frames as f64 / wall } else { 0.0 }
     );
     println!("wrote {} clips to {} (cache {})", rows.len(), a.out.display(), cache_dir.display());

@@ -43,6 +43,8 @@ pub struct Joint {
     pub lower_rad: f64,
     pub upper_rad: f64,
     pub effort_nm: f64,
+    /// The URDF's velocity limit (rad/s; 0 when it gives none).
+    pub velocity_radps: f64,
 }
 
 /// The prepared G1.
@@ -303,6 +305,7 @@ impl G1Model {
                     lower_rad: j.limit.lower,
                     upper_rad: j.limit.upper,
                     effort_nm: j.limit.effort,
+                    velocity_radps: j.limit.velocity,
                 });
                 stack.push(child);
             }

@@ -4,7 +4,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use exbody_schema::NUM_KEY_BODIES;
+use exbody_schema::{ACTION_DIM, NUM_KEY_BODIES};
 
 use crate::canon::CanonicalMap;
 use crate::human::HumanPositions;
@@ -253,6 +253,13 @@ pub fn retarget_clip_with_reference(
         iterations += solver.solve_robust(model, &mut state, t, &q_prev, iters).iterations;
         q_prev = state.q_rad;
         states.push(state.clone());
+    }
+
+    let steps = filter::max_joint_steps(model, config.ik.joint_speed_limit_scale, dt);
+    let mut q: Vec<[f64; ACTION_DIM]> = states.iter().map(|s| s.q_rad).collect();
+    filter::slew_limit_zero_phase(&mut q, &steps);
+    for (s, q) in states.iter_mut().zip(q) {
+        s.q_rad = q;
     }
 
     // Exact alignment: the robot faces +X at x = y = 0 in the first frame.

@@ -1,5 +1,6 @@
 //! Resampling and smoothing of canonical joint tracks: linear resampling to the output rate, a
-//! zero-phase Gaussian for batch clips and a one-euro filter for live streams.
+//! zero-phase Gaussian for batch clips and a one-euro filter for live streams; and the joint
+//! slew limit of the output (zero-phase in batch, causal live).
 
 use nalgebra::Vector3;
 
@@ -138,5 +139,45 @@ mod tests {
             y = f.filter(Vector3::new(1.0, 2.0, 3.0), 0.02);
         }
         assert!((y - Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-6);
+    }
+}
+
+/// The largest joint change per frame: `scale` × each joint's URDF velocity limit × `dt_secs`
+/// (unlimited for a joint without a limit, or when `scale` is 0).
+pub(crate) fn max_joint_steps(model: &super::RobotModel, scale: f64, dt_secs: f64) -> [f64; exbody_schema::ACTION_DIM] {
+    std::array::from_fn(|j| {
+        let v = model.joints[j].velocity_radps;
+        if scale > 0.0 && v > 0.0 && dt_secs > 0.0 { v * scale * dt_secs } else { f64::INFINITY }
+    })
+}
+
+/// Causal slew limit: `q` moved towards, at most `step` away from, `prev`.
+pub(crate) fn slew_limit(q: &mut [f64], prev: &[f64], step: &[f64]) {
+    for ((v, p), s) in q.iter_mut().zip(prev).zip(step) {
+        *v = v.clamp(p - s, p + s);
+    }
+}
+
+/// Zero-phase slew limit of joint tracks: the mean of a forward and a backward causal pass, so
+/// a jump becomes a ramp centred on it (each pass moves at most `step` per frame, and so does
+/// their mean). Values stay between the track's own extremes, hence within joint limits.
+pub(crate) fn slew_limit_zero_phase<const N: usize>(tracks: &mut [[f64; N]], step: &[f64; N]) {
+    if tracks.len() < 2 || step.iter().all(|s| s.is_infinite()) {
+        return;
+    }
+    let mut fwd = tracks.to_vec();
+    for i in 1..fwd.len() {
+        let prev = fwd[i - 1];
+        slew_limit(&mut fwd[i], &prev, step);
+    }
+    let mut bwd = tracks.to_vec();
+    for i in (0..bwd.len() - 1).rev() {
+        let next = bwd[i + 1];
+        slew_limit(&mut bwd[i], &next, step);
+    }
+    for ((t, f), b) in tracks.iter_mut().zip(&fwd).zip(&bwd) {
+        for j in 0..N {
+            t[j] = 0.5 * (f[j] + b[j]);
+        }
     }
 }

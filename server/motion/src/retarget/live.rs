@@ -11,7 +11,7 @@ use crate::canon::CanonicalMap;
 
 use super::batch::{Alignment, angular_velocity, ref_frame};
 use super::contact::LiveContacts;
-use super::filter::OneEuro;
+use super::filter::{self, OneEuro};
 use super::human::{self, CanonPose, HumanProportions};
 use super::ik::{IkState, Solver};
 use super::model::{RobotModel, key};
@@ -180,7 +180,12 @@ impl Retargeter {
         let iters = if first { self.config.ik.first_frame_iters } else { self.config.ik.iters };
         self.solver.solve_robust(&self.model, &mut state, &t, &q_prev, iters);
         let robot_align = *self.robot_align.get_or_insert_with(|| Alignment::of_robot(&state));
-        let out = robot_align.state(&state);
+        let mut out = robot_align.state(&state);
+        if let Some(p) = &self.prev {
+            // The solver's own state stays free; its output moves within the joints' speed limits.
+            let steps = filter::max_joint_steps(&self.model, self.config.ik.joint_speed_limit_scale, self.dt_secs);
+            filter::slew_limit(&mut out.q_rad, &p.q_rad, &steps);
+        }
         self.reference = free_keys.map(|k| robot_align.point(&k).into());
         self.state = Some(state);
 

@@ -6,6 +6,7 @@ use std::time::Instant;
 use nalgebra::Vector3;
 use serde::Serialize;
 
+
 use exbody_schema::NUM_KEY_BODIES;
 
 use crate::canon::CanonicalMap;
@@ -19,7 +20,8 @@ const LOWER: [usize; 6] =
     [key::LEFT_HIP, key::LEFT_KNEE, key::LEFT_ANKLE, key::RIGHT_HIP, key::RIGHT_KNEE, key::RIGHT_ANKLE];
 
 /// Per-clip metrics.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct ClipMetrics {
     pub frames: usize,
     /// Mean over frames and the 12 key bodies of |G1 key body − scaled human key body| (world).
@@ -38,6 +40,13 @@ pub struct ClipMetrics {
     pub foot_height_error_m: f64,
     /// Mean horizontal speed of the ankle between consecutive contact frames.
     pub foot_skating_mps: f64,
+    /// Largest |Δq|/dt of any joint between consecutive frames (rad/s), and the largest ratio
+    /// of a joint's speed to its URDF velocity limit. The solver bounds each frame's step by
+    /// the limits (`ik.joint_speed_limit_scale`), so a ratio above 1 means that bound failed.
+    pub max_joint_speed_radps: f64,
+    pub max_joint_speed_ratio: f64,
+    /// Frames in which some joint moves faster than its URDF velocity limit.
+    pub frames_over_speed_limit: usize,
     /// Output frames retargeted per second of wall time (0 when not timed).
     pub frames_per_sec: f64,
 }
@@ -51,7 +60,21 @@ pub fn evaluate(model: &RobotModel, clip: &RetargetedClip, reference: &Reference
     let (mut pen_sum, mut height_sum, mut skate_sum, mut skate_n) = (0.0, 0.0, 0.0, 0usize);
     let mut prev_ankles: Option<([Vector3<f64>; 2], [bool; 2])> = None;
     let dt = if clip.fps > 0.0 { 1.0 / clip.fps } else { 0.0 };
+    let speed_limits: Vec<f64> = model.joints.iter().map(|j| j.velocity_radps).collect();
     for (i, f) in clip.frames.iter().enumerate() {
+        if let (Some(p), true) = (i.checked_sub(1).map(|k| &clip.frames[k]), dt > 0.0) {
+            let mut over = false;
+            for ((q, q0), lim) in f.joint_pos_rad.iter().zip(&p.joint_pos_rad).zip(&speed_limits) {
+                let v = (q - q0).abs() / dt;
+                m.max_joint_speed_radps = m.max_joint_speed_radps.max(v);
+                if *lim > 0.0 {
+                    m.max_joint_speed_ratio = m.max_joint_speed_ratio.max(v / lim);
+                    // 1e-6: f32 storage of the frames rounds a step at the bound.
+                    over |= v > lim * (1.0 + 1e-6) + 1e-6;
+                }
+            }
+            m.frames_over_speed_limit += usize::from(over);
+        }
         m.joint_limit_violations +=
             f.joint_pos_rad.iter().zip(&limits).filter(|(q, (lo, hi))| !(**q >= *lo && **q <= *hi)).count();
         model.forward(&f.root_pose(), &f.joint_pos_rad, &mut fk);
@@ -138,6 +161,9 @@ pub fn aggregate(all: &[ClipMetrics]) -> ClipMetrics {
         foot_penetration_max_m: all.iter().map(|m| m.foot_penetration_max_m).fold(0.0, f64::max),
         foot_height_error_m: by_contact(|m| m.foot_height_error_m),
         foot_skating_mps: by_contact(|m| m.foot_skating_mps),
+        max_joint_speed_radps: all.iter().map(|m| m.max_joint_speed_radps).fold(0.0, f64::max),
+        max_joint_speed_ratio: all.iter().map(|m| m.max_joint_speed_ratio).fold(0.0, f64::max),
+        frames_over_speed_limit: all.iter().map(|m| m.frames_over_speed_limit).sum(),
         frames_per_sec: {
             let secs: f64 =
                 all.iter().filter(|m| m.frames_per_sec > 0.0).map(|m| m.frames as f64 / m.frames_per_sec).sum();

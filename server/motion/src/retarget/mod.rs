@@ -57,7 +57,8 @@ pub use model::{G1Proportions, RobotModel};
 /// Version of the retargeting algorithm and its defaults; part of every cache key and stored
 /// with every library clip. Bump it whenever the output for a given input changes.
 /// 2: SMPL sources lose their rest pose's pelvis and torso tilt ([`crate::CanonicalMap::rest_tilt_rad`]).
-pub const RETARGET_VERSION: u32 = 2;
+/// 3: output joints move at most at their URDF velocity limits from one frame to the next.
+pub const RETARGET_VERSION: u32 = 3;
 
 /// The output rate of retargeted clips.
 pub const OUTPUT_FPS: f64 = 50.0;
@@ -128,6 +129,12 @@ pub struct IkConfig {
     pub restart_error_m: f64,
     /// Iterations per restart.
     pub restart_iters: usize,
+    /// The output joints move at most at this fraction of their URDF velocity limits from one
+    /// frame to the next (0 = unlimited): the solver itself stays free to change branch (a
+    /// restart, a gimbal-locked shoulder) but the change is spread over the frames the limits
+    /// need, zero-phase in batch (`filter::slew_limit_zero_phase`), causally live. Without
+    /// it a joint could jump by radians in one frame (177 rad/s against a 37 rad/s limit).
+    pub joint_speed_limit_scale: f64,
 }
 
 /// Weights of the IK's squared residuals (position residuals in metres, direction residuals
@@ -192,6 +199,7 @@ impl Default for RetargetConfig {
                 initial_damping: 1e-3,
                 restart_error_m: 0.05,
                 restart_iters: 15,
+                joint_speed_limit_scale: 1.0,
             },
             weights: IkWeights {
                 key_body: 1.0,
@@ -224,6 +232,7 @@ impl RetargetConfig {
             ("ik.step_tolerance", self.ik.step_tolerance),
             ("ik.initial_damping", self.ik.initial_damping),
             ("ik.restart_error_m", self.ik.restart_error_m),
+            ("ik.joint_speed_limit_scale", self.ik.joint_speed_limit_scale),
             ("weights.key_body", self.weights.key_body),
             ("weights.hand", self.weights.hand),
             ("weights.contact_ankle", self.weights.contact_ankle),

@@ -45,6 +45,8 @@ pub struct KinJoint {
     pub axis: Vector3<f64>,
     pub lower_rad: f64,
     pub upper_rad: f64,
+    /// The URDF's velocity limit (rad/s; 0 when it gives none: unbounded).
+    pub velocity_radps: f64,
 }
 
 /// An axis-aligned box in a body frame (the foot soles).
@@ -227,6 +229,7 @@ impl RobotModel {
                 axis: j.axis,
                 lower_rad: j.lower_rad,
                 upper_rad: j.upper_rad,
+                velocity_radps: j.velocity_radps,
             });
         }
         let joints: [KinJoint; ACTION_DIM] =

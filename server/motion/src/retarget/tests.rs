@@ -421,3 +421,50 @@ fn library_round_trip_of_a_real_clip() {
     assert_eq!(f.label.as_deref(), Some("walk"));
     eprintln!("DeepMimic walk: {} frames, {} bytes", back.frames.len(), bytes.len());
 }
+
+/// Clips where the solver used to jump a shoulder by radians in one frame (CMU 49_17 dance:
+/// 177 rad/s, 13_30 squat: 164 rad/s, DeepMimic spinkick: 152 rad/s, all against a 37 rad/s
+/// URDF limit). With the per-frame bound every joint stays within its URDF velocity limit,
+/// measured on the output frames; without it (`joint_speed_limit_scale = 0`) the same clips
+/// jump again, and the bound costs little residual.
+#[test]
+fn retargeted_joints_stay_within_their_velocity_limits() {
+    let mut clips = Vec::new();
+    for (subject, clip) in [("49", "49_17"), ("13", "13_30")] {
+        if let Some(p) = cmu(subject, clip) {
+            clips.push((clip.to_owned(), p));
+        }
+    }
+    if let Some(p) = deepmimic("spinkick") {
+        clips.push(("spinkick".into(), p));
+    }
+    if clips.is_empty() {
+        return;
+    }
+    let bounded = RetargetConfig::default();
+    assert_eq!(bounded.ik.joint_speed_limit_scale, 1.0);
+    let mut unbounded = RetargetConfig::default();
+    unbounded.ik.joint_speed_limit_scale = 0.0;
+    let mut worst_unbounded: f64 = 0.0;
+    for (name, p) in &clips {
+        let map = p.canonical();
+        let run = |cfg: &RetargetConfig| {
+            metrics::retarget_and_evaluate(g1_model(), p, &map, &info(name, Label::Dance), cfg).expect("retarget")
+        };
+        let (clip, reference, m) = run(&bounded);
+        check_clip(&clip, &reference);
+        let (_, _, u) = run(&unbounded);
+        eprintln!(
+            "{name}: max joint speed {:.1} rad/s (ratio {:.2}, {} frames over) vs unbounded {:.1} rad/s (ratio {:.2}, {} frames); \
+             IK residual {:.2} vs {:.2} cm",
+            m.max_joint_speed_radps, m.max_joint_speed_ratio, m.frames_over_speed_limit,
+            u.max_joint_speed_radps, u.max_joint_speed_ratio, u.frames_over_speed_limit,
+            m.key_body_error_m * 100.0, u.key_body_error_m * 100.0
+        );
+        assert_eq!(m.frames_over_speed_limit, 0, "{name}: {m:?}");
+        assert!(m.max_joint_speed_ratio <= 1.0 + 1e-3, "{name}: {m:?}");
+        assert!(m.key_body_error_m < u.key_body_error_m * 1.5 + 0.005, "{name}: the bound cost too much: {m:?} vs {u:?}");
+        worst_unbounded = worst_unbounded.max(u.max_joint_speed_ratio);
+    }
+    assert!(worst_unbounded > 2.0, "the unbounded solver no longer jumps on these clips ({worst_unbounded:.2}): pick others");
+}
