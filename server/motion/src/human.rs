@@ -43,6 +43,10 @@ pub struct HumanFrame {
     pub root_pos_m: Vector3<f64>,
     /// One rotation per skeleton joint, local to the parent (the root's is world-from-root).
     pub local_rot: Vec<UnitQuaternion<f64>>,
+    /// Joints whose offset from their parent moves in this frame (a BVH position channel on a
+    /// joint below the root), replacing the skeleton's rest offset: (joint, offset in the
+    /// parent's frame, metres). Empty for most sources.
+    pub joint_offset_m: Vec<(usize, Vector3<f64>)>,
 }
 
 /// A human motion clip.
@@ -133,8 +137,9 @@ impl Skeleton {
         let global = self.global_rotations(frame);
         let mut pos: Vec<Vector3<f64>> = Vec::with_capacity(self.joints.len());
         for (i, j) in self.joints.iter().enumerate() {
+            let offset = frame.joint_offset_m.iter().find(|(k, _)| *k == i).map_or(j.offset_m, |(_, o)| *o);
             let p = match j.parent.and_then(|p| pos.get(p).zip(global.get(p))) {
-                Some((parent_pos, parent_rot)) => parent_pos + parent_rot * j.offset_m,
+                Some((parent_pos, parent_rot)) => parent_pos + parent_rot * offset,
                 None if i == 0 => frame.root_pos_m,
                 None => frame.root_pos_m + j.offset_m,
             };
@@ -145,7 +150,7 @@ impl Skeleton {
 
     /// Joint positions of the rest pose with the root at the origin.
     pub fn rest_positions(&self) -> Vec<Vector3<f64>> {
-        let rest = HumanFrame { root_pos_m: Vector3::zeros(), local_rot: Vec::new() };
+        let rest = HumanFrame { root_pos_m: Vector3::zeros(), local_rot: Vec::new(), joint_offset_m: Vec::new() };
         self.forward_kinematics(&rest)
     }
 
@@ -258,6 +263,7 @@ mod tests {
                 axis_rotation(Axis::Y, std::f64::consts::FRAC_PI_2),
                 UnitQuaternion::identity(),
             ],
+            joint_offset_m: vec![],
         };
         let p = s.forward_kinematics(&frame);
         assert!((p[1] - Vector3::new(0.0, 1.0, 1.0)).norm() < 1e-12, "{:?}", p[1]);
@@ -268,7 +274,7 @@ mod tests {
     #[test]
     fn malformed_frames_and_skeletons_do_not_panic() {
         let mut s = chain();
-        let frame = HumanFrame { root_pos_m: Vector3::zeros(), local_rot: vec![] };
+        let frame = HumanFrame { root_pos_m: Vector3::zeros(), local_rot: vec![], joint_offset_m: vec![] };
         assert_eq!(s.forward_kinematics(&frame).len(), 3);
         s.joints[1].parent = Some(7);
         assert!(s.check().is_err());
@@ -282,7 +288,7 @@ mod tests {
             fps: 10.0,
             format: SourceFormat::Bvh,
             skeleton: chain(),
-            frames: vec![HumanFrame { root_pos_m: Vector3::zeros(), local_rot: vec![] }; 3],
+            frames: vec![HumanFrame { root_pos_m: Vector3::zeros(), local_rot: vec![], joint_offset_m: vec![] }; 3],
         };
         let p = m.to_positions();
         assert_eq!(p.num_frames(), 3);

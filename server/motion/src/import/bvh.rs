@@ -8,8 +8,10 @@
 //! - Rotation channels (degrees) compose in listed order, outermost first:
 //!   `Zrotation Xrotation Yrotation` is `Rz · Rx · Ry`.
 //! - Position channels replace the matching `OFFSET` components. On the root they give the
-//!   root position. On other joints they are ignored (the skeleton keeps its `OFFSET` bone
-//!   lengths) and the joints are listed in [`BvhImport::ignored_translation_joints`].
+//!   root position; on other joints they give that joint's offset from its parent in that
+//!   frame ([`crate::human::HumanFrame::joint_offset_m`]): exporters often put the motion on
+//!   `Hips` below a static `Root`, and the walk then travels as it did. Such joints are listed
+//!   in [`BvhImport::translated_joints`].
 //! - End sites become joints named `<parent>_end`.
 //!
 //! Units and up axis are guessed unless given in [`BvhOptions`]:
@@ -73,8 +75,8 @@ pub struct BvhImport {
     pub motion: HumanMotion,
     pub units: LengthUnit,
     pub up: UpAxis,
-    /// Non-root joints whose position channels were ignored.
-    pub ignored_translation_joints: Vec<String>,
+    /// Non-root joints with position channels (applied per frame as their offset).
+    pub translated_joints: Vec<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -234,7 +236,7 @@ pub fn parse_bvh(text: &str, source_name: &str, opts: &BvhOptions) -> Result<Bvh
             .collect(),
     };
     skeleton.check().map_err(|m| MotionError::invalid(source_name, m))?;
-    let ignored_translation_joints: Vec<String> = joints
+    let translated_joints: Vec<String> = joints
         .iter()
         .filter(|j| j.parent.is_some() && j.channels.iter().any(|c| matches!(c, Channel::Position(_))))
         .map(|j| j.name.clone())
@@ -253,7 +255,7 @@ pub fn parse_bvh(text: &str, source_name: &str, opts: &BvhOptions) -> Result<Bvh
         motion: HumanMotion { name: clip_name(source_name), fps, format: SourceFormat::Bvh, skeleton, frames },
         units,
         up,
-        ignored_translation_joints,
+        translated_joints,
     })
 }
 
@@ -266,21 +268,26 @@ fn frame_from_values(
 ) -> HumanFrame {
     let mut col = 0;
     let mut local_rot = Vec::with_capacity(joints.len());
+    let mut joint_offset_m = Vec::new();
     let mut root_pos = offsets.first().copied().unwrap_or_else(Vector3::zeros);
     for (j, joint) in joints.iter().enumerate() {
         let mut rot = UnitQuaternion::identity();
+        let mut offset: Option<Vector3<f64>> = None;
         for c in &joint.channels {
             let v = values.get(col).copied().unwrap_or(0.0);
             col += 1;
             match c {
                 Channel::Rotation(a) => rot *= axis_rotation(*a, v.to_radians()),
                 Channel::Position(a) if j == 0 => root_pos[a.index()] = v,
-                Channel::Position(_) => {}
+                Channel::Position(a) => offset.get_or_insert(offsets[j])[a.index()] = v,
             }
+        }
+        if let Some(o) = offset {
+            joint_offset_m.push((j, world_from_file * (o * scale)));
         }
         local_rot.push(conjugate(world_from_file, &rot));
     }
-    HumanFrame { root_pos_m: world_from_file * (root_pos * scale), local_rot }
+    HumanFrame { root_pos_m: world_from_file * (root_pos * scale), local_rot, joint_offset_m }
 }
 
 fn parse_hierarchy(tokens: &mut Tokens<'_>, source_name: &str) -> Result<Vec<RawJoint>, MotionError> {

@@ -93,7 +93,7 @@ fn fixture_has_the_hand_computed_forward_kinematics() {
     let b = parse_fixture();
     assert_eq!(b.up, UpAxis::Y);
     assert_eq!(b.units, LengthUnit::Centimetres);
-    assert!(b.ignored_translation_joints.is_empty());
+    assert!(b.translated_joints.is_empty());
     let m = &b.motion;
     assert_eq!(m.name, "two_legs");
     assert!((m.fps - 25.0).abs() < 1e-9);
@@ -173,6 +173,7 @@ fn random_motion(base: &HumanMotion, frames: usize, seed: u64) -> HumanMotion {
                     UnitQuaternion::from_scaled_axis(axis * 3.0)
                 })
                 .collect(),
+            joint_offset_m: vec![],
         })
         .collect();
     m
@@ -294,4 +295,46 @@ fn random_damage_never_panics() {
     let text = fixture("two_legs.bvh");
     let (ok, failed) = fuzz_text(&text, 400, 1, |t| parse_bvh(t, "f.bvh", &BvhOptions::default()).is_ok());
     assert!(failed > 0 && ok > 0, "ok {ok} failed {failed}");
+}
+
+/// The common exporter layout: a static `Root` above `Hips`, the motion's translation on
+/// `Hips`. Its position channels are applied (they were ignored: walks were retargeted on the
+/// spot), so the file's joints land where the same motion with `Hips` as root puts them.
+#[test]
+fn translation_on_a_joint_below_a_static_root_moves_the_body() {
+    let base = parse_fixture().motion;
+    let m = random_motion(&base, 25, 11);
+    for (up, unit) in [(UpAxis::Y, LengthUnit::Centimetres), (UpAxis::Z, LengthUnit::Metres)] {
+        let (text, order) = write_bvh(&m, up, unit, &|s| s.to_owned());
+        let root_name = &m.skeleton.joints[0].name;
+        let head = format!("ROOT {root_name}\n{{\n");
+        assert!(text.starts_with(&format!("HIERARCHY\n{head}")), "{}", &text[..80]);
+        let (hier, motion) = text.split_once("MOTION\n").expect("motion section");
+        let mut wrapped = hier.replacen(
+            &head,
+            &format!("ROOT Root\n{{\n  OFFSET 0 0 0\n  CHANNELS 3 Zrotation Yrotation Xrotation\nJOINT {root_name}\n{{\n"),
+            1,
+        );
+        wrapped.push_str("}\nMOTION\n");
+        let mut lines = motion.lines();
+        wrapped.push_str(&format!("{}\n{}\n", lines.next().expect("frames"), lines.next().expect("frame time")));
+        for l in lines {
+            wrapped.push_str(&format!("0 0 0 {l}\n"));
+        }
+        let b = parse_bvh(&wrapped, "wrapped.bvh", &BvhOptions { units: Some(unit), up: Some(up) }).expect("wrapped parses");
+        assert_eq!(b.translated_joints, vec![root_name.clone()]);
+        assert_eq!(b.motion.skeleton.len(), order.len() + 1);
+        let mut worst: f64 = 0.0;
+        let mut travelled: f64 = 0.0;
+        for f in 0..m.frames.len() {
+            let pa = m.global_positions(f).expect("frame");
+            let pb = b.motion.global_positions(f).expect("frame");
+            for (k, j) in order.iter().enumerate() {
+                worst = worst.max((pa[*j] - pb[k + 1]).norm());
+            }
+            travelled = travelled.max((pb[1] - b.motion.global_positions(0).expect("frame 0")[1]).norm());
+        }
+        assert!(worst < 1e-6, "{up:?}: worst joint position error {worst} m");
+        assert!(travelled > 0.5, "{up:?}: the hips moved only {travelled} m");
+    }
 }

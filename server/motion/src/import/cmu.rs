@@ -623,6 +623,7 @@ pub fn parse_amc(text: &str, asf: &Asf, source_name: &str, fps: f64) -> Result<H
             current = Some(HumanFrame {
                 root_pos_m: world_from_asf * (Vector3::from(asf.root.position) * scale),
                 local_rot: vec![UnitQuaternion::identity(); n_joints],
+                joint_offset_m: Vec::new(),
             });
             continue;
         }

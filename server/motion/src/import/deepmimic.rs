@@ -208,7 +208,7 @@ pub fn parse_deepmimic_motion(
             }
             at += kind.num_values();
         }
-        frames.push(HumanFrame { root_pos_m: world_from_dm * root_pos, local_rot });
+        frames.push(HumanFrame { root_pos_m: world_from_dm * root_pos, local_rot, joint_offset_m: Vec::new() });
     }
     // The last frame's duration is a terminator (0); use the others where there are any.
     let mut timed: Vec<f64> = if durations.len() > 1 { durations[..durations.len() - 1].to_vec() } else { durations };

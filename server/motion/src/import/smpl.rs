@@ -260,7 +260,7 @@ fn amass(npz: &mut Npz<'_>, source_name: &str, opts: &SmplOptions) -> Result<Hum
                 let q = from_rotation_vector(&Vector3::new(pose[3 * j], pose[3 * j + 1], pose[3 * j + 2]));
                 *slot = if j == 0 { world * q * body_inv } else { conjugate(&body, &q) };
             }
-            HumanFrame { root_pos_m: world * (Vector3::new(t[0], t[1], t[2]) + pelvis_rest), local_rot }
+            HumanFrame { root_pos_m: world * (Vector3::new(t[0], t[1], t[2]) + pelvis_rest), local_rot, joint_offset_m: Vec::new() }
         })
         .collect();
     Ok(HumanMotion { name: clip_name(source_name), fps, format: SourceFormat::Smpl, skeleton: smpl_skeleton(), frames })

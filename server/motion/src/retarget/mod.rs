@@ -58,7 +58,8 @@ pub use model::{G1Proportions, RobotModel};
 /// with every library clip. Bump it whenever the output for a given input changes.
 /// 2: SMPL sources lose their rest pose's pelvis and torso tilt ([`crate::CanonicalMap::rest_tilt_rad`]).
 /// 3: output joints move at most at their URDF velocity limits from one frame to the next.
-pub const RETARGET_VERSION: u32 = 3;
+/// 4: BVH position channels below the root are applied (they were ignored: walks on the spot).
+pub const RETARGET_VERSION: u32 = 4;
 
 /// The output rate of retargeted clips.
 pub const OUTPUT_FPS: f64 = 50.0;
