@@ -63,6 +63,9 @@ class Clip:
     # (joint index in EXBODY2_JOINTS order, term), in file order.
     joint_terms: tuple[tuple[int, Term], ...]
     root_z_terms: tuple[Term, ...]
+    # Forward root speed at full envelope (m/s); a stepping clip plays only when asked for.
+    root_vx_mps: float = 0.0
+    stepping: bool = False
 
 
 class Frame(NamedTuple):
@@ -70,6 +73,8 @@ class Frame(NamedTuple):
     label: str
     joint_pos_rad: list[float]
     root_z: float
+    root_x: float = 0.0
+    root_vx: float = 0.0
 
 
 def smoothstep(x: float) -> float:
@@ -82,6 +87,23 @@ def envelope(t: float, duration: float, crossfade: float) -> float:
     x = min(1.0, t / crossfade, (duration - t) / crossfade)
     x = min(1.0, max(0.0, x))
     return smoothstep(x)
+
+
+def envelope_integral(t: float, duration: float, crossfade: float) -> float:
+    """The integral of :func:`envelope` from 0 to ``t``, in closed form."""
+    t = min(max(t, 0.0), duration)
+    c = crossfade
+    if c <= 0.0:
+        return t
+
+    def ramp(u: float) -> float:
+        return c * (u ** 3 - 0.5 * u ** 4)
+
+    if t <= c:
+        return ramp(t / c)
+    if t <= duration - c:
+        return t - 0.5 * c
+    return (duration - c) - ramp((duration - t) / c)
 
 
 def _number(where: str, table: dict, key: str) -> float:
@@ -174,7 +196,13 @@ def load_clips(path: Path | str = DEFAULT_MOTIONS_PATH) -> tuple[float, list[Cli
         root_terms = tuple(
             _term(f"{where} root_z #{ri}", t) for ri, t in enumerate(raw.get("root_z", []))
         )
-        clips.append(Clip(name, label, duration, tuple(joint_terms), root_terms))
+        vx = _number(where, raw, "root_vx_mps") if "root_vx_mps" in raw else 0.0
+        if abs(vx) > 2.0:
+            raise MotionConfigError(f"{where}: root_vx_mps must be within ±2 m/s")
+        stepping = raw.get("stepping", False)
+        if not isinstance(stepping, bool):
+            raise MotionConfigError(f"{where}: `stepping` must be true or false")
+        clips.append(Clip(name, label, duration, tuple(joint_terms), root_terms, vx, stepping))
     return crossfade, clips
 
 
@@ -185,15 +213,25 @@ class BuiltinProgram:
         self,
         motions_path: Path | str = DEFAULT_MOTIONS_PATH,
         twin_config_path: Path | str = DEFAULT_TWIN_CONFIG_PATH,
+        stepping: bool = False,
     ) -> None:
         self.default_pose, self.spawn_height_m = load_twin_defaults(twin_config_path)
-        self.crossfade_secs, self.clips = load_clips(motions_path)
+        self.crossfade_secs, clips = load_clips(motions_path)
+        # Stepping clips (the walk) only for a controller that can take steps.
+        self.clips = [c for c in clips if stepping or not c.stepping]
+        if not self.clips:
+            raise MotionConfigError(f"{motions_path}: no clips without `stepping`")
         self.starts: list[float] = []
+        self.start_x: list[float] = []
         total = 0.0
+        x = 0.0
         for c in self.clips:
             self.starts.append(total)
+            self.start_x.append(x)
             total += c.duration_secs
+            x += c.root_vx_mps * envelope_integral(c.duration_secs, c.duration_secs, self.crossfade_secs)
         self.total_secs = total
+        self.loop_x = x
 
     def clip_at(self, t_secs: float) -> tuple[int, float]:
         """``(clip index, clip-local time)`` at absolute program time ``t_secs``."""
@@ -224,4 +262,7 @@ class BuiltinProgram:
         for term in clip.root_z_terms:
             root_sum += term.value(t)
         root_z = self.spawn_height_m + env * root_sum
-        return Frame(clip.name, clip.label, joints, root_z)
+        loops = round((t_secs - self.starts[index] - t) / self.total_secs)
+        walked = clip.root_vx_mps * envelope_integral(t, clip.duration_secs, self.crossfade_secs) if clip.root_vx_mps else 0.0
+        root_x = loops * self.loop_x + self.start_x[index] + walked
+        return Frame(clip.name, clip.label, joints, root_z, root_x, env * clip.root_vx_mps)

@@ -49,6 +49,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--dt", type=float, default=0.02, help="time step of --dump")
     p.add_argument("--motions", default=None, help="motions TOML (default: builtin_motions.toml)")
     p.add_argument("--twin-config", default=None, help="twin TOML (default: g1_twin.toml)")
+    p.add_argument("--walk", action="store_true",
+                   help="include the stepping clips (the walk): for a controller that can step")
     args = p.parse_args(argv)
     if not (args.rate_hz > 0 and math.isfinite(args.rate_hz)):
         p.error("--rate-hz must be > 0")
@@ -65,7 +67,7 @@ def make_program(args: argparse.Namespace) -> BuiltinProgram:
         kwargs["motions_path"] = args.motions
     if args.twin_config:
         kwargs["twin_config_path"] = args.twin_config
-    return BuiltinProgram(**kwargs)
+    return BuiltinProgram(stepping=args.walk, **kwargs)
 
 
 def dump(program: BuiltinProgram, n: int, dt: float) -> None:
@@ -74,7 +76,8 @@ def dump(program: BuiltinProgram, n: int, dt: float) -> None:
         t = i * dt
         f = program.frame_at(t)
         out.write(json.dumps({"t": t, "clip": f.clip, "label": f.label,
-                              "joints": f.joint_pos_rad, "root_z": f.root_z}) + "\n")
+                              "joints": f.joint_pos_rad, "root_z": f.root_z,
+                              "root_x": f.root_x, "root_vx": f.root_vx}) + "\n")
     out.flush()
 
 
@@ -97,11 +100,11 @@ def make_frame(program: BuiltinProgram, source: str, seq: int, t: float) -> Moti
         seq=seq,
         stamp_secs=t,
         label=f.label,
-        root_pos_m=[0.0, 0.0, f.root_z],
+        root_pos_m=[f.root_x, 0.0, f.root_z],
         root_quat_wxyz=[1.0, 0.0, 0.0, 0.0],
         joint_pos_rad=f.joint_pos_rad,
-        # The program stands in place; it knows its future (look-ahead, as the Rust source).
-        root_lin_vel_mps=[0.0, 0.0, 0.0],
+        # It walks along +X (the walk) or stands; it knows its future (look-ahead, as the Rust source).
+        root_lin_vel_mps=[f.root_vx, 0.0, 0.0],
         root_ang_vel_radps=[0.0, 0.0, 0.0],
         keypoints_m=None,
         lookahead=[_ahead(program, t, dt) for dt in (0.02, 0.1)],
@@ -110,9 +113,9 @@ def make_frame(program: BuiltinProgram, source: str, seq: int, t: float) -> Moti
 
 def _ahead(program: BuiltinProgram, t: float, dt: float) -> LookaheadFrame:
     a = program.frame_at(t + dt)
-    return LookaheadFrame(dt_secs=dt, root_pos_m=[0.0, 0.0, a.root_z], root_quat_wxyz=[1.0, 0.0, 0.0, 0.0],
+    return LookaheadFrame(dt_secs=dt, root_pos_m=[a.root_x, 0.0, a.root_z], root_quat_wxyz=[1.0, 0.0, 0.0, 0.0],
                           joint_pos_rad=a.joint_pos_rad, wrist_pos_rad=None,
-                          root_lin_vel_mps=[0.0, 0.0, 0.0], root_ang_vel_radps=[0.0, 0.0, 0.0])
+                          root_lin_vel_mps=[a.root_vx, 0.0, 0.0], root_ang_vel_radps=[0.0, 0.0, 0.0])
 
 
 def publish(args: argparse.Namespace, program: BuiltinProgram) -> int:

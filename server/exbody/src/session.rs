@@ -32,6 +32,10 @@ pub struct ServeArgs {
     /// File sources play once, then the twin stands (default: they loop).
     #[arg(long)]
     pub clip_once: bool,
+    /// The built-in program includes its walk (clips marked `stepping`): for a controller that
+    /// can take steps (a tracking policy; a PD puppet falls over it).
+    #[arg(long)]
+    pub builtin_walk: bool,
     /// Playback speed of file sources.
     #[arg(long, default_value_t = 1.0)]
     pub clip_speed: f64,
@@ -320,7 +324,10 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let physics_hz = 1.0 / config.sim.dt_secs;
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
     let (controllers, manifests) = controllers(&config, &model, &args.policies)?;
-    let builtin = BuiltinProgram::embedded(config.default_pose(), config.sim.spawn_height_m)?;
+    let builtin = BuiltinProgram::embedded_with(config.default_pose(), config.sim.spawn_height_m, args.builtin_walk)?;
+    if args.builtin_walk && args.controller.as_deref().is_none_or(|c| c == ReferencePd::NAME) {
+        tracing::warn!("--builtin-walk with reference_pd: the puppet cannot step and will fall in the walk");
+    }
     anyhow::ensure!(
         args.clip_speed.is_finite() && args.clip_speed > 0.0 && args.clip_speed <= 10.0,
         "--clip-speed {} is not in (0, 10]",

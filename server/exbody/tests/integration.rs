@@ -196,18 +196,27 @@ fn zenoh_round_trip_of_every_message_type_with_python() {
 /// The in-process built-in program and the Python publisher's program are the same motion.
 #[test]
 fn builtin_program_matches_its_python_twin() {
+    for walk in [false, true] {
+        compare_builtin_with_python(walk);
+    }
+}
+
+fn compare_builtin_with_python(walk: bool) {
     let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
-    let program = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
-    let n = (program.duration_secs() / 0.02) as usize + 10;
-    let out = Command::new(python())
-        .arg(repo_root().join("motion_sources/builtin_source.py"))
-        .args(["--dump", &n.to_string(), "--dt", "0.02"])
-        .output()
-        .expect("run builtin_source.py --dump");
+    let program = BuiltinProgram::embedded_with(cfg.default_pose(), cfg.sim.spawn_height_m, walk).expect("builtin");
+    // A loop and a half: the walk's x carries over into the next loop.
+    let n = (1.5 * program.duration_secs() / 0.02) as usize + 10;
+    let mut cmd = Command::new(python());
+    cmd.arg(repo_root().join("motion_sources/builtin_source.py")).args(["--dump", &n.to_string(), "--dt", "0.02"]);
+    if walk {
+        cmd.arg("--walk");
+    }
+    let out = cmd.output().expect("run builtin_source.py --dump");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
     let mut compared = 0;
     let mut max_err: f64 = 0.0;
+    let mut walked: f64 = 0.0;
     for line in text.lines() {
         let v: serde_json::Value = serde_json::from_str(line).expect("json line");
         let t = v["t"].as_f64().expect("t");
@@ -220,10 +229,14 @@ fn builtin_program_matches_its_python_twin() {
             max_err = max_err.max((a - b).abs());
         }
         max_err = max_err.max((v["root_z"].as_f64().expect("root_z") - s.root_z_m).abs());
+        max_err = max_err.max((v["root_x"].as_f64().expect("root_x") - s.root_x_m).abs());
+        max_err = max_err.max((v["root_vx"].as_f64().expect("root_vx") - s.root_vx_mps).abs());
+        walked = walked.max(s.root_x_m);
         compared += 1;
     }
     assert_eq!(compared, n);
-    assert!(max_err < 1e-9, "Rust and Python programs differ by {max_err}");
+    assert!(max_err < 1e-9, "Rust and Python programs differ by {max_err} (walk {walk})");
+    assert_eq!(walked > 4.0, walk, "walked {walked} m (walk {walk})");
 }
 
 /// The shipped, commented zenoh config parses (docs and parser cannot drift).
@@ -787,6 +800,17 @@ const WALK_AMC: &str = "../shared/data/mocap/cmu/amc/02/02_01.amc";
 
 /// A loop with wrists simulated, reference_pd and TWIST2 (active), shaping on, and `source`.
 fn tracker_loop(sinks: Vec<SinkQueue>, inputs: Arc<Inputs>, clips: &[(&str, exbody_motion::player::ClipPlayer)], source: &str) -> RtLoop {
+    tracker_loop_with(sinks, inputs, clips, source, false)
+}
+
+/// [`tracker_loop`]; `builtin_walk`: the built-in program with its walk (the demo's).
+fn tracker_loop_with(
+    sinks: Vec<SinkQueue>,
+    inputs: Arc<Inputs>,
+    clips: &[(&str, exbody_motion::player::ClipPlayer)],
+    source: &str,
+    builtin_walk: bool,
+) -> RtLoop {
     let cfg = exbody::session::with_wrists(
         TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config"),
         Some(exbody_twin::config::WristMode::Pd),
@@ -795,7 +819,7 @@ fn tracker_loop(sinks: Vec<SinkQueue>, inputs: Arc<Inputs>, clips: &[(&str, exbo
     let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
     let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
     let (ctrls, _) = exbody::session::controllers(&cfg, &model, &[repo_root().join(TWIST2)]).expect("controllers");
-    let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+    let builtin = BuiltinProgram::embedded_with(cfg.default_pose(), cfg.sim.spawn_height_m, builtin_walk).expect("builtin");
     let mut live = LiveInputs::new(inputs, builtin);
     for (name, p) in clips {
         live.add_clip(name, p.clone());
@@ -846,6 +870,34 @@ fn the_tracker_follows_a_shared_walk_for_20_s_without_falling() {
     // Tracking after the first blend; the loop's wraps are speed-limited, not blended.
     let tracking = recs.iter().filter(|r| r.reference_mode == Some("tracking")).count();
     assert!(tracking as f64 > 0.95 * recs.len() as f64, "tracking in only {tracking} of {} ticks", recs.len());
+}
+
+/// The demo: TWIST2 on the built-in program with its walk, one whole program: no fall, the
+/// tracker in control, and in the walk the twin takes steps and travels (the program asks for
+/// 4.5 m; the twin must cover most of it, measured from its base, not from the reference).
+#[test]
+fn the_demo_tracker_walks_the_builtin_program_without_falling() {
+    let Some(_) = needed(TWIST2_ONNX, "the TWIST2 tracker: ./dev setup links or downloads it") else { return };
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let program = BuiltinProgram::embedded_with(cfg.default_pose(), cfg.sim.spawn_height_m, true).expect("program");
+    let ticks = (program.duration_secs() * cfg.control_hz()).round() as u64;
+    let walk_start = program.duration_secs() - 10.0;
+    let sink = SinkQueue::new("t", ticks as usize + 10);
+    let rx = sink.receiver();
+    let mut lp = tracker_loop_with(vec![sink], Arc::new(Inputs::default()), &[], "builtin", true);
+    let summary = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(ticks));
+    let recs: Vec<_> = rx.try_iter().collect();
+    assert_eq!(summary.falls, 0, "the tracker fell in the built-in program");
+    assert!(recs.iter().all(|r| &*r.controller == "twist2_g1_29dof_tracker"), "the tracker lost control");
+    let walk: Vec<_> = recs.iter().filter(|r| r.sensors.sim_time_secs >= walk_start).collect();
+    assert!(walk.len() > 400, "{} walk ticks", walk.len());
+    let (a, b) = (walk[0].sensors.base_pos_m, walk[walk.len() - 1].sensors.base_pos_m);
+    let travelled = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+    // Steps: each foot leaves the ground, many times.
+    let lifts = |side: usize| walk.windows(2).filter(|w| w[0].sensors.foot_contact[side] && !w[1].sensors.foot_contact[side]).count();
+    eprintln!("builtin walk: travelled {travelled:.2} m, lift-offs left {} right {}", lifts(0), lifts(1));
+    assert!(travelled > 3.0, "the twin travelled only {travelled:.2} m in the 10 s walk");
+    assert!(lifts(0) >= 5 && lifts(1) >= 5, "too few steps: left {} right {}", lifts(0), lifts(1));
 }
 
 #[test]

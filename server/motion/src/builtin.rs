@@ -27,6 +27,12 @@ struct ClipDef {
     duration_secs: f64,
     terms: Vec<TermDef>,
     root_z: Vec<RootTermDef>,
+    /// Forward root speed at full envelope (m/s, heading frame; default 0: in place).
+    #[serde(default)]
+    root_vx_mps: f64,
+    /// The clip takes steps: only a controller that can step plays it (a PD puppet falls).
+    #[serde(default)]
+    stepping: bool,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -71,6 +77,9 @@ struct Clip {
     duration_secs: f64,
     terms: Vec<Term>,
     root_z: Vec<Term>,
+    root_vx_mps: f64,
+    /// Root x at the clip's start (the distance walked by the clips before it in one loop).
+    start_x_m: f64,
 }
 
 /// A sample of the program.
@@ -80,6 +89,9 @@ pub struct BuiltinSample {
     pub label: String,
     pub joint_pos_rad: [f64; ACTION_DIM],
     pub root_z_m: f64,
+    /// Forward root position (the program walks along +X) and speed.
+    pub root_x_m: f64,
+    pub root_vx_mps: f64,
 }
 
 /// The looping built-in program.
@@ -90,6 +102,8 @@ pub struct BuiltinProgram {
     total_secs: f64,
     default_pose: [f64; ACTION_DIM],
     spawn_height_m: f64,
+    /// Distance walked in one loop of the program.
+    loop_x_m: f64,
 }
 
 fn smoothstep(x: f64) -> f64 {
@@ -97,9 +111,38 @@ fn smoothstep(x: f64) -> f64 {
     x * x * (3.0 - 2.0 * x)
 }
 
+/// `∫₀ᵗ env`, the envelope's integral over a clip of duration `d` with crossfade `c`, in closed
+/// form: `∫₀ᵘ smoothstep = u³ − u⁴/2` on the ramps, 1 in between.
+fn envelope_integral(t: f64, d: f64, c: f64) -> f64 {
+    let t = t.clamp(0.0, d);
+    if c <= 0.0 {
+        return t;
+    }
+    let ramp = |u: f64| c * (u.powi(3) - 0.5 * u.powi(4));
+    if t <= c {
+        ramp(t / c)
+    } else if t <= d - c {
+        t - 0.5 * c
+    } else {
+        (d - c) - ramp((d - t) / c)
+    }
+}
+
 impl BuiltinProgram {
-    /// Parses a motions file; `default_pose` and `spawn_height_m` come from the twin config.
+    /// Parses a motions file without its stepping clips (what a PD puppet can play);
+    /// `default_pose` and `spawn_height_m` come from the twin config.
     pub fn from_toml(text: &str, default_pose: [f64; ACTION_DIM], spawn_height_m: f64) -> Result<Self, MotionError> {
+        Self::from_toml_with(text, default_pose, spawn_height_m, false)
+    }
+
+    /// [`BuiltinProgram::from_toml`], with the clips marked `stepping` when `stepping` (for a
+    /// controller that can take steps: a tracking policy).
+    pub fn from_toml_with(
+        text: &str,
+        default_pose: [f64; ACTION_DIM],
+        spawn_height_m: f64,
+        stepping: bool,
+    ) -> Result<Self, MotionError> {
         let file: File = toml::from_str(text).map_err(|e| MotionError::Builtin(e.to_string()))?;
         if file.version != 1 {
             return Err(MotionError::Builtin(format!("version {} is not supported", file.version)));
@@ -108,8 +151,15 @@ impl BuiltinProgram {
             return Err(MotionError::Builtin("no clips".into()));
         }
         let mut start = 0.0;
+        let mut x = 0.0;
         let mut clips = Vec::new();
         for c in file.clip {
+            if c.stepping && !stepping {
+                continue;
+            }
+            if !(c.root_vx_mps.is_finite() && c.root_vx_mps.abs() <= 2.0) {
+                return Err(MotionError::Builtin(format!("clip `{}`: root_vx_mps must be within ±2 m/s", c.name)));
+            }
             if !(c.duration_secs > 2.0 * file.crossfade_secs) {
                 return Err(MotionError::Builtin(format!("clip `{}`: duration must exceed two crossfades", c.name)));
             }
@@ -135,15 +185,33 @@ impl BuiltinProgram {
                 duration_secs: c.duration_secs,
                 terms,
                 root_z,
+                root_vx_mps: c.root_vx_mps,
+                start_x_m: x,
             });
+            x += c.root_vx_mps * envelope_integral(c.duration_secs, c.duration_secs, file.crossfade_secs);
             start += c.duration_secs;
         }
-        Ok(Self { clips, crossfade_secs: file.crossfade_secs, total_secs: start, default_pose, spawn_height_m })
+        if clips.is_empty() {
+            return Err(MotionError::Builtin("no clips without `stepping`".into()));
+        }
+        Ok(Self {
+            clips,
+            crossfade_secs: file.crossfade_secs,
+            total_secs: start,
+            default_pose,
+            spawn_height_m,
+            loop_x_m: x,
+        })
     }
 
-    /// The embedded program.
+    /// The embedded program, without its stepping clips.
     pub fn embedded(default_pose: [f64; ACTION_DIM], spawn_height_m: f64) -> Result<Self, MotionError> {
         Self::from_toml(BUILTIN_MOTIONS_TOML, default_pose, spawn_height_m)
+    }
+
+    /// The embedded program with its stepping clips (the walk) when `stepping`.
+    pub fn embedded_with(default_pose: [f64; ACTION_DIM], spawn_height_m: f64, stepping: bool) -> Result<Self, MotionError> {
+        Self::from_toml_with(BUILTIN_MOTIONS_TOML, default_pose, spawn_height_m, stepping)
     }
 
     pub fn duration_secs(&self) -> f64 {
@@ -157,6 +225,7 @@ impl BuiltinProgram {
     /// The pose at program time `t_secs` (the program loops).
     pub fn sample(&self, t_secs: f64) -> BuiltinSample {
         let t = t_secs.rem_euclid(self.total_secs);
+        let loops = ((t_secs - t) / self.total_secs).round();
         let clip = self
             .clips
             .iter()
@@ -171,7 +240,15 @@ impl BuiltinProgram {
             q[term.joint] += env * term.value(local);
         }
         let root_z = self.spawn_height_m + env * clip.root_z.iter().map(|r| r.value(local)).sum::<f64>();
-        BuiltinSample { clip: clip.name.clone(), label: clip.label.clone(), joint_pos_rad: q, root_z_m: root_z }
+        let walked = if clip.root_vx_mps == 0.0 { 0.0 } else { clip.root_vx_mps * envelope_integral(local, clip.duration_secs, c) };
+        BuiltinSample {
+            clip: clip.name.clone(),
+            label: clip.label.clone(),
+            joint_pos_rad: q,
+            root_z_m: root_z,
+            root_x_m: loops * self.loop_x_m + clip.start_x_m + walked,
+            root_vx_mps: env * clip.root_vx_mps,
+        }
     }
 
     /// The sample as a schema frame.
@@ -182,11 +259,11 @@ impl BuiltinProgram {
             seq,
             stamp_secs: t_secs,
             label: Some(s.label),
-            root_pos_m: [0.0, 0.0, s.root_z_m],
+            root_pos_m: [s.root_x_m, 0.0, s.root_z_m],
             root_quat_wxyz: [1.0, 0.0, 0.0, 0.0],
             joint_pos_rad: s.joint_pos_rad.to_vec(),
-            // The program stands in place: zero root velocity.
-            root_lin_vel_mps: Some([0.0; 3]),
+            // It walks along +X (the walk) or stands in place.
+            root_lin_vel_mps: Some([s.root_vx_mps, 0.0, 0.0]),
             root_ang_vel_radps: Some([0.0; 3]),
             keypoints_m: None,
             // It knows its own future: the look-ahead trackers read (0.02 s: one tick).
@@ -196,11 +273,11 @@ impl BuiltinProgram {
                     let a = self.sample(t_secs + dt);
                     exbody_schema::LookaheadFrame {
                         dt_secs: dt,
-                        root_pos_m: [0.0, 0.0, a.root_z_m],
+                        root_pos_m: [a.root_x_m, 0.0, a.root_z_m],
                         root_quat_wxyz: [1.0, 0.0, 0.0, 0.0],
                         joint_pos_rad: a.joint_pos_rad.to_vec(),
                         wrist_pos_rad: None,
-                        root_lin_vel_mps: Some([0.0; 3]),
+                        root_lin_vel_mps: Some([a.root_vx_mps, 0.0, 0.0]),
                         root_ang_vel_radps: Some([0.0; 3]),
                     }
                 })
@@ -266,5 +343,48 @@ mod tests {
         for i in 0..200 {
             p.frame("builtin", i, f64::from(i as u32) * 0.17).validate().expect("valid frame");
         }
+    }
+
+    /// The walk (a stepping clip) is left out by default and played when asked for; its root x
+    /// is the integral of its root speed (checked by summing the speed numerically, not with
+    /// the closed form under test), continuous across clips and loops.
+    #[test]
+    fn the_walk_moves_forward_at_its_speed() {
+        let plain = program();
+        assert!(!plain.clip_names().contains(&"walk"), "{:?}", plain.clip_names());
+        let p = BuiltinProgram::embedded_with([0.1; ACTION_DIM], 0.8, true).expect("with the walk");
+        assert!(p.clip_names().contains(&"walk"));
+        assert_eq!(p.duration_secs(), plain.duration_secs() + 10.0);
+        let dt = 1e-3;
+        let (mut x, mut t) = (0.0, 0.0);
+        let mut prev = p.sample(0.0);
+        let mut max_jump: f64 = 0.0;
+        while t < 2.5 * p.duration_secs() {
+            let next = p.sample(t + dt);
+            x += 0.5 * (prev.root_vx_mps + next.root_vx_mps) * dt;
+            max_jump = max_jump.max((next.root_x_m - prev.root_x_m).abs());
+            t += dt;
+            prev = next;
+            assert!((prev.root_x_m - x).abs() < 1e-4, "t = {t:.3}: x {} vs integrated speed {x}", prev.root_x_m);
+        }
+        // 2.5 loops: two whole walks (0.5 m/s over 10 s less one crossfade each) and a part.
+        assert!(x > 2.0 * 0.5 * 9.0 - 1e-3, "{x}");
+        assert!(max_jump < 0.5 * dt * 1.01, "a jump of {max_jump} m in x");
+        // Mid-walk: full speed, the legs out of phase.
+        let walk_start = p.duration_secs() - 10.0;
+        let s = p.sample(walk_start + 5.25);
+        assert!((s.root_vx_mps - 0.5).abs() < 1e-12 && s.clip == "walk");
+        let hip = |side: &str| s.joint_pos_rad[EXBODY2_JOINTS.iter().position(|n| *n == format!("{side}_hip_pitch_joint")).expect("joint")];
+        assert!((hip("left") - 0.1 + 0.22).abs() < 1e-3 && (hip("right") - 0.1 - 0.22).abs() < 1e-3, "{} {}", hip("left"), hip("right"));
+        let f = p.frame("builtin", 0, walk_start + 5.25);
+        assert_eq!(f.root_lin_vel_mps, Some([0.5, 0.0, 0.0]));
+        assert!(f.lookahead.iter().all(|a| a.root_pos_m[0] > f.root_pos_m[0]));
+    }
+
+    #[test]
+    fn a_root_speed_out_of_range_is_an_error() {
+        let text = BUILTIN_MOTIONS_TOML.replace("root_vx_mps = 0.5", "root_vx_mps = 5.0");
+        let err = BuiltinProgram::from_toml_with(&text, [0.0; ACTION_DIM], 0.8, true).expect_err("too fast").to_string();
+        assert!(err.contains("root_vx_mps"), "{err}");
     }
 }
