@@ -266,3 +266,15 @@ def test_ctrl_c_leaves_a_valid_recording(server):
     out = subprocess.run([str(rerun_cli), "rrd", "verify", str(rrds[0])], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
     assert any("recording written" in line for line in server.lines)
+    # What the viewer draws is there, on the tick and sim_time timelines, in chunks of many rows
+    # (rows batched per entity; a chunk per row made the file 0.8 MB/s of headers).
+    stats = subprocess.run([str(rerun_cli), "rrd", "stats", str(rrds[0])], capture_output=True, text=True, timeout=300)
+    assert stats.returncode == 0, stats.stdout + stats.stderr
+    text = stats.stdout
+    for entity in ("/world/g1/pelvis", "/plots/legs", "/plots/arms", "/plots/waist", "/plots/base/height_m",
+                   "/plots/contacts", "/world/reference/skeleton", "/status"):
+        assert any(line.startswith(entity + ":") for line in text.splitlines()), f"{entity} missing:\n{text}"
+    index = text.split("Num chunks per index", 1)[1].split("Num chunks per component", 1)[0]
+    assert "tick:" in index and "sim_time:" in index, index
+    rows = {k.strip(): v.strip() for k, v in (l.split("=", 1) for l in text.splitlines() if "=" in l)}
+    assert float(rows["num_rows_avg"].replace(" ", "")) > 5.0, f"rows per chunk: {rows['num_rows_avg']}\n{text}"

@@ -652,10 +652,11 @@ fn inspect(a: &InspectArgs) -> Result<()> {
     let rrd = a.rrd.clone().unwrap_or_else(|| std::env::temp_dir().join(format!("exbody-inspect-{}.rrd", s.name)));
     let opts = a.viewer.then_some(viewer::ViewerOptions { web_port: a.web_port, grpc_port: a.grpc_port });
     let v = viewer::open(&format!("inspect-{}", s.name), &rrd, opts.as_ref())?;
-    let rec = &v.rec;
-    viewer::log_static_scene(rec, &model, &mesh_dir)?;
     let mut kin = Kinematics::new(&model);
-    let frames = match (&clip, &s.loaded) {
+    let mut frames = 0;
+    for rec in v.streams() {
+    viewer::log_static_scene(rec, &model, &mesh_dir)?;
+    frames = match (&clip, &s.loaded) {
         (Some(c), _) => {
             for (i, f) in c.frames.iter().enumerate() {
                 rec.set_time_sequence("frame", i as i64);
@@ -678,7 +679,8 @@ fn inspect(a: &InspectArgs) -> Result<()> {
         }
         (None, _) => 0,
     };
-    rec.flush_blocking().map_err(|e| anyhow!("flushing {}: {e}", rrd.display()))?;
+    }
+    v.flush().map_err(|e| anyhow!("flushing {}: {e}", rrd.display()))?;
     println!("logged {frames} frames of {} to {}", s.name, rrd.display());
     if let Some(url) = &v.url {
         println!("viewer: {url}  (Ctrl-C to quit)");
@@ -688,7 +690,7 @@ fn inspect(a: &InspectArgs) -> Result<()> {
         })
         .context("installing the Ctrl-C handler")?;
         let _ = rx.recv();
-        rec.flush_blocking().map_err(|e| anyhow!("flushing {}: {e}", rrd.display()))?;
+        v.flush().map_err(|e| anyhow!("flushing {}: {e}", rrd.display()))?;
     }
     Ok(())
 }

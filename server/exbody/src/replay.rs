@@ -474,6 +474,7 @@ fn run_replay(
     }
     setup.switch_at = from_tick.unwrap_or(0);
     let (model, mesh_dir) = (Arc::clone(&setup.model), setup.mesh_dir.clone());
+    let control_hz = setup.config.control_hz();
     let controller_names = setup.controller_names.clone();
     let mut sinks = Vec::new();
     let mut logger = None;
@@ -481,9 +482,11 @@ fn run_replay(
         Some(v) => {
             let tmp = std::env::temp_dir().join(format!("exbody-replay-{}.rrd", std::process::id()));
             let vw = viewer::open(&format!("replay-{}", rec.header.session_id), &tmp, Some(v))?;
-            viewer::log_static_scene(&vw.rec, &model, &mesh_dir)?;
+            for r in vw.streams() {
+                viewer::log_static_scene(r, &model, &mesh_dir)?;
+            }
             let q = SinkQueue::new("rerun", 256);
-            logger = Some(viewer::spawn_logger(vw.rec.clone(), Arc::clone(&model), q.receiver())?);
+            logger = Some(viewer::spawn_logger(vw.streams().into_iter().cloned().collect(), Arc::clone(&model), control_hz, q.receiver())?);
             sinks.push(q);
             if let Some(url) = &vw.url {
                 println!("  browser viewer: {url}");
@@ -1009,7 +1012,7 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
             let (model, mesh_dir, _) = load_model(&config, g1_urdf.as_deref())?;
             let vw = viewer::open(&rec.header.session_id, output, None)?;
             viewer::log_static_scene(&vw.rec, &model, &mesh_dir)?;
-            viewer::log_states(&vw.rec, &model, rec.ticks.iter().map(|t| &t.state))?;
+            viewer::log_states(&vw.rec, &model, config.control_hz(), rec.ticks.iter().map(|t| &t.state))?;
             vw.rec.flush_blocking()?;
             println!("wrote {} ({} ticks)", output.display(), rec.ticks.len());
         }

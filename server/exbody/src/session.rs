@@ -367,7 +367,9 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let rec_path = args.recordings_dir.join(format!("{id}.exrec"));
     let viewer_opts = (!args.no_viewer).then(|| ViewerOptions { web_port: args.web_port, grpc_port: args.grpc_port });
     let viewer = viewer::open(&id, &rrd_path, viewer_opts.as_ref())?;
-    viewer::log_static_scene(&viewer.rec, &model, &mesh_dir)?;
+    for rec in viewer.streams() {
+        viewer::log_static_scene(rec, &model, &mesh_dir)?;
+    }
 
     let meta = SessionMeta {
         session_id: id.clone(),
@@ -420,7 +422,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         move || record_dropped.load(std::sync::atomic::Ordering::Relaxed),
         Some(on_clip),
     )?;
-    let logger = viewer::spawn_logger(viewer.rec.clone(), Arc::clone(&model), rerun_q.receiver())?;
+    let logger = viewer::spawn_logger(viewer.streams().into_iter().cloned().collect(), Arc::clone(&model), control_hz, rerun_q.receiver())?;
     let publisher = bus::spawn_publisher(zsession.clone(), keys.clone(), meta, Arc::clone(&inputs), zenoh_q.receiver())?;
 
     let stop = Arc::new(AtomicBool::new(false));

@@ -25,35 +25,74 @@ pub struct ViewerOptions {
 }
 
 pub struct Viewer {
+    /// The `.rrd` file's stream: rows batched into seconds-long chunks (small files).
     pub rec: rerun::RecordingStream,
+    /// The live web viewer's stream (gRPC), when there is one: rows sent as they come.
+    pub live: Option<rerun::RecordingStream>,
     /// Present while the browser viewer is served.
     _web: Option<Box<dyn std::any::Any + Send>>,
     pub url: Option<String>,
     pub rrd_path: PathBuf,
 }
 
-/// Opens the recording stream: an `.rrd` file always, and the web viewer unless `viewer` is None.
+/// How long the file stream gathers rows before it writes a chunk: long chunks amortise the
+/// per-chunk schema (a chunk per entity per 0.2 s made 0.8 MB/s of mostly headers).
+const FILE_FLUSH_SECS: u64 = 4;
+
+impl Viewer {
+    /// Every stream: the file's, then the live viewer's.
+    pub fn streams(&self) -> Vec<&rerun::RecordingStream> {
+        std::iter::once(&self.rec).chain(self.live.as_ref()).collect()
+    }
+
+    /// Flushes every stream (blocks until written).
+    pub fn flush(&self) -> Result<()> {
+        for r in self.streams() {
+            r.flush_blocking().context("flushing the rerun recording")?;
+        }
+        Ok(())
+    }
+}
+
+/// Opens the recording streams: an `.rrd` file always, and the web viewer unless `viewer` is
+/// None. Both carry the `tick` and `sim_time` timelines the logger sets (no `log_time`).
 pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>) -> Result<Viewer> {
     if let Some(dir) = rrd_path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let file_sink = rerun::sink::FileSink::new(rrd_path)
         .with_context(|| format!("opening {}", rrd_path.display()))?;
-    let builder = rerun::RecordingStreamBuilder::new("exbody").recording_id(session_id);
+    let batching = rerun::log::ChunkBatcherConfig {
+        flush_tick: std::time::Duration::from_secs(FILE_FLUSH_SECS),
+        flush_num_bytes: 16 << 20,
+        flush_num_rows: u64::MAX,
+        ..rerun::log::ChunkBatcherConfig::DEFAULT
+    };
+    let rec = rerun::RecordingStreamBuilder::new("exbody")
+        .recording_id(session_id)
+        .batcher_config(batching)
+        .set_sinks((file_sink,))
+        .context("starting the rerun recording")?;
+    rec.set_log_time_enabled(false);
     let Some(v) = viewer else {
-        let rec = builder.set_sinks((file_sink,)).context("starting the rerun recording")?;
-        return Ok(Viewer { rec, _web: None, url: None, rrd_path: rrd_path.to_path_buf() });
+        return Ok(Viewer { rec, live: None, _web: None, url: None, rrd_path: rrd_path.to_path_buf() });
     };
     let grpc = rerun::grpc_server::GrpcServerSink::new(
         "127.0.0.1",
         v.grpc_port,
         rerun::ServerOptions {
-            memory_limit: rerun::MemoryLimit::from_bytes(1 << 30),
+            // A viewer that connects late sees now first, then the history back to 256 MB.
+            playback_behavior: rerun::PlaybackBehavior::NewestFirst,
+            memory_limit: rerun::MemoryLimit::from_bytes(256 << 20),
             ..Default::default()
         },
     )
     .context("starting the rerun gRPC server")?;
-    let rec = builder.set_sinks((grpc, file_sink)).context("starting the rerun recording")?;
+    let live = rerun::RecordingStreamBuilder::new("exbody")
+        .recording_id(session_id)
+        .set_sinks((grpc,))
+        .context("starting the rerun live stream")?;
+    live.set_log_time_enabled(false);
     let grpc_url = format!("rerun+http://127.0.0.1:{}/proxy", v.grpc_port);
     let web = rerun::web_viewer::WebViewerConfig {
         bind_ip: "127.0.0.1".to_owned(),
@@ -65,7 +104,7 @@ pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>) -
     .host_web_viewer()
     .map_err(|e| anyhow::anyhow!("serving the rerun web viewer on port {}: {e}", v.web_port))?;
     let url = format!("http://127.0.0.1:{}/?url={}", v.web_port, urlencode(&grpc_url));
-    Ok(Viewer { rec, _web: Some(Box::new(web)), url: Some(url), rrd_path: rrd_path.to_path_buf() })
+    Ok(Viewer { rec, live: Some(live), _web: Some(Box::new(web)), url: Some(url), rrd_path: rrd_path.to_path_buf() })
 }
 
 fn urlencode(s: &str) -> String {
@@ -208,122 +247,191 @@ pub(crate) fn iso(pos: [f64; 3], quat_wxyz: [f64; 4]) -> Isometry3<f64> {
     )
 }
 
-fn log_tick(rec: &rerun::RecordingStream, model: &G1Model, kin: &mut Kinematics<'_>, s: &TwinState, compute_us: Option<f64>) -> Result<()> {
-    rec.set_time_sequence("tick", s.tick as i64);
-    rec.set_duration_secs("sim_time", s.sim_time_secs);
-    let base = iso(s.base_pos_m, s.base_quat_wxyz);
-    kin.update(&base, &model_q_with_wrists(model, &s.joint_pos_rad, s.wrist_pos_rad.as_deref()));
-    for (b, pose) in kin.body_poses().iter().enumerate() {
-        rec.log(body_path(model, b).as_str(), &transform(pose))?;
-    }
-    // Feet contacts.
-    let feet: Vec<[f32; 3]> = ["left_ankle_roll_link", "right_ankle_roll_link"]
-        .iter()
-        .filter_map(|f| kin.frame(f))
-        .map(|t| [t.translation.x as f32, t.translation.y as f32, 0.0])
-        .collect();
-    let colors: Vec<rerun::Color> = s
-        .foot_contact
-        .iter()
-        .map(|c| if *c { rerun::Color::from_rgb(255, 60, 60) } else { rerun::Color::from_rgb(120, 120, 120) })
-        .collect();
-    rec.log("world/contacts", &rerun::Points3D::new(feet).with_radii([0.03]).with_colors(colors))?;
-    // Base velocity arrow.
-    let v = s.base_lin_vel_mps;
-    rec.log(
-        "world/base_velocity",
-        &rerun::Arrows3D::from_vectors([[v[0] as f32, v[1] as f32, v[2] as f32]])
-            .with_origins([[s.base_pos_m[0] as f32, s.base_pos_m[1] as f32, s.base_pos_m[2] as f32]])
-            .with_colors([rerun::Color::from_rgb(80, 160, 255)]),
-    )?;
+/// The rates the rerun streams sample the loop at (Hz, rounded to a whole number of ticks):
+/// the live viewer's, and the `.rrd` file's (every fourth tick at 50 Hz: the `.exrec` keeps
+/// every tick, the `.rrd` is for looking, and its size target is 50 KB/s).
+pub const LIVE_VIEW_HZ: f64 = 25.0;
+pub const FILE_VIEW_HZ: f64 = 12.5;
 
-    // The reference joints as a skeleton on the twin's own base: joint tracking at a glance.
-    kin.update(&base, &model_q(model, &s.ref_joint_pos_rad));
-    let poses = kin.body_poses();
-    let strips: Vec<Vec<[f32; 3]>> = model
-        .joints
-        .iter()
-        .map(|j| {
-            let a: Vector3<f64> = poses[j.parent_body].translation.vector;
-            let b: Vector3<f64> = poses[j.child_body].translation.vector;
-            vec![[a.x as f32, a.y as f32, a.z as f32], [b.x as f32, b.y as f32, b.z as f32]]
-        })
-        .collect();
-    rec.log(
-        "world/reference/skeleton",
-        &rerun::LineStrips3D::new(strips).with_radii([0.008]).with_colors([rerun::Color::from_unmultiplied_rgba(
-            REFERENCE_RGBA[0],
-            REFERENCE_RGBA[1],
-            REFERENCE_RGBA[2],
-            REFERENCE_RGBA[3],
-        )]),
-    )?;
-    let keys: Vec<[f32; 3]> = KEY_BODIES
-        .iter()
-        .filter_map(|k| kin.frame(k))
-        .map(|t| [t.translation.x as f32, t.translation.y as f32, t.translation.z as f32])
-        .collect();
-    rec.log(
-        "world/reference/key_bodies",
-        &rerun::Points3D::new(keys).with_radii([0.02]).with_colors([rerun::Color::from_rgb(40, 200, 90)]),
-    )?;
-
+/// Plot groups: (entity, ExBody2 joint indices).
+fn plot_groups() -> Vec<(&'static str, Vec<usize>)> {
+    let mut legs = Vec::new();
+    let mut waist = Vec::new();
+    let mut arms = Vec::new();
     for (i, name) in EXBODY2_JOINTS.iter().enumerate() {
-        let path = joint_plot_path(name);
-        rec.log(format!("{path}/target").as_str(), &rerun::Scalars::single(s.joint_target_rad[i]))?;
-        rec.log(format!("{path}/actual").as_str(), &rerun::Scalars::single(s.joint_pos_rad[i]))?;
+        match joint_plot_path(name).split('/').nth(1) {
+            Some("waist") => waist.push(i),
+            Some("arms") => arms.push(i),
+            _ => legs.push(i),
+        }
     }
-    rec.log("plots/base/height_m", &rerun::Scalars::single(s.base_pos_m[2]))?;
-    if let Some(us) = compute_us {
-        rec.log("plots/loop/compute_us", &rerun::Scalars::single(us))?;
+    vec![("plots/legs", legs), ("plots/waist", waist), ("plots/arms", arms)]
+}
+
+/// The reference as lines through its key bodies ([`KEY_BODIES`] order): legs through the
+/// hips, arms through the shoulders.
+const REFERENCE_STRIPS: [[usize; 6]; 2] = [[2, 1, 0, 6, 7, 8], [5, 4, 3, 9, 10, 11]];
+
+/// Logs loop ticks to rerun: static data once (series names, radii, colours), then each
+/// sampled tick as one row per entity (a transform per body, one multi-series scalar entity
+/// per plot group with targets and actuals, the lines through the reference's key bodies). The streams batch
+/// rows into chunks (the file's in seconds-long chunks, see [`open`]).
+pub struct TickLogger {
+    model: Arc<G1Model>,
+    /// The bodies drawn (those with a mesh): only they need a transform.
+    drawn: Vec<bool>,
+    every: u64,
+    groups: Vec<(&'static str, Vec<usize>)>,
+    statics_sent: bool,
+}
+
+fn f32x3(v: &Vector3<f64>) -> [f32; 3] {
+    [v.x as f32, v.y as f32, v.z as f32]
+}
+
+impl TickLogger {
+    /// `control_hz`: the loop's rate, sampled down to about `view_hz`.
+    pub fn new(model: Arc<G1Model>, control_hz: f64, view_hz: f64) -> Self {
+        let every = (control_hz / view_hz).round().max(1.0) as u64;
+        let mut drawn = vec![false; model.bodies.len()];
+        for v in &model.visuals {
+            if let Some(d) = drawn.get_mut(v.body) {
+                *d = true;
+            }
+        }
+        Self { model, drawn, every, groups: plot_groups(), statics_sent: false }
     }
-    rec.log("plots/loop/rejected_msgs", &rerun::Scalars::single(s.rejected_msgs as f64))?;
-    rec.log("plots/contacts/left", &rerun::Scalars::single(if s.foot_contact[0] { 1.0 } else { 0.0 }))?;
-    rec.log("plots/contacts/right", &rerun::Scalars::single(if s.foot_contact[1] { 1.0 } else { 0.0 }))?;
-    if s.tick % 25 == 0 {
+
+    fn send_statics(&mut self, rec: &rerun::RecordingStream) -> Result<()> {
+        for (entity, joints) in &self.groups {
+            let names: Vec<&str> = joints.iter().map(|i| EXBODY2_JOINTS[*i].trim_end_matches("_joint")).collect();
+            let series = names.iter().map(|n| format!("{n} target")).chain(names.iter().map(|n| format!("{n} actual")));
+            rec.log_static(*entity, &rerun::SeriesLines::new().with_names(series))?;
+        }
+        rec.log_static("plots/base/height_m", &rerun::SeriesLines::new().with_names(["base height (m)"]))?;
+        rec.log_static("plots/contacts", &rerun::SeriesLines::new().with_names(["left", "right"]))?;
+        rec.log_static("plots/loop", &rerun::SeriesLines::new().with_names(["compute (µs)", "rejected messages"]))?;
+        rec.log_static("world/contacts", &rerun::Points3D::update_fields().with_radii([0.03]))?;
+        rec.log_static("world/base_velocity", &rerun::Arrows3D::update_fields().with_colors([rerun::Color::from_rgb(80, 160, 255)]))?;
+        let green = rerun::Color::from_unmultiplied_rgba(REFERENCE_RGBA[0], REFERENCE_RGBA[1], REFERENCE_RGBA[2], REFERENCE_RGBA[3]);
+        rec.log_static("world/reference/skeleton", &rerun::LineStrips3D::update_fields().with_radii([0.01]).with_colors([green]))?;
+        self.statics_sent = true;
+        Ok(())
+    }
+
+    /// Logs one tick (every `control_hz / view_hz`-th; the others are skipped).
+    pub fn push(&mut self, rec: &rerun::RecordingStream, kin: &mut Kinematics<'_>, s: &TwinState, compute_us: Option<f64>) -> Result<()> {
+        if !self.statics_sent {
+            self.send_statics(rec)?;
+        }
+        if s.tick % self.every != 0 {
+            return Ok(());
+        }
+        let model = Arc::clone(&self.model);
+        rec.set_time_sequence("tick", s.tick as i64);
+        rec.set_duration_secs("sim_time", s.sim_time_secs);
+        let base = iso(s.base_pos_m, s.base_quat_wxyz);
+        kin.update(&base, &model_q_with_wrists(&model, &s.joint_pos_rad, s.wrist_pos_rad.as_deref()));
+        for (b, pose) in kin.body_poses().iter().enumerate() {
+            if self.drawn[b] {
+                rec.log(body_path(&model, b).as_str(), &transform(pose))?;
+            }
+        }
+        let feet: Vec<[f32; 3]> = ["left_ankle_roll_link", "right_ankle_roll_link"]
+            .iter()
+            .map(|f| kin.frame(f).map_or([0.0; 3], |t| [t.translation.x as f32, t.translation.y as f32, 0.0]))
+            .collect();
+        let colors = s
+            .foot_contact
+            .map(|c| if c { rerun::Color::from_rgb(255, 60, 60) } else { rerun::Color::from_rgb(120, 120, 120) });
+        rec.log("world/contacts", &rerun::Points3D::update_fields().with_positions(feet).with_colors(colors))?;
+        let v = s.base_lin_vel_mps;
         rec.log(
-            "status",
-            &rerun::TextDocument::new(format!(
-                "source: {}\ncontroller: {}\nlabel: {}\npaused: {}\nrejected messages: {}",
-                s.source,
-                s.controller,
-                s.label.as_deref().unwrap_or(""),
-                s.paused,
-                s.rejected_msgs
-            )),
+            "world/base_velocity",
+            &rerun::Arrows3D::update_fields()
+                .with_vectors([[v[0] as f32, v[1] as f32, v[2] as f32]])
+                .with_origins([[s.base_pos_m[0] as f32, s.base_pos_m[1] as f32, s.base_pos_m[2] as f32]]),
         )?;
+        // The reference joints on the twin's own base: joint tracking at a glance.
+        kin.update(&base, &model_q(&model, &s.ref_joint_pos_rad));
+        let keys: Vec<[f32; 3]> =
+            KEY_BODIES.iter().map(|k| kin.frame(k).map_or([0.0; 3], |t| f32x3(&t.translation.vector))).collect();
+        let mid = |a: usize, b: usize| -> [f32; 3] { std::array::from_fn(|i| 0.5 * (keys[a][i] + keys[b][i])) };
+        let mut strips: Vec<Vec<[f32; 3]>> = REFERENCE_STRIPS.iter().map(|s| s.iter().map(|k| keys[*k]).collect()).collect();
+        strips.push(vec![mid(0, 6), mid(3, 9)]);
+        rec.log("world/reference/skeleton", &rerun::LineStrips3D::update_fields().with_strips(strips))?;
+        for (entity, joints) in &self.groups {
+            let values = joints.iter().map(|i| s.joint_target_rad[*i]).chain(joints.iter().map(|i| s.joint_pos_rad[*i]));
+            rec.log(*entity, &rerun::Scalars::new(values))?;
+        }
+        rec.log("plots/base/height_m", &rerun::Scalars::single(s.base_pos_m[2]))?;
+        rec.log("plots/contacts", &rerun::Scalars::new(s.foot_contact.map(|c| if c { 1.0 } else { 0.0 })))?;
+        rec.log("plots/loop", &rerun::Scalars::new([compute_us.unwrap_or(f64::NAN), s.rejected_msgs as f64]))?;
+        if s.tick % (self.every * 12) == 0 {
+            rec.log(
+                "status",
+                &rerun::TextDocument::new(format!(
+                    "tick: {} ({:.2} s)\nsource: {}\ncontroller: {}\nreference: {}\nlabel: {}\npaused: {}\nrejected messages: {}",
+                    s.tick,
+                    s.sim_time_secs,
+                    s.source,
+                    s.controller,
+                    s.reference_mode.as_deref().unwrap_or(""),
+                    s.label.as_deref().unwrap_or(""),
+                    s.paused,
+                    s.rejected_msgs
+                )),
+            )?;
+        }
+        Ok(())
     }
-    Ok(())
 }
 
 /// Logs recorded states (export of a recording).
-pub fn log_states<'a>(rec: &rerun::RecordingStream, model: &G1Model, states: impl Iterator<Item = &'a TwinState>) -> Result<()> {
+pub fn log_states<'a>(
+    rec: &rerun::RecordingStream,
+    model: &Arc<G1Model>,
+    control_hz: f64,
+    states: impl Iterator<Item = &'a TwinState>,
+) -> Result<()> {
     let mut kin = Kinematics::new(model);
+    let mut logger = TickLogger::new(Arc::clone(model), control_hz, FILE_VIEW_HZ);
     for s in states {
-        log_tick(rec, model, &mut kin, s, None)?;
+        logger.push(rec, &mut kin, s, None)?;
     }
     Ok(())
 }
 
-/// The rerun sink: logs every record until the queue closes, then flushes the file.
+/// The rerun sink: logs every record to every stream until the queue closes, then flushes
+/// them. `streams`: the file's first (sampled at [`FILE_VIEW_HZ`]), then the live viewer's
+/// ([`LIVE_VIEW_HZ`]).
 pub fn spawn_logger(
-    rec: rerun::RecordingStream,
+    streams: Vec<rerun::RecordingStream>,
     model: Arc<G1Model>,
+    control_hz: f64,
     rx: Receiver<Arc<TickRecord>>,
 ) -> Result<JoinHandle<()>> {
     Ok(std::thread::Builder::new().name("rerun-logger".into()).spawn(move || {
         let mut kin = Kinematics::new(&model);
+        let mut loggers: Vec<TickLogger> = (0..streams.len())
+            .map(|i| TickLogger::new(Arc::clone(&model), control_hz, if i == 0 { FILE_VIEW_HZ } else { LIVE_VIEW_HZ }))
+            .collect();
         let mut failed = false;
         for r in rx.iter() {
-            if let Err(e) = log_tick(&rec, &model, &mut kin, &r.twin_state(), Some(r.compute_us)) {
-                if !failed {
-                    tracing::error!("rerun logging failed (further errors not shown): {e}");
-                    failed = true;
+            let state = r.twin_state();
+            for (rec, logger) in streams.iter().zip(&mut loggers) {
+                if let Err(e) = logger.push(rec, &mut kin, &state, Some(r.compute_us)) {
+                    if !failed {
+                        tracing::error!("rerun logging failed (further errors not shown): {e}");
+                        failed = true;
+                    }
                 }
             }
         }
-        if let Err(e) = rec.flush_blocking() {
-            tracing::error!("flushing the rerun recording: {e}");
+        for rec in &streams {
+            if let Err(e) = rec.flush_blocking() {
+                tracing::error!("flushing the rerun recording: {e}");
+            }
         }
     })?)
 }
