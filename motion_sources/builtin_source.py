@@ -39,6 +39,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--mode", choices=["peer", "client"], default="peer")
     p.add_argument("--scouting", action="store_true",
                    help="enable multicast scouting (disabled by default)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a zenoh JSON5 config as the base (TLS, user/password); flags override its endpoints")
     p.add_argument("--prefix", default=DEFAULT_PREFIX)
     p.add_argument("--source", default="builtin_py")
     p.add_argument("--rate-hz", type=float, default=50.0)
@@ -81,9 +83,23 @@ def dump(program: BuiltinProgram, n: int, dt: float) -> None:
     out.flush()
 
 
-def zenoh_config(mode: str, connect: list[str], listen: list[str], scouting: bool):
+def zenoh_config(mode: str, connect: list[str], listen: list[str], scouting: bool, config_file: str | None = None):
+    """A zenoh config: no multicast scouting unless asked, listen only where asked. With
+    ``config_file`` (a zenoh JSON5 file, e.g. a TLS + user/password client config made by
+    ``server/config/make_secure_config.py``) that file is the base and only the given
+    endpoints override it."""
     import zenoh
 
+    if config_file:
+        config = zenoh.Config.from_file(config_file)
+        config.insert_json5("mode", json.dumps(mode))
+        if connect:
+            config.insert_json5("connect/endpoints", json.dumps(connect))
+        if listen:
+            config.insert_json5("listen/endpoints", json.dumps(listen))
+        if scouting:
+            config.insert_json5("scouting/multicast/enabled", "true")
+        return config
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "true" if scouting else "false")
@@ -131,7 +147,7 @@ def publish(args: argparse.Namespace, program: BuiltinProgram) -> int:
 
     keys = Keys(args.prefix)
     key = keys.motion(args.source)
-    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting))
+    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting, args.zenoh_config))
     pub = session.declare_publisher(key)
     period = 1.0 / args.rate_hz
     print(f"builtin_source: publishing `{key}` at {args.rate_hz:g} Hz "

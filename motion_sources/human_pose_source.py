@@ -227,6 +227,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--mode", choices=["peer", "client"], default="peer")
     p.add_argument("--scouting", action="store_true",
                    help="enable multicast scouting (disabled by default)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a zenoh JSON5 config as the base (TLS, user/password); flags override its endpoints")
     p.add_argument("--prefix", default=DEFAULT_PREFIX)
     p.add_argument("--source", default="pose")
     p.add_argument("--rate", "--rate-hz", dest="rate", type=float, default=30.0, help="frames per second")
@@ -287,7 +289,7 @@ def publish(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
 
     key = Keys(args.prefix).human(args.source)
-    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting))
+    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting, args.zenoh_config))
     pub = session.declare_publisher(key)
     period = 1.0 / args.rate
     print(f"human_pose_source: publishing `{key}` ({args.motion}) at {args.rate:g} Hz "

@@ -18,7 +18,10 @@ def chromium_paths() -> tuple[str, str]:
     return chrome, driver
 
 
-def open_browser(width: int = 1280, height: int = 800) -> webdriver.Chrome:
+def open_browser(width: int = 1280, height: int = 800, extra_flags: list[str] | None = None) -> webdriver.Chrome:
+    """Headless Chromium; ``extra_flags`` are added to the command line (e.g. a fake camera:
+    ``--use-fake-ui-for-media-stream --use-fake-device-for-media-stream
+    --use-file-for-fake-video-capture=<file.y4m>``)."""
     chrome, driver = chromium_paths()
     opts = webdriver.ChromeOptions()
     opts.binary_location = chrome
@@ -37,6 +40,7 @@ def open_browser(width: int = 1280, height: int = 800) -> webdriver.Chrome:
         "--ignore-gpu-blocklist",
         f"--window-size={width},{height}",
         f"--user-data-dir={tempfile.mkdtemp(prefix='exbody-chromium-')}",
+        *(extra_flags or []),
     ]:
         opts.add_argument(flag)
     return webdriver.Chrome(service=Service(driver), options=opts)

@@ -220,6 +220,10 @@ pub struct ClipResult {
     pub errors: ErrorSums,
     /// The loop's mean errors, one per loop.
     pub loop_means: Vec<StepErrors>,
+    /// What the reference asked for before the first fall ([`crate::feasibility`]), when
+    /// a loop fell and the clip could be checked.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_at_fall: Option<String>,
 }
 
 /// A seeded ±`amp` perturbation (xorshift: no dependency, the same on every machine).
@@ -517,6 +521,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
                             clip_secs: player.pass_secs(),
                             loops: args.loops,
                             falls_at_secs: falls,
+                            reference_at_fall: None,
                             errors,
                             loop_means,
                         });
@@ -552,8 +557,50 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
 }
 
 /// The markdown tables (printed, and into `--write`) and the plot, from the report alone.
+/// Fills in [`ClipResult::reference_at_fall`] for every result with a fall that lacks it: the
+/// clip is loaded again (through the cache) and its reference checked before the first fall.
+/// A clip that cannot be loaded keeps none (the table says so).
+fn attribute_falls(args: &EvalArgs, report: &mut EvalReport) -> Result<()> {
+    let todo: Vec<usize> = (0..report.results.len())
+        .filter(|i| !report.results[*i].falls_at_secs.is_empty() && report.results[*i].reference_at_fall.is_none())
+        .collect();
+    if todo.is_empty() {
+        return Ok(());
+    }
+    let cfg = load_twin_config(args.twin_config.as_deref())?;
+    let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
+    let bodies = crate::feasibility::Bodies::of(&model)?;
+    let rmodel = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
+    let cache = args.cache_dir.clone().unwrap_or_else(crate::motion_cli::default_cache_dir);
+    let mut checked: std::collections::HashMap<String, Option<(f64, Vec<crate::feasibility::FrameCheck>)>> = Default::default();
+    for i in todo {
+        let file = report.results[i].file.clone();
+        let entry = checked.entry(file.clone()).or_insert_with(|| {
+            match crate::motion_cli::load_track(Path::new(&file), &rmodel, &cache) {
+                Ok(t) => Some((t.fps, crate::feasibility::check_track(&model, &bodies, &t))),
+                Err(e) => {
+                    eprintln!("[eval] cannot check the reference of {file}: {e:#}");
+                    None
+                }
+            }
+        });
+        if let Some((fps, checks)) = entry {
+            let first = report.results[i].falls_at_secs.iter().copied().fold(f64::INFINITY, f64::min);
+            report.results[i].reference_at_fall = Some(crate::feasibility::verdict(checks, *fps, first).describe());
+        }
+    }
+    Ok(())
+}
+
 fn write_outputs(args: &EvalArgs, report: &EvalReport, json: Option<&Path>) -> Result<()> {
     let python = args.python.clone().unwrap_or_else(|| assets::repo_file(".venv/bin/python"));
+    let mut report = report.clone();
+    attribute_falls(args, &mut report)?;
+    // The JSON keeps the attributions (with --report-from: written only where --json asks).
+    if let Some(p) = &args.json {
+        std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", p.display()))?;
+    }
+    let report = &report;
     let md = report.markdown();
     print!("{md}");
     if let Some(p) = &args.write {
@@ -813,20 +860,35 @@ impl EvalReport {
         }
         let fell: Vec<&ClipResult> = self.results.iter().filter(|r| !r.falls_at_secs.is_empty()).collect();
         if !fell.is_empty() {
-            md.push_str("### Clips with falls\n\n| clip | category | simulator | clip (s) | loops fell | first fall at (s) |\n|---|---|---|---:|---:|---:|\n");
-            for r in fell {
+            md.push_str(
+                "### Clips with falls\n\nThe last column judges the reference alone over the second before the first fall (`exbody::feasibility`: \
+                 the zero-moment point of the reference's motion on the G1's masses against its feet on the ground; no policy, no simulator).\n\n\
+                 | clip | category | simulator | clip (s) | loops fell | first fall at (s) | the reference before it |\n|---|---|---|---:|---:|---:|---|\n",
+            );
+            let mut verdicts: std::collections::BTreeMap<String, usize> = Default::default();
+            for r in &fell {
+                let why = r.reference_at_fall.clone().unwrap_or_else(|| "not checked".into());
+                if r.sim == "twin" {
+                    let kind = why.split([':', '(']).next().unwrap_or("").trim().to_owned();
+                    *verdicts.entry(kind).or_default() += 1;
+                }
                 md.push_str(&format!(
-                    "| {} | {} | {} | {:.1} | {} / {} | {:.2} |\n",
+                    "| {} | {} | {} | {:.1} | {} / {} | {:.2} | {} |\n",
                     r.clip,
                     r.category,
                     r.sim,
                     r.clip_secs,
                     r.falls_at_secs.len(),
                     r.loops,
-                    r.falls_at_secs.iter().copied().fold(f64::INFINITY, f64::min)
+                    r.falls_at_secs.iter().copied().fold(f64::INFINITY, f64::min),
+                    why
                 ));
             }
             md.push('\n');
+            if !verdicts.is_empty() {
+                let parts: Vec<String> = verdicts.iter().map(|(k, n)| format!("{n} {k}")).collect();
+                md.push_str(&format!("Twin clips with falls, by what their reference asked for: {}.\n\n", parts.join(", ")));
+            }
         }
         if !self.skipped.is_empty() {
             md.push_str(&format!("### Not evaluated ({} files)\n\n| file | why |\n|---|---|\n", self.skipped.len()));
@@ -966,6 +1028,7 @@ mod tests {
             clip_secs: 3.0,
             loops: 10,
             falls_at_secs: falls,
+            reference_at_fall: None,
             errors: ErrorSums::default(),
             loop_means: vec![],
         };

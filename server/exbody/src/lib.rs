@@ -6,6 +6,7 @@ pub mod bench;
 pub mod bus;
 pub mod cli;
 pub mod eval;
+pub mod feasibility;
 pub mod fidelity;
 pub mod motion_cli;
 pub mod recording;

@@ -144,6 +144,40 @@ fn shape_bounds(geometry: &Geometry, origin: &Isometry3<f64>) -> Option<(Vector3
 }
 
 impl G1Model {
+    /// Per body: mass (kg) and centre of mass in the body frame (the URDF's inertials, welded
+    /// links merged).
+    pub fn body_masses(&self) -> Vec<(f64, Vector3<f64>)> {
+        self.robot
+            .links
+            .iter()
+            .map(|l| {
+                let o = &l.inertial.origin.xyz.0;
+                (l.inertial.mass.value, Vector3::new(o[0], o[1], o[2]))
+            })
+            .collect()
+    }
+
+    /// The body of `foot` and the four bottom corners of its sole box in that body's frame
+    /// (`foot_collider = "box"`); `None` for another foot model.
+    pub fn sole_corners(&self, foot: &str) -> Option<(usize, [Vector3<f64>; 4])> {
+        let b = self.robot.links.iter().position(|l| l.name == foot)?;
+        let (o, size) = self.robot.links[b].collision.iter().find_map(|c| match &c.geometry {
+            Geometry::Box { size } if size.0.iter().all(|s| *s >= 0.005) => Some((c.origin.xyz.0, size.0)),
+            _ => None,
+        })?;
+        let c = Vector3::new(o[0], o[1], o[2] - 0.5 * size[2]);
+        let (hx, hy) = (0.5 * size[0], 0.5 * size[1]);
+        Some((
+            b,
+            [
+                c + Vector3::new(hx, hy, 0.0),
+                c + Vector3::new(-hx, hy, 0.0),
+                c + Vector3::new(-hx, -hy, 0.0),
+                c + Vector3::new(hx, -hy, 0.0),
+            ],
+        ))
+    }
+
     /// Prepares a parsed URDF for the twin according to the config's model choices.
     pub fn prepare(mut robot: Robot, config: &TwinConfig) -> Result<Self, TwinError> {
         // 1. Weld the locked joints.
