@@ -1,0 +1,73 @@
+"""The crate graph stays as ARCHITECTURE.md draws it: the core crates do no I/O, so none of
+them may depend (directly or through another crate) on zenoh, rerun or the ONNX runtime except
+where the table below allows; only the `exbody` binary crate holds the I/O stacks.
+
+Read from `cargo metadata` (normal dependencies, this platform), not from the manifests' text,
+so a dependency that comes in through another crate counts too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+# Packages each workspace crate must not reach. The physics engine (rapier3d) is still reached
+# by exbody-motion and exbody-policy through exbody-twin (its `Controller`, `Sensors` and G1
+# model): the control-crate split of the architecture issue removes that, and then rapier3d
+# joins their forbidden sets.
+IO_STACKS = {"zenoh", "rerun", "re_sdk", "tonic", "tokio"}
+FORBIDDEN = {
+    "exbody-schema": IO_STACKS | {"rapier3d", "tract-onnx", "nalgebra"},
+    "exbody-twin": IO_STACKS | {"tract-onnx"},
+    "exbody-motion": IO_STACKS | {"tract-onnx"},
+    "exbody-policy": IO_STACKS,
+}
+
+
+def metadata() -> dict:
+    target = f"{platform.machine()}-unknown-linux-gnu"
+    out = subprocess.run(
+        ["cargo", "metadata", "--format-version", "1", "--filter-platform", target],
+        cwd=REPO, capture_output=True, text=True, timeout=600, env={**os.environ},
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout)
+
+
+def closure(meta: dict) -> dict[str, set[str]]:
+    """For each workspace crate, the names of every package it reaches by normal dependencies."""
+    pkgs = {p["id"]: p["name"] for p in meta["packages"]}
+    nodes = {n["id"]: n for n in meta["resolve"]["nodes"]}
+
+    def normal(node_id: str) -> list[str]:
+        return [d["pkg"] for d in nodes[node_id]["deps"] if any(k["kind"] is None for k in d["dep_kinds"])]
+
+    out = {}
+    for member in meta["workspace_members"]:
+        seen: set[str] = set()
+        stack = normal(member)
+        while stack:
+            n = stack.pop()
+            if n in seen:
+                continue
+            seen.add(n)
+            stack.extend(normal(n))
+        out[pkgs[member]] = {pkgs[n] for n in seen}
+    return out
+
+
+def test_core_crates_reach_no_io_stack():
+    reach = closure(metadata())
+    assert set(FORBIDDEN) | {"exbody"} == set(reach), sorted(reach)
+    for crate, banned in FORBIDDEN.items():
+        bad = sorted(reach[crate] & banned)
+        assert not bad, f"{crate} depends on {bad} (ARCHITECTURE.md: the core crates do no I/O)"
+    # And the binary crate is where the stacks are.
+    assert {"zenoh", "rerun", "tract-onnx", "rapier3d"} <= reach["exbody"]
+    # The known exception, stated so that its removal is noticed.
+    assert "rapier3d" in reach["exbody-motion"], "exbody-motion no longer reaches rapier3d: add it to FORBIDDEN"
