@@ -111,7 +111,9 @@ pub fn spawn_human_retargeter(
                 },
             };
             match pose.push(&h) {
-                Ok(frame) => inputs.put_frame(frame),
+                Ok(frame) => {
+                    inputs.put_frame(frame);
+                }
                 Err(e) => inputs.reject(&key, &exbody_schema::SchemaError::Invalid { field: "joints_m", reason: format!("retargeting failed: {e}") }),
             }
         }

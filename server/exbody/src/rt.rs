@@ -27,6 +27,10 @@ pub const FALLBACK_CONTROLLER: &str = exbody_twin::ReferencePd::NAME;
 /// stalled: no newer time stamp) for longer, the source is stale (the loop stands, when it
 /// shapes references) and the command is zero.
 pub const STALE_AFTER_SECS: f64 = 0.25;
+/// How far a frame's time stamp may run ahead of its source's clock as the server sees it (s).
+pub const FUTURE_TOLERANCE_SECS: f64 = 1.0;
+/// A time stamp this far behind its source's last (s) is a clock that started again.
+pub const CLOCK_RESET_SECS: f64 = 1.0;
 /// Most bus sources the server keeps (further new names are refused).
 pub const MAX_SOURCES: usize = 64;
 /// Longest source name accepted.
@@ -102,7 +106,9 @@ impl Inputs {
     /// A motion payload from the bus.
     pub fn offer_motion(&self, key: &str, payload: &[u8]) {
         match decode::<MotionFrame>(payload).and_then(|f| self.check_source(key, &f.source).map(|()| f)) {
-            Ok(frame) => self.put_frame(frame),
+            Ok(frame) => {
+                self.put_frame(frame);
+            }
             Err(e) => self.reject(key, &e),
         }
     }
@@ -128,15 +134,34 @@ impl Inputs {
     }
 
     /// Keeps the frame when it is newer than the source's last (a repeat or an older,
-    /// reordered frame is dropped: a source that repeats itself is stalled, not alive).
-    pub fn put_frame(&self, frame: MotionFrame) {
+    /// reordered frame is dropped: a source that repeats itself is stalled, not alive). Two
+    /// clock faults are handled: a stamp further ahead of the last than the time since it (plus
+    /// [`FUTURE_TOLERANCE_SECS`]) is refused and counted (one frame from the future would
+    /// otherwise make every later frame look old: the source frozen for good); a stamp more
+    /// than [`CLOCK_RESET_SECS`] behind the last, after the source was quiet for
+    /// [`STALE_AFTER_SECS`], is a restarted publisher whose clock began again, and is taken.
+    /// Returns whether the frame was kept.
+    pub fn put_frame(&self, frame: MotionFrame) -> bool {
+        let now = Instant::now();
         let mut frames = self.frames.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((last, _)) = frames.get(&frame.source)
-            && frame.stamp_secs <= last.stamp_secs
-        {
-            return;
+        if let Some((last, at)) = frames.get(&frame.source) {
+            let quiet = now.duration_since(*at).as_secs_f64();
+            let ahead = frame.stamp_secs - last.stamp_secs;
+            if ahead > quiet + FUTURE_TOLERANCE_SECS {
+                drop(frames);
+                let reason = format!("{ahead:.3} s ahead of the source's last frame, {quiet:.3} s ago (a time stamp from the future)");
+                self.reject(&frame.source, &SchemaError::Invalid { field: "stamp_secs", reason });
+                return false;
+            }
+            if ahead <= 0.0 {
+                if !(ahead < -CLOCK_RESET_SECS && quiet >= STALE_AFTER_SECS) {
+                    return false;
+                }
+                tracing::warn!(source = frame.source, "the source's clock went back {:.2} s after {quiet:.2} s of quiet: a restart", -ahead);
+            }
         }
-        frames.insert(frame.source.clone(), (Arc::new(frame), Instant::now()));
+        frames.insert(frame.source.clone(), (Arc::new(frame), now));
+        true
     }
 
     pub fn offer_velocity(&self, key: &str, payload: &[u8]) {
@@ -165,6 +190,11 @@ impl Inputs {
     /// Names of every source heard from so far.
     pub fn source_names(&self) -> Vec<String> {
         self.frames.lock().unwrap_or_else(|p| p.into_inner()).keys().cloned().collect()
+    }
+
+    /// The time stamp of a source's latest kept frame.
+    pub fn latest_stamp(&self, source: &str) -> Option<f64> {
+        self.latest(source).map(|(f, _)| f.stamp_secs)
     }
 
     fn latest(&self, source: &str) -> Option<(Arc<MotionFrame>, Instant)> {

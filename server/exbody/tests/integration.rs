@@ -1020,6 +1020,37 @@ fn a_velocity_command_expires_and_a_repeating_source_is_stale() {
     assert!(!live.reference(4, 0.08, "cam").1);
 }
 
+/// Clock faults of a source: a frame from the future is refused and counted (and does not
+/// freeze the source: the next ordinary frame is taken); duplicates and reordered frames are
+/// dropped silently; a publisher restarted with its clock from zero is taken after a quiet
+/// spell, but not while the old clock's frames still arrive.
+#[test]
+fn a_frame_from_the_future_is_refused_and_a_restarted_clock_is_taken() {
+    let inputs = Inputs::default();
+    let frame = |t: f64| {
+        let mut f = samples::motion_frame();
+        f.source = "cam".into();
+        f.stamp_secs = t;
+        f
+    };
+    let latest = |inputs: &Inputs| inputs.latest_stamp("cam");
+    assert!(inputs.put_frame(frame(100.0)));
+    assert!(!inputs.put_frame(frame(1.0e6)), "a stamp 11 days ahead");
+    assert_eq!(inputs.rejected(), 1);
+    assert!(inputs.put_frame(frame(100.02)), "the next ordinary frame");
+    assert!(!inputs.put_frame(frame(100.02)) && !inputs.put_frame(frame(100.01)), "a duplicate and a reordered frame");
+    assert!(!inputs.put_frame(frame(0.0)), "the clock goes back while the source is live");
+    assert_eq!(latest(&inputs), Some(100.02));
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(inputs.put_frame(frame(0.0)), "a restart after 0.3 s of quiet");
+    assert!(inputs.put_frame(frame(0.02)));
+    assert_eq!(latest(&inputs), Some(0.02));
+    // A pause of the source's own clock is fine: 2 s of quiet, 2 s ahead.
+    std::thread::sleep(Duration::from_millis(2000));
+    assert!(inputs.put_frame(frame(2.05)));
+    assert_eq!(inputs.rejected(), 1, "only the future frame was refused");
+}
+
 #[test]
 fn a_balance_controller_takes_over_before_a_fall_and_hands_back() {
     // The random-weight ExBody2 student cannot stand: it tips the twin over within seconds.
