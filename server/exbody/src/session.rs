@@ -370,6 +370,9 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     for rec in viewer.streams() {
         viewer::log_static_scene(rec, &model, &mesh_dir)?;
     }
+    // On disk now, not at the file stream's first 4 s flush: a session killed early still
+    // leaves an .rrd that shows the robot.
+    viewer.flush()?;
 
     let meta = SessionMeta {
         session_id: id.clone(),
