@@ -50,7 +50,10 @@ def control(session: zenoh.Session, srv: Server, sender: str, seq: int, cmd) -> 
 @pytest.fixture(scope="module")
 def secure(tmp_path_factory):
     if not shutil.which("openssl"):
-        pytest.fail("the openssl command is needed for the TLS tests (apt-get install openssl)")
+        msg = "the openssl command is needed for the TLS tests (apt-get install openssl)"
+        if __import__("os").environ.get("EXBODY_REQUIRE_SHARED") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
     tmp = tmp_path_factory.mktemp("secure")
     port = free_port()
     # The Server helper's prefix, known before it starts (the ACL rules name it).
