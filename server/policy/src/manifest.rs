@@ -396,6 +396,9 @@ pub struct Manifest {
     pub control_rate_hz: f64,
     pub wrists: Option<WristHandling>,
     pub history_order: HistoryOrder,
+    /// Each history is emitted newest step first (legged_gym-style buffers that insert at the
+    /// front); default oldest first (Isaac Lab's `CircularBuffer`).
+    pub history_newest_first: bool,
     pub history_init: HistoryInit,
     pub model: ModelSpec,
     pub joints: Vec<JointSpec>,
@@ -425,6 +428,8 @@ struct ManifestToml {
     #[serde(default)]
     wrists: Option<WristHandling>,
     history_order: String,
+    #[serde(default)]
+    history_newest_first: bool,
     #[serde(default)]
     history_init: HistoryInit,
     model: ModelToml,
@@ -643,6 +648,7 @@ impl Manifest {
             control_rate_hz: raw.control_rate_hz,
             wrists: raw.wrists,
             history_order,
+            history_newest_first: raw.history_newest_first,
             history_init: raw.history_init,
             model,
             joints: raw.joints,

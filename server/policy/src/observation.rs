@@ -209,7 +209,7 @@ impl ObservationBuilder {
                 raw: Vec::with_capacity(t.size.max(2 * n)),
             })
             .collect();
-        let plan = emission_plan(&manifest.obs, manifest.history_order);
+        let plan = emission_plan(&manifest.obs, manifest.history_order, manifest.history_newest_first);
         let anchor = manifest.anchor.as_ref().map(|a: &AnchorSpec| Anchor {
             joints: a
                 .joints
@@ -604,8 +604,19 @@ fn wrap_pi(x: f64) -> f64 {
     (x + PI).rem_euclid(TAU) - PI
 }
 
-/// The order in which (term, history frame) pairs are written.
-fn emission_plan(obs: &[ObsTerm], order: HistoryOrder) -> Vec<(usize, usize)> {
+/// The order in which (term, history frame) pairs are written; frames are indexed oldest
+/// first, and `newest_first` reverses each history's steps.
+fn emission_plan(obs: &[ObsTerm], order: HistoryOrder, newest_first: bool) -> Vec<(usize, usize)> {
+    let mut plan = emission_plan_oldest_first(obs, order);
+    if newest_first {
+        for (t, k) in &mut plan {
+            *k = obs[*t].history - 1 - *k;
+        }
+    }
+    plan
+}
+
+fn emission_plan_oldest_first(obs: &[ObsTerm], order: HistoryOrder) -> Vec<(usize, usize)> {
     let mut plan = Vec::new();
     match order {
         HistoryOrder::TermMajor => {

@@ -508,6 +508,48 @@ fn history_zeros_init_and_reset() {
     assert_close(&run(&mut b, &s2), &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.2, -0.2, 0.3], "after reset");
 }
 
+/// `history_newest_first`: the same histories, each emitted newest step first, in both layouts
+/// (expected vectors written out by hand; sensors(k) has base_ang_vel (0.1 k, -0.2, 0.3)).
+#[test]
+fn history_newest_first_in_both_orders() {
+    let a = vec![0.0f32; 23];
+    let run = |b: &mut ObservationBuilder, s: &Sensors| {
+        b.build(&ObservationInput { sensors: s, reference: ReferenceInput::None, velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None })
+            .to_vec()
+    };
+    // Term-major, one term, 3 steps, zeros first.
+    let text = tiny_manifest("x.onnx", 9, "[[obs]]\nterm = \"base_ang_vel\"\nhistory = 3\n", "history_init = \"zeros\"\nhistory_newest_first = true");
+    let m = Manifest::from_toml(&text).expect("manifest");
+    assert!(m.history_newest_first);
+    let mut b = ObservationBuilder::new(&m);
+    assert_close(&run(&mut b, &sensors(1.0)), &[0.1, -0.2, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "newest, then zeros");
+    assert_close(&run(&mut b, &sensors(2.0)), &[0.2, -0.2, 0.3, 0.1, -0.2, 0.3, 0.0, 0.0, 0.0], "shifted back");
+    assert_close(&run(&mut b, &sensors(3.0)), &[0.3, -0.2, 0.3, 0.2, -0.2, 0.3, 0.1, -0.2, 0.3], "full");
+    // Step-major, two terms, 2 steps: [newest (w, g), older (w, g)]; past steps only.
+    let text = tiny_manifest(
+        "x.onnx",
+        12,
+        "[[obs]]\nterm = \"base_ang_vel\"\nhistory = 2\ninclude_current = false\n[[obs]]\nterm = \"projected_gravity\"\nhistory = 2\ninclude_current = false\n",
+        "history_init = \"zeros\"\nhistory_newest_first = true",
+    )
+    .replace("history_order = \"term_major\"", "history_order = \"step_major\"");
+    let m = Manifest::from_toml(&text).expect("step-major manifest");
+    let mut b = ObservationBuilder::new(&m);
+    let g = sensors(1.0).projected_gravity;
+    let gf = [g[0], g[1], g[2]];
+    let _ = run(&mut b, &sensors(1.0));
+    let _ = run(&mut b, &sensors(2.0));
+    let obs = run(&mut b, &sensors(3.0));
+    let mut want = vec![0.2, -0.2, 0.3];
+    want.extend(gf);
+    want.extend([0.1, -0.2, 0.3]);
+    want.extend(gf);
+    assert_close(&obs, &want, "step-major, the previous step first");
+    // Without the key: oldest first, as before.
+    let m = Manifest::from_toml(&tiny_manifest("x.onnx", 9, "[[obs]]\nterm = \"base_ang_vel\"\nhistory = 3\n", "history_init = \"zeros\"")).expect("manifest");
+    assert!(!m.history_newest_first);
+}
+
 #[test]
 fn holosoma_locomotion_sorted_terms_and_gait_phase() {
     let m = manifest("policies/holosoma_g1_29dof_loco_fastsac.toml");
