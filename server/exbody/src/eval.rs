@@ -426,6 +426,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     // A 29-DoF policy that drives its wrists runs on a twin that simulates them.
     let wrists = (manifest.joints.len() == 29).then_some(WristMode::Pd);
     let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, wrists)?;
+    crate::session::check_rate(&manifest, &cfg)?;
     let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
     let rmodel = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
     let cache = args.cache_dir.clone().unwrap_or_else(crate::motion_cli::default_cache_dir);

@@ -607,6 +607,7 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
         assets::load_policy(&args.policy)?
     };
     let manifest = policy.manifest().clone();
+    crate::session::check_rate(&manifest, &cfg)?;
     let name = manifest.name.clone();
     let initial = policy.fallback_targets();
     let scenarios: Vec<&Scenario> = if args.scenarios.is_empty() {

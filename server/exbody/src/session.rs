@@ -209,12 +209,26 @@ pub fn controllers(
     let mut manifests = vec![None];
     for path in policy_manifests {
         let mut policy = assets::load_policy(path)?;
+        check_rate(policy.manifest(), config).with_context(|| format!("policy {}", path.display()))?;
         wire_keypoints(&mut policy, model)?;
         tracing::info!(policy = policy.name(), manifest = %path.display(), "policy loaded");
         out.push(Box::new(policy));
         manifests.push(Some(path.display().to_string()));
     }
     Ok((out, manifests))
+}
+
+/// Refuses a policy trained at another control rate than the twin's loop runs at: run at the
+/// wrong rate its phase clocks, velocities and actions are wrong without a word.
+pub fn check_rate(manifest: &exbody_policy::Manifest, config: &TwinConfig) -> Result<()> {
+    let (policy, twin) = (manifest.control_rate_hz, config.control_hz());
+    anyhow::ensure!(
+        (policy - twin).abs() <= 1e-6 * twin,
+        "`{}` was trained at {policy} Hz and the twin's loop runs at {twin} Hz (sim.dt_secs x sim.decimation \
+         in the twin config): refused rather than run at the wrong rate (make a twin config with that rate)",
+        manifest.name
+    );
+    Ok(())
 }
 
 /// Gives a policy that observes the robot's key bodies (`keybody_diff`) forward kinematics

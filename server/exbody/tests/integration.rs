@@ -1051,6 +1051,19 @@ fn a_frame_from_the_future_is_refused_and_a_restarted_clock_is_taken() {
     assert_eq!(inputs.rejected(), 1, "only the future frame was refused");
 }
 
+/// A policy trained at another control rate is refused by name, with both rates, instead of
+/// running silently at the twin's 50 Hz.
+#[test]
+fn a_policy_trained_at_another_rate_is_refused() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let text = std::fs::read_to_string(repo_root().join("policies/exbody2_student.toml")).expect("manifest");
+    let mut m = exbody_policy::Manifest::from_toml(&text).expect("parses");
+    exbody::session::check_rate(&m, &cfg).expect("50 Hz is the twin's rate");
+    m.control_rate_hz = 100.0;
+    let e = exbody::session::check_rate(&m, &cfg).expect_err("100 Hz refused").to_string();
+    assert!(e.contains("100 Hz") && e.contains("50 Hz") && e.contains(&m.name), "{e}");
+}
+
 #[test]
 fn a_balance_controller_takes_over_before_a_fall_and_hands_back() {
     // The random-weight ExBody2 student cannot stand: it tips the twin over within seconds.
