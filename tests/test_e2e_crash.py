@@ -48,7 +48,7 @@ def test_a_killed_server_leaves_a_readable_recording_that_replays(tmp_path, k):
     assert recorded >= lived - 1.5, f"only {recorded:.2f} s of {lived:.2f} s recorded\n{info.stdout}"
     rep = run("replay", str(recs[0]), "--fast")
     assert rep.returncode == 0, rep.stdout + rep.stderr
-    assert "replayed" in rep.stdout, rep.stdout
+    assert "bit-identical" in rep.stdout, rep.stdout
     rrds = list(srv.rec_dir.glob("*.rrd"))
     assert len(rrds) == 1, rrds
     stats = subprocess.run([str(RERUN), "rrd", "stats", str(rrds[0])], capture_output=True, text=True, timeout=300)

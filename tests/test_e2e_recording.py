@@ -1,8 +1,7 @@
 """Recording and replay end to end, with the real server binary and real processes:
 
 - a 30 s session with a live Python source and control events replays bit for bit;
-- a server killed with SIGKILL mid-session leaves a recording readable up to the last second,
-  and that recording replays;
+- (a server killed with SIGKILL: tests/test_e2e_crash.py);
 - recordings management (list, inspect, trim, export to .rrd verified by the rerun CLI).
 """
 
@@ -110,24 +109,7 @@ def test_thirty_second_session_with_live_source_and_controls_replays_bit_for_bit
     assert "| replayed |" in cf.stdout
 
 
-def test_kill_9_leaves_a_readable_recording_that_replays(tmp_path):
-    server = start_server(tmp_path)
-    wait_ticks(server, 250)
-    killed_at = time.time()
-    server.proc.send_signal(signal.SIGKILL)
-    server.proc.wait(timeout=10)
-    recs = list(server.rec_dir.glob("*.exrec"))
-    assert len(recs) == 1
-    info = run("recordings", "inspect", str(recs[0]))
-    assert info.returncode == 0, info.stdout + info.stderr
-    assert "ended       : abruptly" in info.stdout, info.stdout
-    ticks = int(next(l for l in info.stdout.splitlines() if l.startswith("duration")).split(",")[1].split()[0])
-    # At most the last second (one block of 50 ticks) is lost.
-    assert ticks >= 250 - 50, info.stdout
-    out = run("replay", "--fast", str(recs[0]))
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert "bit-identical" in out.stdout, out.stdout
-    assert time.time() - killed_at < 120
+# SIGKILL: tests/test_e2e_crash.py (at seeded moments, the .exrec and the .rrd).
 
 
 def test_list_trim_and_export(tmp_path):
