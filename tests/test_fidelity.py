@@ -107,3 +107,19 @@ def test_isaaclab_velocity_policy_walks_in_both_simulators(tmp_path):
     stdout, written = run_fidelity("policies/unitree_rl_lab_g1_29dof_velocity.toml", tmp_path)
     check_walks(stdout, written, "unitree_rl_lab_g1_29dof_velocity")
     assert "pass" in stdout.split("Twin vs MuJoCo")[1], stdout
+
+
+def test_the_fidelity_summary_is_made_from_its_sections(tmp_path):
+    """FIDELITY.md's summary is what policies/tools/fidelity_summary.py makes of its sections,
+    and a section whose verdict changes makes the check fail."""
+    tool = REPO / "policies" / "tools" / "fidelity_summary.py"
+    doc = REPO / "policies" / "FIDELITY.md"
+    ok = subprocess.run([sys.executable, str(tool), str(doc), "--check"], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    text = doc.read_text()
+    i = text.index("<!-- fidelity:holosoma_g1_29dof_wbt_ppo -->")
+    changed = text[:i] + text[i:].replace("**pass**", "**fail**", 1)
+    copy = tmp_path / "FIDELITY.md"
+    copy.write_text(changed)
+    bad = subprocess.run([sys.executable, str(tool), str(copy), "--check"], capture_output=True, text=True)
+    assert bad.returncode == 1, bad.stdout + bad.stderr

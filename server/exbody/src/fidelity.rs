@@ -509,25 +509,46 @@ fn fmt_run(scenario: &str, sim: &str, m: &RunMetrics) -> String {
     )
 }
 
-/// The verdict of one scenario against the bar: the twin survives wherever MuJoCo
-/// does, and its velocity error is within 1.5× of MuJoCo's.
-/// Tracking policies (their own reference) are judged on the reference joint error instead.
+/// Errors both below this (m/s, or rad for tracking) are compared absolutely: a ratio of two
+/// near-zero errors means nothing, so they must agree within this much instead.
+pub const NEAR_ZERO_ERR: f64 = 0.02;
+/// The twin's error may be at most this many times MuJoCo's, and at least its inverse.
+pub const MAX_ERR_RATIO: f64 = 1.5;
+
+/// The bar, as the table states it.
+pub const BAR: &str = "two-sided: both survive, and the twin's error is within [1/1.5, 1.5]× MuJoCo's (within 0.02 of it where both are below 0.02)";
+
+/// The verdict of one scenario, two-sided: the simulators agree on survival (a fall in both is
+/// a failure too: nothing is shown about the twin by a policy that falls everywhere), and the
+/// twin's error is within [1/1.5, 1.5]× MuJoCo's; where both errors are below
+/// [`NEAR_ZERO_ERR`] they must differ by at most that much. Tracking policies (their own
+/// reference) are judged on the reference joint error, the others on the velocity error.
 pub fn verdict(rapier: &RunMetrics, mujoco: &RunMetrics) -> (bool, String) {
     let (a, b, what) = match (rapier.ref_joint_err, mujoco.ref_joint_err) {
         (Some(a), Some(b)) => (a, b, "ref joint err"),
         _ => (rapier.vel_err(), mujoco.vel_err(), "vel err"),
     };
-    // Below 1 cm/s (or 0.01 rad) both simulators track perfectly; a ratio means nothing there.
-    let ratio = if b < 0.01 && a < 0.01 { 1.0 } else { a / b.max(1e-9) };
-    let survive_ok = mujoco.fell || !rapier.fell;
-    let err_ok = ratio <= 1.5;
-    let ok = survive_ok && err_ok;
-    let why = match (survive_ok, err_ok) {
-        (true, true) => format!("pass: {what} twin {a:.3} / MuJoCo {b:.3} = {ratio:.2}"),
-        (false, _) => format!("FAIL: falls in the twin at {:.1} s, survives in MuJoCo", rapier.survived_secs),
-        (true, false) => format!("FAIL: {what} twin {a:.3} / MuJoCo {b:.3} = {ratio:.2} > 1.5"),
-    };
-    (ok, why)
+    match (rapier.fell, mujoco.fell) {
+        (true, true) => {
+            return (
+                false,
+                format!("FAIL: falls in both (twin {:.1} s, MuJoCo {:.1} s): the run shows nothing about the twin", rapier.survived_secs, mujoco.survived_secs),
+            );
+        }
+        (true, false) => return (false, format!("FAIL: falls in the twin at {:.1} s, survives in MuJoCo", rapier.survived_secs)),
+        (false, true) => return (false, format!("FAIL: survives in the twin, falls in MuJoCo at {:.1} s", mujoco.survived_secs)),
+        (false, false) => {}
+    }
+    if a < NEAR_ZERO_ERR && b < NEAR_ZERO_ERR {
+        let ok = (a - b).abs() <= NEAR_ZERO_ERR;
+        let word = if ok { "pass" } else { "FAIL" };
+        return (ok, format!("{word}: {what} twin {a:.3}, MuJoCo {b:.3}: both below {NEAR_ZERO_ERR}, compared absolutely"));
+    }
+    let ratio = a / b.max(1e-9);
+    let ok = (1.0 / MAX_ERR_RATIO..=MAX_ERR_RATIO).contains(&ratio);
+    let word = if ok { "pass" } else { "FAIL" };
+    let side = if ratio > MAX_ERR_RATIO { " > 1.5" } else if ratio < 1.0 / MAX_ERR_RATIO { " < 1/1.5" } else { "" };
+    (ok, format!("{word}: {what} twin {a:.3} / MuJoCo {b:.3} = {ratio:.2}{side}"))
 }
 
 fn table(name: &str, args: &FidelityArgs, rows: &[Row], mujoco: Option<&str>, cfg_label: &str) -> String {
@@ -568,7 +589,7 @@ fn table(name: &str, args: &FidelityArgs, rows: &[Row], mujoco: Option<&str>, cf
         }
     }
     if !verdicts.is_empty() {
-        let _ = writeln!(out, "\nTwin vs MuJoCo (survives wherever MuJoCo does, error ≤ 1.5× MuJoCo's): {}", if all_ok { "**pass**" } else { "**fail**" });
+        let _ = writeln!(out, "\nTwin vs MuJoCo ({BAR}): {}", if all_ok { "**pass**" } else { "**fail**" });
         for v in verdicts {
             let _ = writeln!(out, "- {v}");
         }

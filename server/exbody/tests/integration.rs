@@ -313,9 +313,14 @@ fn fidelity_command_clip_section_and_verdict() {
     };
     assert!(fidelity::verdict(&run(false, 0.12, None), &run(false, 0.10, None)).0);
     assert!(!fidelity::verdict(&run(false, 0.16, None), &run(false, 0.10, None)).0, "1.6x is beyond 1.5x");
+    assert!(!fidelity::verdict(&run(false, 0.06, None), &run(false, 0.10, None)).0, "0.6x is below 1/1.5: two-sided");
+    assert!(fidelity::verdict(&run(false, 0.07, None), &run(false, 0.10, None)).0, "0.7x is within");
     assert!(!fidelity::verdict(&run(true, 0.05, None), &run(false, 0.10, None)).0, "falls where MuJoCo survives");
-    assert!(fidelity::verdict(&run(true, 0.50, None), &run(true, 0.40, None)).0, "both fall: not the twin's fault");
-    assert!(fidelity::verdict(&run(false, 0.001, None), &run(false, 0.0001, None)).0, "both track perfectly");
+    assert!(!fidelity::verdict(&run(false, 0.05, None), &run(true, 0.10, None)).0, "survives where MuJoCo falls");
+    assert!(!fidelity::verdict(&run(true, 0.50, None), &run(true, 0.40, None)).0, "both fall: shows nothing");
+    assert!(fidelity::verdict(&run(false, 0.001, None), &run(false, 0.0001, None)).0, "both near zero: absolute");
+    assert!(fidelity::verdict(&run(false, 0.000, None), &run(false, 0.011, None)).0, "0.000 vs 0.011: within 0.02");
+    assert!(!fidelity::verdict(&run(false, 0.019, None), &run(false, 0.0, None)).1.contains("= "), "no ratio of near-zero errors");
     // Tracking policies are judged on the reference joint error, not the velocity.
     assert!(fidelity::verdict(&run(false, 0.9, Some(0.08)), &run(false, 0.1, Some(0.07))).0);
     assert!(!fidelity::verdict(&run(false, 0.1, Some(0.2)), &run(false, 0.1, Some(0.1))).0);
