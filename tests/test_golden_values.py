@@ -1,0 +1,48 @@
+"""Golden values in the Rust tests are reproduced by their committed scripts (independent
+implementations), so a golden constant is never just what the code under test once printed.
+
+- the Isaac Lab velocity policy's action on a hand-made observation
+  (`tests/golden/isaaclab_velocity_action.py`: the ONNX read by the `onnx` package, evaluated in
+  numpy) equals the `GOLDEN` array of `server/policy/src/tests.rs` within 1e-6.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests" / "golden"))
+
+import isaaclab_velocity_action as golden  # noqa: E402
+
+
+def rust_constant(name: str, path: Path) -> np.ndarray:
+    text = path.read_text()
+    m = re.search(rf"const {name}: \[f64; (\d+)\] = \[(.*?)\];", text, re.S)
+    assert m, f"no const {name} in {path}"
+    values = [float(v) for v in m.group(2).replace("\n", " ").split(",") if v.strip()]
+    assert len(values) == int(m.group(1))
+    return np.array(values)
+
+
+def test_isaaclab_velocity_golden_action_is_reproduced():
+    if not golden.DEFAULT_ONNX.exists():
+        msg = f"{golden.DEFAULT_ONNX} not found (../shared)"
+        if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    ours = golden.forward(golden.DEFAULT_ONNX, golden.observation())
+    rust = rust_constant("GOLDEN", REPO / "server" / "policy" / "src" / "tests.rs")
+    assert ours.shape == rust.shape == (29,)
+    worst = float(np.abs(ours - rust).max())
+    assert worst < 1e-6, f"numpy {ours} vs the Rust test's golden {rust}: max diff {worst}"
+    # The comparison can fail: a different observation gives a different action.
+    other = golden.observation()
+    other[30] = 0.0
+    assert np.abs(golden.forward(golden.DEFAULT_ONNX, other) - rust).max() > 1e-3
