@@ -32,15 +32,7 @@ from exbody_msgs import DEFAULT_PREFIX, Keys, LookaheadFrame, MotionFrame, encod
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on (repeatable); none by default")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer")
-    p.add_argument("--scouting", action="store_true",
-                   help="enable multicast scouting (disabled by default)")
-    p.add_argument("--zenoh-config", default=None, metavar="FILE",
-                   help="a zenoh JSON5 config as the base (TLS, user/password); flags override its endpoints")
+    add_zenoh_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX)
     p.add_argument("--source", default="builtin_py")
     p.add_argument("--rate-hz", type=float, default=50.0)
@@ -81,6 +73,19 @@ def dump(program: BuiltinProgram, n: int, dt: float) -> None:
                               "joints": f.joint_pos_rad, "root_z": f.root_z,
                               "root_x": f.root_x, "root_vx": f.root_vx}) + "\n")
     out.flush()
+
+
+def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
+    """The zenoh flags every publisher takes (read back by :func:`zenoh_config`)."""
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on (repeatable); none by default")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer")
+    p.add_argument("--scouting", action="store_true",
+                   help="enable multicast scouting (disabled by default)")
+    p.add_argument("--zenoh-config", "--config", dest="zenoh_config", default=None, metavar="FILE",
+                   help="a zenoh JSON5 config as the base (TLS, user/password); flags override its endpoints")
 
 
 def zenoh_config(mode: str, connect: list[str], listen: list[str], scouting: bool, config_file: str | None = None):

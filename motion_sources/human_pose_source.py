@@ -50,7 +50,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from builtin_source import zenoh_config  # noqa: E402
+from builtin_source import add_zenoh_arguments, zenoh_config  # noqa: E402
 from exbody_msgs import (  # noqa: E402
     DEFAULT_PREFIX, HUMAN_POSE_JOINT_NAMES, HUMAN_POSE_JOINTS, HumanPoseFrame, Keys, encode, validate,
 )
@@ -220,15 +220,7 @@ def make_frame(motion: str, source: str, seq: int, t: float, stamp: float, *,
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on (repeatable); none by default")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer")
-    p.add_argument("--scouting", action="store_true",
-                   help="enable multicast scouting (disabled by default)")
-    p.add_argument("--zenoh-config", default=None, metavar="FILE",
-                   help="a zenoh JSON5 config as the base (TLS, user/password); flags override its endpoints")
+    add_zenoh_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX)
     p.add_argument("--source", default="pose")
     p.add_argument("--rate", "--rate-hz", dest="rate", type=float, default=30.0, help="frames per second")

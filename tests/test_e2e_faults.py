@@ -15,8 +15,6 @@ allows arrived", loose on purpose for a loaded 2-core machine.
 
 from __future__ import annotations
 
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -38,12 +36,7 @@ STAND_Q, SPAWN_Z = builtin_motion.load_twin_defaults(REPO / "server" / "config" 
 def server(tmp_path_factory):
     srv = Server(tmp_path_factory.mktemp("faults"), extra_args=["--no-viewer", "--source", SOURCE])
     yield srv
-    if srv.proc.poll() is None:
-        srv.proc.send_signal(signal.SIGINT)
-        try:
-            srv.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            srv.proc.kill()
+    srv.stop()
 
 
 @pytest.fixture(scope="module")

@@ -118,13 +118,7 @@ def start_server(tmp: Path, extra: list[str]) -> Server:
 
 
 def stop_server(srv: Server) -> None:
-    if srv.proc.poll() is None:
-        srv.proc.send_signal(signal.SIGINT)
-        try:
-            srv.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            srv.proc.kill()
-            srv.proc.wait()
+    srv.stop()
 
 
 def run_publisher(server: Server, *args: str) -> subprocess.Popen:

@@ -112,13 +112,7 @@ def server(tmp_path_factory):
     srv = Server(tmp_path_factory.mktemp("rgb"), extra_args=["--no-viewer", "--source", SOURCE,
                                                               "--source-timeout-secs", "1.0"])
     yield srv
-    if srv.proc.poll() is None:
-        srv.proc.send_signal(signal.SIGINT)
-        try:
-            srv.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            srv.proc.kill()
-            srv.proc.wait()
+    srv.stop()
 
 
 class Frames:

@@ -68,12 +68,7 @@ def secure(tmp_path_factory):
     yield srv, out, viewer, states
     states.sub.undeclare()
     viewer.close()
-    if srv.proc.poll() is None:
-        srv.proc.send_signal(2)
-        try:
-            srv.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            srv.proc.kill()
+    srv.stop()
 
 
 def publish_wave(srv: Server, cfg: Path, seconds: float, source: str = SOURCE) -> subprocess.CompletedProcess:

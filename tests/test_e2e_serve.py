@@ -98,6 +98,16 @@ class Server:
     def log(self) -> str:
         return "\n".join(self.lines[-60:])
 
+    def stop(self, timeout: float = 30.0) -> None:
+        """SIGINT (the recorder writes its footer), then SIGKILL if it has not exited."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
 
 def zenoh_session(port: int) -> zenoh.Session:
     conf = zenoh.Config()
@@ -145,12 +155,7 @@ class StateWatch:
 def server(tmp_path_factory):
     srv = Server(tmp_path_factory.mktemp("serve"))
     yield srv
-    if srv.proc.poll() is None:
-        srv.proc.send_signal(signal.SIGINT)
-        try:
-            srv.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            srv.proc.kill()
+    srv.stop()
 
 
 @pytest.fixture(scope="module")

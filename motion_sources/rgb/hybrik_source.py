@@ -112,10 +112,9 @@ def log(msg: str) -> None:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("file", type=Path, help="HybrIK output (.npz, or a .pk/.pkl pickle)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer")
-    p.add_argument("--scouting", action="store_true", help="enable multicast scouting (disabled by default)")
+    from builtin_source import add_zenoh_arguments
+
+    add_zenoh_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX)
     p.add_argument("--source", default="hybrik")
     p.add_argument("--label", default=None)
@@ -142,7 +141,7 @@ def publish(args, joints: np.ndarray, transl: np.ndarray) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     key = Keys(args.prefix).human(args.source)
-    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting))
+    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting, args.zenoh_config))
     pub = session.declare_publisher(key)
     log(f"publishing `{key}`: {len(joints)} frames at {args.fps:g} fps{' (looping)' if args.loop else ''}")
     period = 1.0 / args.fps

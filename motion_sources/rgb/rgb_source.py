@@ -536,14 +536,10 @@ def make_webcam_server(pipeline: Pipeline, port: int, config: dict):
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    from builtin_source import add_zenoh_arguments
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on (repeatable); none by default")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer")
-    p.add_argument("--scouting", action="store_true", help="enable multicast scouting (disabled by default)")
-    p.add_argument("--config", default=None, metavar="FILE", help="a zenoh JSON5 config file as the base")
+    add_zenoh_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX)
     p.add_argument("--source", default="rgb")
     p.add_argument("--label", default=None, help="label sent with every frame")
@@ -608,7 +604,7 @@ def run(args: argparse.Namespace, *, estimator=None) -> int:
 
     estimator = estimator or MediapipeEstimator(args.model_complexity)
     key = Keys(args.prefix).human(args.source)
-    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting, args.config))
+    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting, args.zenoh_config))
     pub = session.declare_publisher(key)
     pipeline = Pipeline(source=args.source, label=args.label, estimator=estimator, publish=pub.put,
                         filter_joints=not args.no_filter)
