@@ -78,7 +78,7 @@ fn loop_ticks(
     };
     let mut rt = RtLoop::new(twin, ctrls, source, Box::new(live), vec![q])?;
     if clip.is_some() {
-        rt.set_options(LoopOptions { shaper: Some(Default::default()), balance_controller: None })?;
+        rt.set_options(LoopOptions { shaper: Some(Default::default()), ..Default::default() })?;
     }
     rt.select_controller(controller)?;
     let summary = rt.run(&mut SimClock::default(), &std::sync::atomic::AtomicBool::new(false), Some(ticks));

@@ -49,6 +49,32 @@ pub struct LoopOptions {
     /// back (`None`: no takeover; a fallen twin is reset after a second).
     #[serde(default)]
     pub balance_controller: Option<String>,
+    /// A `select_policy` cross-fades from the running controller to the new one over this
+    /// long (s): both act, their PD targets and gains are mixed with a smoothstep weight, the
+    /// new one warm from the first tick. 0: the switch is instant (recordings made before).
+    #[serde(default)]
+    pub switch_blend_secs: f64,
+}
+
+/// A controller switch in progress ([`LoopOptions::switch_blend_secs`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SwitchBlend {
+    /// The controller handing over (still acting until the blend ends).
+    from: usize,
+    done: u32,
+    total: u32,
+}
+
+fn smoothstep(x: f64) -> f64 {
+    let x = x.clamp(0.0, 1.0);
+    x * x * (3.0 - 2.0 * x)
+}
+
+fn mix_gains(a: &exbody_twin::Gains, b: &exbody_twin::Gains, w: f64) -> exbody_twin::Gains {
+    exbody_twin::Gains {
+        kp: std::array::from_fn(|i| a.kp[i] + w * (b.kp[i] - a.kp[i])),
+        kd: std::array::from_fn(|i| a.kd[i] + w * (b.kd[i] - a.kd[i])),
+    }
 }
 
 /// Robot tilt beyond the reference's by this much: about to fall.
@@ -587,6 +613,8 @@ struct Bookkeeping {
     estop: bool,
     /// The tracker a balance takeover will hand back to, and since when it is upright.
     balancing: Option<(usize, Option<u64>)>,
+    /// A `select_policy` cross-fade in progress.
+    switch_blend: Option<SwitchBlend>,
 }
 
 fn copy_parts(
@@ -652,6 +680,7 @@ impl RtLoop {
             shaper: None,
             estop: false,
             balancing: None,
+                switch_blend: None,
         };
         let standing_pose = twin.config().default_pose();
         let standing_height_m = twin.config().sim.spawn_height_m;
@@ -787,7 +816,7 @@ impl RtLoop {
             ControlCommand::SelectPolicy { name } => {
                 let idx = if name.is_empty() { Some(0) } else { self.controllers.iter().position(|k| k.name() == name) };
                 match idx {
-                    Some(i) => self.activate_controller(i),
+                    Some(i) => self.switch_controller(i),
                     None => {
                         tracing::warn!(sender = c.sender, "unknown controller `{name}`: request ignored");
                         return false;
@@ -842,7 +871,25 @@ impl RtLoop {
         Ok(())
     }
 
+    /// A requested switch: a cross-fade when [`LoopOptions::switch_blend_secs`] asks for one
+    /// (the new controller is active and warm; the old one keeps acting until the blend ends),
+    /// else at once.
+    fn switch_controller(&mut self, i: usize) {
+        let from = self.book.active_controller;
+        let total = (self.options.switch_blend_secs * self.control_hz).round() as u32;
+        if i == from || total == 0 {
+            self.activate_controller(i);
+            return;
+        }
+        let old_gains = self.controllers[from].gains();
+        self.activate_controller(i);
+        self.twin.set_gains(old_gains);
+        self.book.switch_blend = Some(SwitchBlend { from, done: 0, total });
+        tracing::info!(tick = self.book.tick, from = self.controllers[from].name(), to = self.controllers[i].name(), ticks = total, "controller switch: cross-fading");
+    }
+
     fn activate_controller(&mut self, i: usize) {
+        self.book.switch_blend = None;
         self.book.active_controller = i;
         self.controllers[i].reset();
         self.book.controller_name = self.controllers[i].name().into();
@@ -997,6 +1044,24 @@ impl RtLoop {
         } else {
             None
         };
+        // A cross-fade in progress: the old controller acts too; targets and gains are mixed.
+        if fallback.is_none()
+            && let Some(mut b) = self.book.switch_blend
+        {
+            b.done += 1;
+            let w = smoothstep(f64::from(b.done) / f64::from(b.total));
+            let old = self.controllers[b.from].act(&input);
+            for (t, o) in targets.iter_mut().zip(old) {
+                *t = o + w * (*t - o);
+            }
+            let gains = mix_gains(&self.controllers[b.from].gains(), &self.controllers[self.book.active_controller].gains(), w);
+            self.twin.set_gains(gains);
+            self.book.switch_blend = (b.done < b.total).then_some(b);
+            if b.done >= b.total {
+                tracing::info!(tick = self.book.tick, to = &*self.book.controller_name, "controller switch: done");
+                info_changed = true;
+            }
+        }
         if let Some(i) = fallback {
             tracing::error!(
                 tick = self.book.tick,

@@ -51,6 +51,10 @@ pub struct ServeArgs {
     /// twin stands, the command is zero.
     #[arg(long, default_value_t = crate::rt::STALE_AFTER_SECS)]
     pub source_timeout_secs: f64,
+    /// Seconds over which a `select_policy` cross-fades the PD targets and gains from the
+    /// running controller to the new one (0: instant).
+    #[arg(long, default_value_t = 0.5)]
+    pub switch_blend_secs: f64,
     /// Pass references through as the sources send them (no blends, jump guard or standing).
     #[arg(long)]
     pub no_shaping: bool,
@@ -349,6 +353,11 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     );
     anyhow::ensure!(args.blend_secs >= 0.0 && args.blend_secs <= 10.0, "--blend-secs {} is not in [0, 10]", args.blend_secs);
     anyhow::ensure!(
+        args.switch_blend_secs >= 0.0 && args.switch_blend_secs <= 10.0,
+        "--switch-blend-secs {} is not in [0, 10]",
+        args.switch_blend_secs
+    );
+    anyhow::ensure!(
         args.source_timeout_secs > 0.0 && args.source_timeout_secs <= 60.0,
         "--source-timeout-secs {} is not in (0, 60]",
         args.source_timeout_secs
@@ -359,6 +368,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
             ..Default::default()
         }),
         balance_controller: args.balance.clone(),
+        switch_blend_secs: args.switch_blend_secs,
     };
     // The retargeter's G1 model, parsed once: file sources and human pose frames share it.
     let retarget_model = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;

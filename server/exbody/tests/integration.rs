@@ -830,7 +830,7 @@ fn tracker_loop_with(
         live.add_clip(name, p.clone());
     }
     let mut lp = RtLoop::new(twin, ctrls, source, Box::new(live), sinks).expect("loop");
-    lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: None }).expect("options");
+    lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), ..Default::default() }).expect("options");
     lp.select_controller("twist2_g1_29dof_tracker").expect("tracker");
     lp
 }
@@ -905,6 +905,46 @@ fn the_demo_tracker_walks_the_builtin_program_without_falling() {
     assert!(lifts(0) >= 5 && lifts(1) >= 5, "too few steps: left {} right {}", lifts(0), lifts(1));
 }
 
+/// A `select_policy` from reference_pd to the TWIST2 tracker on the built-in program, hard
+/// (instant) and cross-faded over 0.5 s: the largest one-tick change of a PD target and the
+/// largest |torque| in the second after the switch, both measured on the twin. The blend must
+/// cut the target jump; neither run falls.
+#[test]
+fn a_cross_faded_policy_switch_jumps_less_than_a_hard_one() {
+    let Some(_) = needed(TWIST2_ONNX, "the TWIST2 tracker: ./dev setup links or downloads it") else { return };
+    let run = |blend_secs: f64| -> (f64, f64, u64) {
+        let inputs = Arc::new(Inputs::default());
+        let sink = SinkQueue::new("t", 400);
+        let rx = sink.receiver();
+        let mut lp = tracker_loop_with(vec![sink], Arc::clone(&inputs), &[], "builtin", false);
+        lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), switch_blend_secs: blend_secs, ..Default::default() })
+            .expect("options");
+        lp.select_controller("reference_pd").expect("pd");
+        let mut clock = SimClock::default();
+        let stop = AtomicBool::new(false);
+        let mut falls = lp.run(&mut clock, &stop, Some(100)).falls;
+        inputs.push_control(control(1, ControlCommand::SelectPolicy { name: "twist2_g1_29dof_tracker".into() }));
+        falls += lp.run(&mut clock, &stop, Some(100)).falls;
+        let recs: Vec<_> = rx.try_iter().collect();
+        let switch = recs.iter().position(|r| &*r.controller == "twist2_g1_29dof_tracker").expect("switched");
+        let window = &recs[switch.saturating_sub(2)..(switch + 50).min(recs.len())];
+        let jump = window
+            .windows(2)
+            .map(|w| w[0].targets_rad.iter().zip(&w[1].targets_rad).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max))
+            .fold(0.0, f64::max);
+        let torque = window.iter().flat_map(|r| r.sensors.joint_torque_nm).map(f64::abs).fold(0.0, f64::max);
+        (jump, torque, falls)
+    };
+    let (hard_jump, hard_tau, hard_falls) = run(0.0);
+    let (blend_jump, blend_tau, blend_falls) = run(0.5);
+    eprintln!(
+        "policy switch reference_pd -> twist2: max one-tick target change {hard_jump:.3} rad hard, {blend_jump:.3} rad blended; \
+         peak |torque| {hard_tau:.1} N m hard, {blend_tau:.1} N m blended"
+    );
+    assert_eq!((hard_falls, blend_falls), (0, 0));
+    assert!(blend_jump < 0.5 * hard_jump, "the blend did not cut the jump: {blend_jump:.3} vs {hard_jump:.3} rad");
+}
+
 #[test]
 fn a_source_switch_mid_walk_blends_and_does_not_fall() {
     let (Some(_), Some(player)) = (needed(TWIST2_ONNX, "the TWIST2 tracker"), walk_player(true)) else { return };
@@ -933,7 +973,7 @@ fn hostile_reference_session(tracker: bool) {
         tracker_loop(vec![sink], Arc::clone(&inputs), &[], "bad")
     } else {
         let mut lp = make_loop(Arc::clone(&inputs), vec![sink]);
-        lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: None }).expect("options");
+        lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), ..Default::default() }).expect("options");
         inputs.push_control(Control { sender: "t".into(), seq: 0, command: ControlCommand::SelectSource { name: "bad".into() } });
         lp
     };
@@ -1083,7 +1123,7 @@ fn a_balance_controller_takes_over_before_a_fall_and_hands_back() {
         let rx = sink.receiver();
         let live = LiveInputs::new(Arc::new(Inputs::default()), builtin);
         let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(live), vec![sink]).expect("loop");
-        lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: balance.map(str::to_owned) })
+        lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: balance.map(str::to_owned), ..Default::default() })
             .expect("options");
         lp.select_controller("exbody2_student").expect("student");
         let summary = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(1500));
@@ -1108,7 +1148,7 @@ fn an_estop_stands_the_twin_whatever_the_inputs_until_a_release() {
     let sink = SinkQueue::new("t", 800);
     let rx = sink.receiver();
     let mut lp = make_loop(Arc::clone(&inputs), vec![sink]);
-    lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: None }).expect("options");
+    lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), ..Default::default() }).expect("options");
     let (clock, stop) = (&mut SimClock::default(), AtomicBool::new(false));
     let control = |command| Control { sender: "operator".into(), seq: 0, command };
     lp.run(clock, &stop, Some(300)); // into the wave
