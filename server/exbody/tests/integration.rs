@@ -239,6 +239,46 @@ fn compare_builtin_with_python(walk: bool) {
     assert_eq!(walked > 4.0, walk, "walked {walked} m (walk {walk})");
 }
 
+/// The Python mirror (`motion_sources/exbody_msgs.py`) has exactly the Rust schema's fields,
+/// message by message and for the nested structs, as serde itself sees the Rust types (the
+/// samples serialised to JSON): a field added on one side only fails here, by name.
+#[test]
+fn python_schema_mirror_has_the_rust_fields() {
+    fn keys(v: serde_json::Value) -> Vec<String> {
+        let mut k: Vec<String> = v.as_object().expect("a struct").keys().cloned().collect();
+        k.sort();
+        k
+    }
+    let mut rust = std::collections::BTreeMap::new();
+    let mf = samples::motion_frame();
+    rust.insert("LookaheadFrame", keys(serde_json::to_value(&mf.lookahead[0]).expect("json")));
+    rust.insert("MotionFrame", keys(serde_json::to_value(&mf).expect("json")));
+    rust.insert("HumanPoseFrame", keys(serde_json::to_value(samples::human_pose_frame()).expect("json")));
+    rust.insert("VelocityCommand", keys(serde_json::to_value(samples::velocity_command()).expect("json")));
+    rust.insert("Control", keys(serde_json::to_value(&samples::controls()[0]).expect("json")));
+    rust.insert("TwinState", keys(serde_json::to_value(samples::twin_state()).expect("json")));
+    let info = samples::session_info();
+    rust.insert("ReplayStatus", keys(serde_json::to_value(info.replay.clone().expect("sample replay")).expect("json")));
+    rust.insert("SessionInfo", keys(serde_json::to_value(&info).expect("json")));
+    let script = format!(
+        "import json, sys\nsys.path.insert(0, {dir:?})\nimport exbody_msgs as M\nrust = json.loads(sys.argv[1])\n\
+         bad = []\nfor name, fields in rust.items():\n    py = sorted(f[0] for f in getattr(M, name).FIELDS)\n\
+             if py != fields:\n        bad.append(f'{{name}}: only in Rust {{sorted(set(fields) - set(py))}}, only in Python {{sorted(set(py) - set(fields))}}')\n\
+         print('\\n'.join(bad))\nsys.exit(1 if bad else 0)\n",
+        dir = repo_root().join("motion_sources").display().to_string()
+    );
+    let out = Command::new(python())
+        .args(["-c", &script, &serde_json::to_string(&rust).expect("json")])
+        .output()
+        .expect("run python");
+    assert!(
+        out.status.success(),
+        "the Python mirror differs from the Rust schema:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// The shipped, commented zenoh config parses (docs and parser cannot drift).
 #[test]
 fn shipped_zenoh_config_parses() {
