@@ -111,3 +111,34 @@ def test_truncated_amc_fails(clips: list[Path], tmp_path: Path) -> None:
     assert str(clips[1]) in r.stdout, "the good file is still reported"
     m = re.search(re.escape(str(bad)) + r" line (\d+)", r.stderr)
     assert m, r.stderr
+
+
+def test_a_renamed_copy_hits_the_cache_under_its_own_name_and_label(clips: list[Path], tmp_path: Path) -> None:
+    """The cache is keyed by the input's bytes: a renamed copy of a walk (no clips.csv beside it)
+    comes from the cache but keeps its own name and label, not the original's."""
+    import shutil
+
+    import cbor2
+
+    cache = tmp_path / "cache"
+    walk = clips[0]  # CMU 02_01, labelled walk by the clips.csv above it
+    first = run("motion", "retarget", str(walk), "-o", str(tmp_path / "a"), "--cache-dir", str(cache))
+    assert first.returncode == 0, first.stdout + first.stderr
+    copy_dir = tmp_path / "renamed"
+    copy_dir.mkdir()
+    shutil.copy(walk, copy_dir / "clip_0001.amc")
+    shutil.copy(walk.parent / "02.asf", copy_dir / "02.asf")
+    second = run("motion", "retarget", str(copy_dir / "clip_0001.amc"), "-o", str(tmp_path / "b"), "--cache-dir", str(cache))
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "| **total** (1 clips, 1 cached)" in second.stdout, second.stdout
+    head = cbor2.loads((tmp_path / "b" / "clip_0001.exmotion").read_bytes())
+    assert head["name"] == "clip_0001", head["name"]
+    assert head["label"] == "other", head["label"]  # the file-name rule: no clips.csv beside the copy
+    assert head["source_file"].endswith("clip_0001.amc"), head["source_file"]
+
+
+def test_labels_flag_errors_are_clear(clips: list[Path], tmp_path: Path) -> None:
+    missing = run("motion", "import", str(clips[0]), "--labels", str(tmp_path / "nope.csv"))
+    assert missing.returncode != 0 and "nope.csv" in missing.stderr, missing.stderr
+    dm = run("motion", "import", str(clips[3]), "--labels", str(tmp_path / "nope.csv"))
+    assert dm.returncode != 0 and "CMU clips only" in dm.stderr, dm.stderr

@@ -195,21 +195,29 @@ fn detect(path: &Path, bytes: &[u8]) -> Result<Format> {
     })
 }
 
-/// CMU label metadata: from `--labels`, else the first `clips.csv` found up to 3 folders above.
-fn cmu_labels(path: &Path, explicit: Option<&Path>, cache: &mut BTreeMap<PathBuf, Vec<ClipMeta>>) -> Option<ClipMeta> {
+/// CMU label metadata: from `--labels` (an error when it cannot be read or parsed), else the
+/// first `clips.csv` found up to 3 folders above (skipped when unreadable).
+fn cmu_labels(path: &Path, explicit: Option<&Path>, cache: &mut BTreeMap<PathBuf, Vec<ClipMeta>>) -> Result<Option<ClipMeta>> {
     let csv = match explicit {
-        Some(p) => Some(p.to_path_buf()),
-        None => path.ancestors().skip(1).take(3).map(|d| d.join("clips.csv")).find(|p| p.exists()),
-    }?;
+        Some(p) => p.to_path_buf(),
+        None => match path.ancestors().skip(1).take(3).map(|d| d.join("clips.csv")).find(|p| p.exists()) {
+            Some(p) => p,
+            None => return Ok(None),
+        },
+    };
     if !cache.contains_key(&csv) {
-        let metas = std::fs::read_to_string(&csv)
-            .ok()
-            .and_then(|t| exbody_motion::parse_cmu_clips_csv(&t, &csv.display().to_string()).ok())
-            .unwrap_or_default();
+        let parsed = std::fs::read_to_string(&csv)
+            .map_err(|e| anyhow!("--labels {}: {e}", csv.display()))
+            .and_then(|t| exbody_motion::parse_cmu_clips_csv(&t, &csv.display().to_string()).map_err(|e| anyhow!("{e}")));
+        let metas = match (parsed, explicit.is_some()) {
+            (Ok(m), _) => m,
+            (Err(e), true) => return Err(e),
+            (Err(_), false) => Vec::new(),
+        };
         cache.insert(csv.clone(), metas);
     }
     let s = stem(path);
-    cache.get(&csv)?.iter().find(|m| m.clip == s).cloned()
+    Ok(cache.get(&csv).and_then(|m| m.iter().find(|m| m.clip == s).cloned()))
 }
 
 struct Loader {
@@ -230,6 +238,12 @@ impl Loader {
         let mut name = stem(path);
         let mut label = label_from_metadata(None, None, &file_name);
         let mut all_bytes = vec![bytes.clone()];
+        if a.labels.is_some() && format != Format::Cmu {
+            bail!(
+                "{src}: --labels (a CMU clips.csv) applies to CMU clips only; a {} file's label is guessed from its name",
+                format_name(format)
+            );
+        }
         let loaded = match format {
             Format::Auto => unreachable!("resolved above"),
             Format::Cmu => {
@@ -243,7 +257,7 @@ impl Loader {
                 let asf = exbody_motion::parse_asf(&asf_text, &asf_path.display().to_string())?;
                 let m = exbody_motion::parse_amc(&text()?, &asf, &src, a.fps.unwrap_or(CMU_FPS))?;
                 all_bytes.push(asf_bytes);
-                if let Some(meta) = cmu_labels(path, a.labels.as_deref(), &mut self.labels) {
+                if let Some(meta) = cmu_labels(path, a.labels.as_deref(), &mut self.labels)? {
                     label = meta.label();
                 }
                 Loaded::Human(m.to_positions())
@@ -413,10 +427,20 @@ fn retarget_cached(
     let cached_path = cache_dir.join(format!("{key}.exmotion"));
     let metrics_path = cache_dir.join(format!("{key}.metrics.json"));
     if let Ok(bytes) = std::fs::read(&cached_path)
-        && let Ok(clip) = library::decode(&bytes)
+        && let Ok(mut clip) = library::decode(&bytes)
         && library::is_current(&clip)
     {
         let metrics = std::fs::read_to_string(&metrics_path).ok().and_then(|t| metrics_from_json(&t));
+        // The key is the input's bytes: a renamed or relabelled copy hits the same entry, and
+        // takes its own name, label and path (the frames do not depend on them).
+        let info = info_of(s);
+        if (clip.name.as_str(), clip.label, clip.source_file.as_str()) != (info.name.as_str(), info.label, info.source_file.as_str()) {
+            clip.name = info.name;
+            clip.label = info.label;
+            clip.source_file = info.source_file;
+            let bytes = library::encode(&clip).map_err(|e| anyhow!("{}: encode: {e}", s.path.display()))?;
+            return Ok((clip, bytes, metrics, true));
+        }
         return Ok((clip, bytes, metrics, true));
     }
     let map = positions.canonical();
