@@ -23,11 +23,8 @@ CMU_CLIPS = ["amc/02/02_01.amc", "amc/02/02_03.amc", "amc/16/16_15.amc"]
 DM_CLIP = "humanoid3d_walk.txt"
 
 
-def exbody_bin() -> Path:
-    if os.environ.get("EXBODY_BIN"):
-        return Path(os.environ["EXBODY_BIN"])
-    target = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
-    return target / "release" / "exbody"
+sys.path.insert(0, str(REPO / "tests"))
+from test_e2e_serve import exbody_bin  # noqa: E402
 
 
 def run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:

@@ -124,6 +124,19 @@ impl LivePose {
 mod tests {
     use super::*;
 
+    /// SMPL's neutral rest skeleton upright in the world frame, pelvis-relative, flattened.
+    fn rest_joints_m() -> Vec<f64> {
+        let body = crate::rot::world_from_y_up();
+        let pelvis = Vector3::from(crate::import::smpl::SMPL_NEUTRAL_REST_M[0]);
+        crate::import::smpl::SMPL_NEUTRAL_REST_M
+            .iter()
+            .flat_map(|p| {
+                let v = body * (Vector3::from(*p) - pelvis);
+                [v.x, v.y, v.z]
+            })
+            .collect()
+    }
+
     #[test]
     fn the_smpl_map_has_every_joint_the_retargeter_needs() {
         let map = smpl_canonical_map();
@@ -146,13 +159,7 @@ mod tests {
     #[test]
     fn an_upright_rest_pose_person_gives_an_upright_robot() {
         use exbody_schema::EXBODY2_JOINTS;
-        let body = crate::rot::world_from_y_up();
-        let mut joints_m = Vec::with_capacity(3 * HUMAN_POSE_JOINTS);
-        let pelvis = Vector3::from(crate::import::smpl::SMPL_NEUTRAL_REST_M[0]);
-        for p in crate::import::smpl::SMPL_NEUTRAL_REST_M {
-            let v = body * (Vector3::from(p) - pelvis);
-            joints_m.extend([v.x, v.y, v.z]);
-        }
+        let joints_m = rest_joints_m();
         let mut live = LivePose::new(crate::test_support::g1_model(), 30.0).expect("live pose");
         let mut last = None;
         for k in 0..30 {
@@ -187,15 +194,7 @@ mod tests {
     #[test]
     fn unseen_legs_stand_instead_of_following_noise() {
         use exbody_schema::EXBODY2_JOINTS;
-        let body = crate::rot::world_from_y_up();
-        let pelvis = Vector3::from(crate::import::smpl::SMPL_NEUTRAL_REST_M[0]);
-        let rest: Vec<f64> = crate::import::smpl::SMPL_NEUTRAL_REST_M
-            .iter()
-            .flat_map(|p| {
-                let v = body * (Vector3::from(*p) - pelvis);
-                [v.x, v.y, v.z]
-            })
-            .collect();
+        let rest = rest_joints_m();
         let run = |noisy_legs: bool, leg_confidence: f64| -> Vec<f64> {
             let mut live = LivePose::new(crate::test_support::g1_model(), 30.0).expect("live pose");
             let mut rng = crate::test_support::Rng::new(7);

@@ -58,15 +58,20 @@ pub trait Controller: Send {
     /// A hash of what defines the controller (policy weights, gains), for recordings.
     fn content_hash(&self) -> String {
         let g = self.gains();
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for v in g.kp.iter().chain(g.kd.iter()) {
-            for b in v.to_le_bytes() {
-                h ^= u64::from(b);
-                h = h.wrapping_mul(0x0100_0000_01b3);
-            }
-        }
-        format!("gains:{h:016x}")
+        values_hash(g.kp.iter().chain(g.kd.iter()).copied())
     }
+}
+
+/// `gains:<FNV-1a of the values' bytes>`: the default [`Controller::content_hash`].
+pub fn values_hash(values: impl IntoIterator<Item = f64>) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for v in values {
+        for b in v.to_le_bytes() {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    format!("gains:{h:016x}")
 }
 
 /// PD straight to the reference joints (default pose without a reference), with the stiffened
@@ -140,16 +145,9 @@ impl Controller for ReferencePd {
 
     fn content_hash(&self) -> String {
         let g = self.gains();
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
         let balance = self.ankle_balance.map(|b| [b.pitch_gain, b.pitch_rate_gain, b.max_offset_rad]);
         // Without the ankle strategy: the trait's gains-only hash (recordings made before it).
-        for v in g.kp.iter().chain(g.kd.iter()).chain(balance.iter().flatten()) {
-            for b in v.to_le_bytes() {
-                h ^= u64::from(b);
-                h = h.wrapping_mul(0x0100_0000_01b3);
-            }
-        }
-        format!("gains:{h:016x}")
+        values_hash(g.kp.iter().chain(g.kd.iter()).chain(balance.iter().flatten()).copied())
     }
 
     fn boxed_clone(&self) -> Option<Box<dyn Controller>> {
