@@ -823,7 +823,11 @@ fn loop_thread_tuning_reports_what_the_os_applied() {
 
 /// A file or a visible skip (`SKIP: ...` on stderr; with `EXBODY_REQUIRE_SHARED=1` a panic).
 fn needed(rel_to_repo: &str, what: &str) -> Option<PathBuf> {
-    let p = repo_root().join(rel_to_repo);
+    // `$EXBODY_SHARED_DIR` stands in for `../shared` (an empty folder shows every skip).
+    let p = match (rel_to_repo.strip_prefix("../shared/"), std::env::var_os("EXBODY_SHARED_DIR")) {
+        (Some(rest), Some(dir)) => PathBuf::from(dir).join(rest),
+        _ => repo_root().join(rel_to_repo),
+    };
     if p.exists() {
         return Some(p);
     }

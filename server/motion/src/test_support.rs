@@ -3,10 +3,12 @@
 
 use std::path::PathBuf;
 
-/// `<workspace root>/../shared/<rel>`, or `None` (after printing a SKIP line) when it is missing
-/// and `EXBODY_REQUIRE_SHARED=1` is not set; with it set, a missing path panics.
+/// `<workspace root>/../shared/<rel>` (or `$EXBODY_SHARED_DIR/<rel>`: point it at an empty
+/// folder to see every skip), or `None` (after printing a SKIP line) when it is missing and
+/// `EXBODY_REQUIRE_SHARED=1` is not set; with it set, a missing path panics.
 pub(crate) fn shared_path(rel: &str, what: &str) -> Option<PathBuf> {
-    let shared = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared");
+    let shared = std::env::var_os("EXBODY_SHARED_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared"), PathBuf::from);
     let path = shared.join(rel);
     if path.exists() {
         return Some(path);

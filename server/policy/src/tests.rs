@@ -50,9 +50,9 @@ fn log_skip(why: &str) {
     }
 }
 
-/// `<repo>/../shared/<rel>`, when present.
+/// `<repo>/../shared/<rel>` (or `$EXBODY_SHARED_DIR/<rel>`), when present.
 fn shared(rel: &str) -> Option<PathBuf> {
-    let p = repo_root().join("../shared").join(rel);
+    let p = std::env::var_os("EXBODY_SHARED_DIR").map_or_else(|| repo_root().join("../shared"), PathBuf::from).join(rel);
     if p.exists() { Some(p) } else { skip(&format!("{} not found (the shared data folder is absent)", p.display())) }
 }
 
