@@ -99,9 +99,13 @@ def tabulate(clip: Clip, hz: float = 50.0) -> ClipTable:
     n = len(clip.joints)
     duration = (n - 1) / f
     ticks = int(np.floor(duration * hz))
-    t = np.arange(ticks + 2) / hz
+    # t * (1 / hz), as the server computes tick times (`t as f64 * dt`): t / hz differs from it in
+    # the last bit at some ticks, enough to floor onto the frame below (and take its velocity).
+    t = np.arange(ticks + 2) * (1.0 / hz)
     local = np.clip(t, 0.0, duration)
     x = local * f
+    # As the player: within 1e-9 of a frame is that frame (tick times are not exact in binary).
+    x = np.where(np.abs(x - np.round(x)) < 1e-9, np.round(x), x)
     i = np.minimum(np.floor(x).astype(int), n - 1)
     j = np.minimum(i + 1, n - 1)
     a = np.clip(x - i, 0.0, 1.0)[:, None]

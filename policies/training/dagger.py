@@ -169,7 +169,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--name", default="exbody2_generalist", help="policy name (ONNX and manifest file names)")
     p.add_argument("--teacher-onnx", type=Path, default=TWIST2_ONNX)
     p.add_argument("--holdout-every", type=int, default=5, help="hold out every n-th clip by name (0: none)")
+    p.add_argument("--holdout-list", type=Path, help="hold out the clips another run held out (its clips.txt) "
+                   "instead of every n-th: specialists and the generalist then share one held-out set")
     p.add_argument("--exclude", type=Path, help="file of clip names to leave out (curation), one per line")
+    p.add_argument("--labels", help="train only on clips with these labels (comma separated: a specialist's group)")
+    p.add_argument("--init", type=Path, help="start from this checkpoint's student (weights and normaliser): "
+                   "fine-tuning, e.g. a specialist from the generalist")
     p.add_argument("--envs", type=int, default=64)
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     p.add_argument("--iters", type=int, default=200)
@@ -203,7 +208,20 @@ def main(argv: list[str] | None = None) -> int:
     exclude = set()
     if args.exclude:
         exclude = {ln.split("#")[0].strip() for ln in args.exclude.read_text().splitlines()} - {""}
-    train, held = split_clips(find_clips(args.clips), args.holdout_every, exclude)
+    paths = find_clips(args.clips)
+    if args.labels:
+        from clips import read_exmotion
+
+        want = {x.strip() for x in args.labels.split(",") if x.strip()}
+        paths = [p for p in paths if read_exmotion(p).label in want]
+        if not paths:
+            raise SystemExit(f"no clips labelled {sorted(want)}")
+    if args.holdout_list:
+        names = {ln.split("\t")[1] for ln in args.holdout_list.read_text().splitlines() if ln.startswith("held\t")}
+        kept = sorted((p for p in paths if p.stem not in exclude), key=lambda p: p.stem)
+        train, held = [p for p in kept if p.stem not in names], [p for p in kept if p.stem in names]
+    else:
+        train, held = split_clips(paths, args.holdout_every, exclude)
     if not train:
         raise SystemExit("no training clips left after the hold-out and exclusions")
     (args.out / "clips.txt").write_text(
@@ -223,12 +241,18 @@ def main(argv: list[str] | None = None) -> int:
     buf = Buffer(args.buffer, StudentObs.SIZE, 23)
     start_it, total_steps, log = 0, 0, []
     ckpt = args.out / "checkpoint.pt"
+    if args.init and not (args.resume and ckpt.is_file()):
+        c = torch.load(args.init, weights_only=False)
+        student.load_state_dict(c["student"])
+        print(f"[dagger] initialised from {args.init} (iteration {c['iter']}, {c['steps']} steps)", flush=True)
     if args.resume and ckpt.is_file():
         c = torch.load(ckpt, weights_only=False)
         student.load_state_dict(c["student"])
         opt.load_state_dict(c["opt"])
         start_it, total_steps, log = c["iter"], c["steps"], c["log"]
         print(f"[dagger] resumed from {ckpt} at iteration {start_it} ({total_steps} steps); the buffer refills", flush=True)
+        # The log as of the checkpoint: iterations after it (lost with the interruption) go.
+        (args.out / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
     elif args.resume:
         print(f"[dagger] --resume: no {ckpt}, starting afresh", flush=True)
     (args.out / "config.json").write_text(json.dumps({k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, indent=1))
@@ -236,9 +260,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(held)} held out; {args.envs} environments on {args.threads} threads; student {StudentObs.SIZE} -> {hidden} -> 23", flush=True)
 
     push_p = (env.sim.dt / args.push_every_secs) if args.push_every_secs > 0 else 0.0
-    frozen = start_it > args.warmup_iters
+    # A fine-tune keeps its initial student's normaliser (the features it was trained on).
+    frozen = start_it > args.warmup_iters or args.init is not None
     for it in range(start_it, args.iters):
-        beta = max(0.0, 1.0 - it / max(1, args.beta_iters))
+        beta = max(0.0, 1.0 - it / args.beta_iters) if args.beta_iters > 0 else 0.0
         t0 = time.time()
         falls = ends = 0
         ep_lens = []
@@ -289,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
 
         t1 = time.time()
         losses = []
-        if it >= args.warmup_iters:
+        if it >= args.warmup_iters or args.init is not None:
             if not frozen:
                 x = buf.obs[: buf.size]
                 student.mean.copy_(torch.from_numpy(x.mean(0)))

@@ -12,8 +12,10 @@ last states come back. Per-environment models carry the domain randomisation (fl
 link masses, PD gains, motor strength).
 
 The simulator interface the environment uses is `reset(ids, ...)`, `step(targets)` and the
-state arrays (`base_pos`, `base_quat`, `lin_vel_world`, `ang_vel_body`, `q`, `qd`); a MuJoCo
-Warp backend for CUDA implements the same (see policies/training/README.md).
+state arrays (`base_pos`, `base_quat`, `lin_vel_world`, `ang_vel_body`, `q`, `qd`; with
+`foot_sensors`, `foot_forces`: the floor's net force on each foot at the last physics step, from
+MuJoCo contact sensors, for the PPO teacher's contact rewards); a MuJoCo Warp backend for CUDA
+implements the same (see policies/training/README.md).
 """
 
 from __future__ import annotations
@@ -60,12 +62,27 @@ class Randomisation:
 
 class G1Batch:
     def __init__(self, n: int, kp: np.ndarray, kd: np.ndarray, *, twin_config: Path = TWIN_CONFIG,
-                 nthread: int | None = None, randomisation: Randomisation | None = None, seed: int = 0):
+                 nthread: int | None = None, randomisation: Randomisation | None = None, seed: int = 0,
+                 foot_sensors: bool = False):
         with open(twin_config, "rb") as f:
             self.cfg = tomllib.load(f)
         if mujoco_g1.wrists_pd(self.cfg):
             raise ValueError(f"{twin_config}: training uses the 23-DoF G1 (wrists welded)")
-        base, _, _ = mujoco_g1.build(self.cfg, twin_joint_params=False)
+        feet = self.cfg["contact"]["foot_links"][:2]
+
+        def add_foot_sensors(spec):
+            # Net contact force between each foot's subtree and the floor, world axes (the
+            # sensor gives it on the floor: `foot_forces` negates it).
+            for f in feet:
+                spec.add_sensor(name=f"contact_{f}", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                                objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=f, reftype=mujoco.mjtObj.mjOBJ_GEOM,
+                                refname="floor", intprm=[3, 3, 1])  # data found|force, reduce netforce, num 1
+
+        base, _, _ = mujoco_g1.build(self.cfg, twin_joint_params=False, edit=add_foot_sensors if foot_sensors else None)
+        self.foot_sensor_adr = None
+        if foot_sensors:
+            self.foot_sensor_adr = np.array([int(base.sensor_adr[mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_SENSOR, f"contact_{f}")])
+                                             for f in feet])
         self.n = n
         self.rng = np.random.default_rng(seed)
         m = base
@@ -85,7 +102,6 @@ class G1Batch:
         self.base_mass = base.body_mass.copy()
         self.floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
         self.base_friction = base.geom_friction[self.floor].copy()
-        feet = self.cfg["contact"]["foot_links"][:2]
         foot_bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f) for f in feet]
         # The feet's colliding geoms (the visual meshes have contype 0).
         self.foot_geoms = np.array([g for g in range(m.ngeom)
@@ -108,6 +124,7 @@ class G1Batch:
         self.fallen_tilt = float(self.cfg["sim"]["fallen_tilt_rad"])
         self.state = np.zeros((n, self.nstate))
         self.ctrl = np.zeros((n, 1, base.nu))
+        self.sensordata = np.zeros((n, base.nsensordata))  # the last physics step's
         # State layout: time, qpos, qvel, ... (mjSTATE_FULLPHYSICS bit order), checked once.
         self.qpos0, self.qvel0 = 1, 1 + base.nq
         d = mujoco.MjData(base)
@@ -170,6 +187,15 @@ class G1Batch:
     @property
     def qd(self) -> np.ndarray:
         return self.qvel[:, self.vadr]
+
+    @property
+    def foot_forces(self) -> np.ndarray:
+        """[n, 2, 3] the floor's net force on the left and right foot (N, world axes) at the last
+        physics step of the last `step` (zeros before any); needs `foot_sensors`."""
+        if self.foot_sensor_adr is None:
+            raise ValueError("G1Batch(foot_sensors=True) measures the foot forces")
+        idx = self.foot_sensor_adr[:, None] + 1 + np.arange(3)[None, :]  # after `found`
+        return -self.sensordata[:, idx]
 
     def fallen(self) -> np.ndarray:
         quat = self.base_quat
@@ -244,6 +270,7 @@ class G1Batch:
         states, _ = self.pool.rollout(self.models, self.datas, self.state, ctrl, nstep=d, skip_checks=True,
                                       state=self._out, sensordata=self._sens)
         self.state = states[:, -1].copy()
+        self.sensordata = np.nan_to_num(self._sens[:, -1], nan=0.0, posinf=0.0, neginf=0.0)
         bad = ~np.all(np.isfinite(self.state), axis=1)
         if bad.any():
             # A diverged environment: mark it fallen (the caller resets it).

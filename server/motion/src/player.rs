@@ -247,7 +247,10 @@ impl ClipPlayer {
         } else {
             (0.0, clip_t.clamp(0.0, d))
         };
+        // Frame position; within 1e-9 of a frame it is that frame, so that a tick time such as
+        // (6 * 0.02 + 0.02) * 50 = 6.999... reads frame 7 (and its velocity), not frame 6.
         let x = local * tr.fps;
+        let x = if (x - x.round()).abs() < 1e-9 { x.round() } else { x };
         let i = (x.floor() as usize).min(tr.num_frames() - 1);
         let j = (i + 1).min(tr.num_frames() - 1);
         let a = (x - i as f64).clamp(0.0, 1.0);
