@@ -18,10 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
-import threading
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -142,65 +139,21 @@ def _ahead(program: BuiltinProgram, t: float, dt: float) -> LookaheadFrame:
 def publish(args: argparse.Namespace, program: BuiltinProgram) -> int:
     import zenoh
 
-    stop = threading.Event()
+    from steady_publisher import publish_on_grid
 
-    def on_signal(signum, _frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-
-    keys = Keys(args.prefix)
-    key = keys.motion(args.source)
+    key = Keys(args.prefix).motion(args.source)
     session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting, args.zenoh_config))
-    pub = session.declare_publisher(key)
-    period = 1.0 / args.rate_hz
     print(f"builtin_source: publishing `{key}` at {args.rate_hz:g} Hz "
           f"(mode {args.mode}, connect {args.connect or '-'}, listen {args.listen or '-'})",
           flush=True)
-    seq = 0
-    k = 0  # frame index on the time grid
-    skipped = 0
-    start = time.monotonic()
-    last_status = start
-    last_status_seq = 0
-    try:
-        while not stop.is_set():
-            t = k * period
-            if args.duration_secs is not None and t > args.duration_secs + 1e-9:
-                break
-            due = start + t
-            now = time.monotonic()
-            if due > now:
-                if stop.wait(due - now):
-                    break
-            elif now - due > period:
-                # Fell behind (suspended, overloaded): resume on the grid, do not burst.
-                k_now = int((now - start) / period)
-                skipped += k_now - k
-                k = k_now
-                continue
-            msg = make_frame(program, args.source, seq, t)
-            validate(msg)
-            pub.put(encode(msg))
-            seq += 1
-            k += 1
-            now = time.monotonic()
-            if now - last_status >= 1.0:
-                rate = (seq - last_status_seq) / (now - last_status)
-                print(f"builtin_source: seq={seq} t={t:.2f}s clip={program.frame_at(t).clip} "
-                      f"rate={rate:.1f}Hz skipped={skipped}", flush=True)
-                last_status = now
-                last_status_seq = seq
-    except KeyboardInterrupt:
-        pass
-    finally:
-        try:
-            time.sleep(0.1)  # let the last frames leave before the transport closes
-            pub.undeclare()
-        finally:
-            session.close()
-    print(f"builtin_source: stopped after {seq} frames", flush=True)
+
+    def payload(seq: int, _k: int, t: float) -> bytes:
+        msg = make_frame(program, args.source, seq, t)
+        validate(msg)
+        return encode(msg)
+
+    publish_on_grid(session, key, args.rate_hz, args.duration_secs, payload, name="builtin_source",
+                    status=lambda _seq, t: f"clip={program.frame_at(t).clip}")
     return 0
 
 

@@ -40,9 +40,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -272,68 +270,25 @@ def dump(args: argparse.Namespace, n: int) -> None:
 def publish(args: argparse.Namespace) -> int:
     import zenoh
 
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    from steady_publisher import publish_on_grid
 
     key = Keys(args.prefix).human(args.source)
     session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting, args.zenoh_config))
-    pub = session.declare_publisher(key)
-    period = 1.0 / args.rate
     print(f"human_pose_source: publishing `{key}` ({args.motion}) at {args.rate:g} Hz "
           f"(mode {args.mode}, connect {args.connect or '-'}, listen {args.listen or '-'}, "
           f"{'camera' if args.camera_frame else 'world'} frame)", flush=True)
-    seq = 0
-    k = 0  # frame index on the time grid
-    skipped = 0
     stamp0 = time.time()
-    start = time.monotonic()
-    last_status = start
-    last_status_seq = 0
     stalled_logged = False
-    try:
-        while not stop.is_set():
-            t = k * period
-            if args.seconds is not None and t > args.seconds + 1e-9:
-                break
-            due = start + t
-            now = time.monotonic()
-            if due > now:
-                if stop.wait(due - now):
-                    break
-            elif now - due > period:
-                # Fell behind (suspended, overloaded): resume on the grid, do not burst.
-                k_now = int((now - start) / period)
-                skipped += k_now - k
-                k = k_now
-                continue
-            msg = frame_for(args, seq, k, stamp0)
-            pub.put(encode(msg))
-            if args.stall_after is not None and t > args.stall_after and not stalled_logged:
-                print(f"human_pose_source: stalled at t={t:.2f}s (stamp {msg.capture_stamp_secs:.3f} frozen)",
-                      flush=True)
-                stalled_logged = True
-            seq += 1
-            k += 1
-            now = time.monotonic()
-            if now - last_status >= 1.0:
-                rate = (seq - last_status_seq) / (now - last_status)
-                print(f"human_pose_source: seq={seq} t={t:.2f}s rate={rate:.1f}Hz skipped={skipped}", flush=True)
-                last_status = now
-                last_status_seq = seq
-    except KeyboardInterrupt:
-        pass
-    finally:
-        try:
-            time.sleep(0.1)  # let the last frames leave before the transport closes
-            pub.undeclare()
-        finally:
-            session.close()
-    print(f"human_pose_source: stopped after {seq} frames", flush=True)
+
+    def payload(seq: int, k: int, t: float) -> bytes:
+        nonlocal stalled_logged
+        msg = frame_for(args, seq, k, stamp0)
+        if args.stall_after is not None and t > args.stall_after and not stalled_logged:
+            print(f"human_pose_source: stalled at t={t:.2f}s (stamp {msg.capture_stamp_secs:.3f} frozen)", flush=True)
+            stalled_logged = True
+        return encode(msg)
+
+    publish_on_grid(session, key, args.rate, args.seconds, payload, name="human_pose_source")
     return 0
 
 

@@ -38,23 +38,13 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-import rotations as rot  # noqa: E402
-from clips import MotionSet, find_clips  # noqa: E402
+from clips import MotionSet  # noqa: E402
+from episodes import add_clip_args, add_episode_args, clip_weights, push_some, select_clips, start_episodes  # noqa: E402
 from g1_mujoco import G1Batch, Randomisation  # noqa: E402
 from observations import STUDENT_LAYOUT, TWIST2_MANIFEST, Manifest, RobotState, StudentObs, Twist2Obs, check_student_layout  # noqa: E402
 
 REPO = HERE.parents[1]
 TWIST2_ONNX = REPO / "policies" / "third_party" / "twist2" / "twist2_1017_20k.onnx"
-
-
-def split_clips(paths: list[Path], holdout_every: int, exclude: set[str]) -> tuple[list[Path], list[Path]]:
-    """Every `holdout_every`-th clip (sorted by name) is held out of training; excluded names
-    (curation) are dropped from both."""
-    kept = sorted((p for p in paths if p.stem not in exclude), key=lambda p: p.stem)
-    if holdout_every <= 0:
-        return kept, []
-    held = [p for i, p in enumerate(kept) if i % holdout_every == holdout_every - 1]
-    return [p for p in kept if p not in held], held
 
 
 class Teacher:
@@ -130,28 +120,15 @@ class Rollouts:
         self.use_teacher = np.ones(n, dtype=bool)
         self.ep_len = np.zeros(n, dtype=int)
         self.delay = np.zeros(n, dtype=int)
-        w = motion.ticks.astype(float)
-        self.clip_p = w / w.sum()
+        self.clip_p = clip_weights(motion)
         self.reset(np.arange(n), beta=1.0)
 
     def reset(self, ids: np.ndarray, beta: float) -> None:
         if len(ids) == 0:
             return
-        m, k = self.motion, len(ids)
-        clip = self.rng.choice(len(self.clip_p), size=k, p=self.clip_p)
-        tick = (self.rng.random(k) * np.maximum(m.ticks[clip] - 1, 1)).astype(int)
-        rows = m.row(clip, tick)
-        yaw_noise = self.rng.uniform(-self.args.init_yaw_noise, self.args.init_yaw_noise, size=k)
-        quat = rot.mul(rot.from_yaw(yaw_noise), m.root_quat[rows])
-        yaw = m.rpy[rows, 2] + yaw_noise
-        lin_w = rot.rotate_z(yaw, m.lin_vel_h[rows])
-        ang_w = rot.rotate_z(yaw, m.ang_vel_h[rows])
-        ang_b = rot.rotate_inv(quat, ang_w)
-        q = m.joints[rows] + self.rng.normal(0.0, self.args.init_joint_noise, size=(k, 23))
-        qd = (m.joints[m.row(clip, tick + 1)] - m.joints[rows]) * (1.0 / self.sim.dt)
-        self.sim.reset(ids, m.root_pos[rows], quat, q, lin_vel_world=lin_w, ang_vel_body=ang_b, qd=qd)
-        if self.args.randomise == "paper":
-            self.sim.rerandomise(ids)
+        k = len(ids)
+        clip, tick = start_episodes(self.sim, self.motion, ids, self.rng, self.clip_p, self.args.init_yaw_noise,
+                                    self.args.init_joint_noise, rerandomise=self.args.randomise == "paper")
         self.clip[ids], self.tick[ids] = clip, tick
         self.use_teacher[ids] = self.rng.random(k) < beta
         self.ep_len[ids] = 0
@@ -163,16 +140,10 @@ class Rollouts:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--clips", nargs="+", default=[str(Path.home() / ".cache" / "exbody" / "train-clips")],
-                   help=".exmotion files or folders (exbody motion retarget ... --out <folder>)")
+    add_clip_args(p)  # --clips, --holdout-every, --holdout-list, --exclude, --labels
     p.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, logs, exported policy)")
     p.add_argument("--name", default="exbody2_generalist", help="policy name (ONNX and manifest file names)")
     p.add_argument("--teacher-onnx", type=Path, default=TWIST2_ONNX)
-    p.add_argument("--holdout-every", type=int, default=5, help="hold out every n-th clip by name (0: none)")
-    p.add_argument("--holdout-list", type=Path, help="hold out the clips another run held out (its clips.txt) "
-                   "instead of every n-th: specialists and the generalist then share one held-out set")
-    p.add_argument("--exclude", type=Path, help="file of clip names to leave out (curation), one per line")
-    p.add_argument("--labels", help="train only on clips with these labels (comma separated: a specialist's group)")
     p.add_argument("--init", type=Path, help="start from this checkpoint's student (weights and normaliser): "
                    "fine-tuning, e.g. a specialist from the generalist")
     p.add_argument("--envs", type=int, default=64)
@@ -186,13 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--buffer", type=int, default=300_000, help="samples kept (FIFO)")
     p.add_argument("--beta-iters", type=int, default=30, help="iterations over which beta goes 1 -> 0")
     p.add_argument("--warmup-iters", type=int, default=3, help="collect only; then freeze the normaliser")
-    p.add_argument("--randomise", choices=["none", "paper"], default="paper")
-    p.add_argument("--push-mps", type=float, default=0.5, help="push size (base velocity change, m/s)")
-    p.add_argument("--push-every-secs", type=float, default=8.0, help="mean time between pushes")
-    p.add_argument("--delay-substeps", type=int, nargs=2, default=[0, 0], metavar=("LO", "HI"),
-                   help="action delay range in physics steps (2 ms each; the paper: 18-30 ms = 9 15)")
-    p.add_argument("--init-yaw-noise", type=float, default=0.3)
-    p.add_argument("--init-joint-noise", type=float, default=0.02)
+    add_episode_args(p)  # --randomise, --push-mps, --push-every-secs, --delay-substeps, --init-*-noise
     p.add_argument("--ckpt-every", type=int, default=10)
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     p.add_argument("--seed", type=int, default=0)
@@ -205,28 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     hidden = [int(h) for h in args.hidden.split(",") if h]
     args.out.mkdir(parents=True, exist_ok=True)
 
-    exclude = set()
-    if args.exclude:
-        exclude = {ln.split("#")[0].strip() for ln in args.exclude.read_text().splitlines()} - {""}
-    paths = find_clips(args.clips)
-    if args.labels:
-        from clips import read_exmotion
-
-        want = {x.strip() for x in args.labels.split(",") if x.strip()}
-        paths = [p for p in paths if read_exmotion(p).label in want]
-        if not paths:
-            raise SystemExit(f"no clips labelled {sorted(want)}")
-    if args.holdout_list:
-        names = {ln.split("\t")[1] for ln in args.holdout_list.read_text().splitlines() if ln.startswith("held\t")}
-        kept = sorted((p for p in paths if p.stem not in exclude), key=lambda p: p.stem)
-        train, held = [p for p in kept if p.stem not in names], [p for p in kept if p.stem in names]
-    else:
-        train, held = split_clips(paths, args.holdout_every, exclude)
-    if not train:
-        raise SystemExit("no training clips left after the hold-out and exclusions")
-    (args.out / "clips.txt").write_text(
-        "# training clips\n" + "".join(f"{p.stem}\t{p}\n" for p in train)
-        + "# held out (not trained on)\n" + "".join(f"held\t{p.stem}\t{p}\n" for p in held))
+    train, held = select_clips(args, args.out)  # also writes clips.txt
     motion = MotionSet.load(train)
     teacher_m = Manifest.load(TWIST2_MANIFEST)
     layout = Manifest.load(STUDENT_LAYOUT)
@@ -292,12 +236,7 @@ def main(argv: list[str] | None = None) -> int:
             ts = time.time()
             env.sim.step(targets, env.delay if args.delay_substeps[1] > 0 else None)
             sim_secs += time.time() - ts
-            if push_p > 0:
-                hit = np.nonzero(env.rng.random(args.envs) < push_p)[0]
-                if len(hit):
-                    dv = np.zeros((len(hit), 3))
-                    dv[:, :2] = env.rng.uniform(-args.push_mps, args.push_mps, size=(len(hit), 2))
-                    env.sim.push(hit, dv)
+            push_some(env.sim, env.rng, push_p, args.push_mps)
             env.tick += 1
             env.ep_len += 1
             fell = env.sim.fallen()

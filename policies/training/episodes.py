@@ -1,13 +1,12 @@
 """Episode pieces the training stages share: which clips a run trains on, where an episode starts
 (reference state initialisation), pushes.
 
-The rules are dagger.py's (the student stage, written first): clips by name with every n-th held
+The rules are the ones dagger.py (the student stage, written first) had: clips by name with every n-th held
 out, a curation exclude list, a label filter, or another run's held-out list; an episode starts at
 a random frame of a random clip (weighted by its length) in the reference's pose and velocities,
 its yaw turned by a little noise and its joints perturbed, the feet put on the floor; pushes are
-random base velocity changes at a mean interval. `ppo_teacher.py` / `exbody2_env.py` use them from
-here; dagger.py still has its own copies (it was being changed by another hand when these were
-written), with the same arguments and defaults.
+random base velocity changes at a mean interval. dagger.py and ppo_teacher.py / exbody2_env.py
+take their clip and episode arguments and these rules from here.
 """
 
 from __future__ import annotations
@@ -26,9 +25,9 @@ def add_clip_args(p: argparse.ArgumentParser, holdout_every: int = 5) -> None:
                    help=".exmotion files or folders (exbody motion retarget ... --out <folder>)")
     p.add_argument("--holdout-every", type=int, default=holdout_every, help="hold out every n-th clip by name (0: none)")
     p.add_argument("--holdout-list", type=Path, help="hold out the clips another run held out (its clips.txt) "
-                   "instead of every n-th")
+                   "instead of every n-th: specialists and the generalist then share one held-out set")
     p.add_argument("--exclude", type=Path, help="file of clip names to leave out (curation), one per line")
-    p.add_argument("--labels", help="train only on clips with these labels (comma separated)")
+    p.add_argument("--labels", help="train only on clips with these labels (comma separated: a specialist's group)")
 
 
 def split_clips(paths: list[Path], holdout_every: int, exclude: set[str]) -> tuple[list[Path], list[Path]]:

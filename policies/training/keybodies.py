@@ -93,25 +93,28 @@ class KeyBodyFk:
                     raise ValueError(f"joint {jname(j)}: only hinges are expected below the base")
                 if abs(m.qpos0[m.jnt_qposadr[j]]) > 0:
                     raise ValueError(f"joint {jname(j)}: a non-zero reference angle is not handled")
-                hinges.append((action_of[jname(j)], m.jnt_axis[j].copy(), m.jnt_pos[j].copy()))
-            self.chain.append((b, int(m.body_parentid[b]), m.body_pos[b].copy(), m.body_quat[b].copy(), hinges))
+                x, y, z = m.jnt_axis[j] / np.linalg.norm(m.jnt_axis[j])
+                K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+                hinges.append((action_of[jname(j)], (K, K @ K), m.jnt_pos[j].copy()))
+            self.chain.append((b, int(m.body_parentid[b]), m.body_pos[b].copy(), rot.matrix(m.body_quat[b]), hinges))
 
     def world(self, base_quat: np.ndarray, q: np.ndarray) -> np.ndarray:
         """[N, 12, 3] key bodies relative to the base position, world axes."""
         n = len(q)
         pos = {self.root: np.zeros((n, 3))}
-        quat = {self.root: base_quat / np.linalg.norm(base_quat, axis=1, keepdims=True)}
-        for b, parent, bpos, bquat, hinges in self.chain:
-            qb = rot.mul(quat[parent], np.broadcast_to(bquat, (n, 4)))
-            pb = pos[parent] + rot.rotate(quat[parent], np.broadcast_to(bpos, (n, 3)))
-            for k, axis, anchor in hinges:
-                a = pb + rot.rotate(qb, np.broadcast_to(anchor, (n, 3)))
-                half = 0.5 * q[:, k]
-                local = np.concatenate([np.cos(half)[:, None], np.sin(half)[:, None] * axis[None, :]], axis=1)
-                qb = rot.mul(qb, local)
-                pb = a - rot.rotate(qb, np.broadcast_to(anchor, (n, 3)))
-            pos[b], quat[b] = pb, qb
-        return np.stack([pos[b] + rot.rotate(quat[b], np.broadcast_to(off, (n, 3))) for b, off in self.targets], axis=1)
+        mat = {self.root: rot.matrix(base_quat)}
+        for b, parent, bpos, bmat, hinges in self.chain:
+            rp = mat[parent]
+            rb = rp @ bmat
+            pb = pos[parent] + rp @ bpos
+            for k, (K, K2), anchor in hinges:
+                s, c = np.sin(q[:, k])[:, None, None], np.cos(q[:, k])[:, None, None]
+                rj = np.eye(3) + s * K + (1.0 - c) * K2  # Rodrigues: rotation about the unit axis
+                if np.any(anchor):
+                    pb = pb + rb @ anchor - (rb @ rj) @ anchor
+                rb = rb @ rj
+            pos[b], mat[b] = pb, rb
+        return np.stack([pos[b] + mat[b] @ off for b, off in self.targets], axis=1)
 
     def local(self, base_quat: np.ndarray, q: np.ndarray) -> np.ndarray:
         """[N, 36]: the key bodies in the heading frame at the pelvis (the `.exmotion` layout)."""

@@ -1,13 +1,14 @@
-"""Batched observations of the teacher (TWIST2's 1432 values) and the ExBody2 student (819), and
-the manifests they come from.
+"""Batched observations of the teacher (TWIST2's 1432 values), the ExBody2 student (819) and the
+ExBody2 PPO teacher (206), and the manifests they come from.
 
-Both are written for [N] environments at once from the simulator's state arrays and the motion
+All are written for [N] environments at once from the simulator's state arrays and the motion
 set's rows. Joint orders, default poses, gains and action scales are read from the policy
 manifests (`policies/*.toml`), the same files the server loads, so the policy trained here and
 the server agree on them by construction; the value-by-value agreement of the observations
 with the server's observation engine is what `tests/test_training.py` checks on an
 `exbody eval --trace-obs` trace (and, for the teacher, on an independent numpy implementation
-written from TWIST2's README: `tests/twist2_obs_reference.py`).
+written from TWIST2's README: `tests/twist2_obs_reference.py`); `tests/test_training_ppo.py`
+does the same for the PPO teacher's layout.
 
 Teacher (TWIST2 manifest): frame = mimic 35 (the reference one tick ahead: root vel x, y in the
 reference root frame, height, roll, pitch, yaw rate in the root frame, 29 joints) | proprio 92

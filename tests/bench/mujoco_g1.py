@@ -112,7 +112,9 @@ def _set_scalar(obj, attr: str, value: float) -> None:
         setattr(obj, attr, value)
 
 
-def build(cfg: dict, twin_joint_params: bool, integrator: str | None = None):
+def build(cfg: dict, twin_joint_params: bool, integrator: str | None = None, edit=None):
+    """The compiled model; `edit(spec)`, when given, changes the spec last, before compiling
+    (training adds its foot contact sensors there)."""
     g1 = holosoma_g1_dir()
     spec = mujoco.MjSpec.from_file(str(g1 / "scenes" / "scene_g1_29dof_wbt_plane.xml"))
     locked = list(cfg["model"]["locked_joints"])
@@ -168,6 +170,8 @@ def build(cfg: dict, twin_joint_params: bool, integrator: str | None = None):
     if integrator is not None:
         spec.option.integrator = INTEGRATORS[integrator]
     spec.option.gravity = [0.0, 0.0, float(cfg["sim"]["gravity_mps2"])]
+    if edit is not None:
+        edit(spec)
     model = spec.compile()
     return model, table, locked
 

@@ -421,13 +421,15 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     for s in &args.sims {
         anyhow::ensure!(s == "twin" || s == "mujoco", "unknown simulator `{s}` (twin, mujoco)");
     }
-    let policy = assets::load_policy(&args.policy)?;
+    let mut policy = assets::load_policy(&args.policy)?;
     let manifest = policy.manifest().clone();
     // A 29-DoF policy that drives its wrists runs on a twin that simulates them.
     let wrists = (manifest.joints.len() == 29).then_some(WristMode::Pd);
     let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, wrists)?;
     crate::session::check_rate(&manifest, &cfg)?;
     let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
+    // A teacher (keybody_diff) sees the robot's key bodies, from the same FK as in `serve`.
+    crate::session::wire_keypoints(&mut policy, &model)?;
     let rmodel = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
     let cache = args.cache_dir.clone().unwrap_or_else(crate::motion_cli::default_cache_dir);
     let files = collect_clips(&args.clips)?;
