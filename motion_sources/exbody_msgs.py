@@ -579,6 +579,7 @@ class SessionInfo:
         ("clip_from_tick", ("opt_u64",)),
         ("clips", ("svec",)),
         ("replay", ("opt_struct", ReplayStatus)),
+        ("selection", ("opt_str",)),
     )
     DEFAULTS: ClassVar[dict] = {"clips": list}
 
@@ -598,6 +599,7 @@ class SessionInfo:
     clip_from_tick: int | None = None
     clips: list[str] = field(default_factory=list)
     replay: ReplayStatus | None = None
+    selection: str | None = None
 
 
 MESSAGE_TYPES: tuple[type, ...] = (

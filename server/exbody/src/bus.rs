@@ -74,6 +74,7 @@ impl SessionMeta {
             clip_from_tick: rec.and_then(|r| r.clip_from_tick),
             clips,
             replay,
+            selection: rec.and_then(|r| r.selection.as_deref().map(str::to_owned)),
         }
     }
 }

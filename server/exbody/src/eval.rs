@@ -429,7 +429,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     crate::session::check_rate(&manifest, &cfg)?;
     let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
     // A teacher (keybody_diff) sees the robot's key bodies, from the same FK as in `serve`.
-    crate::session::wire_keypoints(&mut policy, &model)?;
+    crate::session::wire_keypoints(&mut policy, &model, &cfg)?;
     let rmodel = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
     let cache = args.cache_dir.clone().unwrap_or_else(crate::motion_cli::default_cache_dir);
     let files = collect_clips(&args.clips)?;

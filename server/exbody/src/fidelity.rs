@@ -647,7 +647,7 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
         return sweep(args, &cfg, &mut policy, &scenarios, &initial);
     }
     let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
-    crate::session::wire_keypoints(&mut policy, &model)?;
+    crate::session::wire_keypoints(&mut policy, &model, &cfg)?;
     let mut rapier = RapierSim::new(model, cfg.clone());
     let mut mujoco = if args.no_mujoco { None } else { Some(spawn_mujoco(args, &cfg)?) };
     let mujoco_label = mujoco.as_ref().map(MujocoSim::describe);

@@ -54,6 +54,18 @@ pub struct LoopOptions {
     /// new one warm from the first tick. 0: the switch is instant (recordings made before).
     #[serde(default)]
     pub switch_blend_secs: f64,
+    /// Automatic policy selection by the reference's action label (`None`: only
+    /// `select_policy` changes the controller). Carries the registry's text, so a replay
+    /// makes the same decisions.
+    #[serde(default)]
+    pub selection: Option<SelectionOptions>,
+}
+
+/// The registry and the selector's timing ([`exbody_policy::selection`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SelectionOptions {
+    pub registry_toml: String,
+    pub selector: exbody_policy::SelectorConfig,
 }
 
 /// A controller switch in progress ([`LoopOptions::switch_blend_secs`]).
@@ -477,6 +489,8 @@ pub struct TickRecord {
     /// A clip is being recorded since this tick (`start_recording`; the recorder writes it
     /// at `stop_recording`).
     pub clip_from_tick: Option<u64>,
+    /// Automatic selection's last decision with its reason (`policy: reason`).
+    pub selection: Option<Arc<str>>,
 }
 
 impl TickRecord {
@@ -615,6 +629,9 @@ struct Bookkeeping {
     balancing: Option<(usize, Option<u64>)>,
     /// A `select_policy` cross-fade in progress.
     switch_blend: Option<SwitchBlend>,
+    /// Automatic selection by label ([`LoopOptions::selection`]) and its last decision.
+    selector: Option<exbody_policy::Selector>,
+    selection: Option<Arc<str>>,
 }
 
 fn copy_parts(
@@ -680,7 +697,9 @@ impl RtLoop {
             shaper: None,
             estop: false,
             balancing: None,
-                switch_blend: None,
+            switch_blend: None,
+            selector: None,
+            selection: None,
         };
         let standing_pose = twin.config().default_pose();
         let standing_height_m = twin.config().sim.spawn_height_m;
@@ -715,9 +734,25 @@ impl RtLoop {
             })?),
             None => None,
         };
-        self.book.shaper = options.shaper.map(ReferenceShaper::new);
+        self.book.shaper = options.shaper.clone().map(ReferenceShaper::new);
+        self.book.selector = match &options.selection {
+            Some(sel) => {
+                let registry = exbody_policy::Registry::parse(&sel.registry_toml)?;
+                let names = self.controller_names();
+                if let Some(e) = registry.entries.iter().find(|e| !names.contains(&e.name)) {
+                    anyhow::bail!("registry policy `{}` is not a loaded controller (have: {})", e.name, names.join(", "));
+                }
+                Some(exbody_policy::Selector::new(registry, sel.selector, self.control_hz))
+            }
+            None => None,
+        };
         self.options = options;
         Ok(())
+    }
+
+    /// The selector's last decision and its reason (None without automatic selection).
+    pub fn selection(&self) -> Option<&str> {
+        self.book.selection.as_deref()
     }
 
     pub fn options(&self) -> &LoopOptions {
@@ -814,7 +849,20 @@ impl RtLoop {
                 }
             }
             ControlCommand::SelectPolicy { name } => {
-                let idx = if name.is_empty() { Some(0) } else { self.controllers.iter().position(|k| k.name() == name) };
+                // With automatic selection a named policy is a manual override that holds
+                // until `select_policy ""` hands back to the selector (from the generalist).
+                let auto = self.book.selector.as_ref().map(|s| s.registry().generalist().name.clone());
+                let wanted = match (&auto, name.is_empty()) {
+                    (Some(g), true) => g.as_str(),
+                    (None, true) => self.controllers[0].name(),
+                    _ => name.as_str(),
+                };
+                let idx = self.controllers.iter().position(|k| k.name() == wanted);
+                if let (Some(_), Some(sel)) = (idx, self.book.selector.as_mut()) {
+                    let d = sel.set_manual((!name.is_empty()).then_some(name.as_str()));
+                    tracing::info!(sender = c.sender, policy = %d.policy, "policy selection: {}", d.reason);
+                    self.book.selection = Some(format!("{}: {}", d.policy, d.reason).into());
+                }
                 match idx {
                     Some(i) => self.switch_controller(i),
                     None => {
@@ -984,6 +1032,29 @@ impl RtLoop {
         }
     }
 
+    /// Automatic selection: the source's label (none while it is stale) to the selector; a
+    /// decision switches (cross-faded) to its policy. Not while the balance controller holds
+    /// the twin or an e-stop stands it. True when the controller changed.
+    fn select_by_label(&mut self, stale: bool) -> bool {
+        if self.book.balancing.is_some() || self.book.estop {
+            return false;
+        }
+        let label = if stale { None } else { self.book.last_reference.as_ref().and_then(|f| f.label.clone()) };
+        let tick = self.book.tick;
+        let Some(d) = self.book.selector.as_mut().and_then(|s| s.decide(tick, label.as_deref())) else {
+            return false;
+        };
+        tracing::info!(tick, policy = %d.policy, "policy selection: {}", d.reason);
+        self.book.selection = Some(format!("{}: {}", d.policy, d.reason).into());
+        match self.controllers.iter().position(|c| c.name() == d.policy) {
+            Some(i) if i != self.book.active_controller => {
+                self.switch_controller(i);
+                true
+            }
+            _ => true,
+        }
+    }
+
     /// One tick: controls, reference, controller, physics, record (returned, and handed to
     /// the sinks unless muted).
     pub fn step_once(&mut self) -> Arc<TickRecord> {
@@ -1036,6 +1107,7 @@ impl RtLoop {
             info_changed = true;
         }
         info_changed |= self.balance_handover(&sensors_before, tracked.as_deref());
+        info_changed |= self.select_by_label(stale);
         let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };
         let mut targets = self.controllers[self.book.active_controller].act(&input);
         // A failing policy hands over to the standing controller, in this very tick.
@@ -1117,6 +1189,7 @@ impl RtLoop {
             controls,
             info_changed,
             clip_from_tick: self.book.clip_from,
+            selection: self.book.selection.clone(),
         });
         if !self.muted {
             for s in &self.sinks {

@@ -74,9 +74,20 @@ pub struct ServeArgs {
     /// `select_policy` control or `--controller`.
     #[arg(long = "policy")]
     pub policies: Vec<PathBuf>,
-    /// The controller to start with (default: reference_pd).
+    /// The controller to start with (default: reference_pd; with --registry its generalist).
     #[arg(long)]
     pub controller: Option<String>,
+    /// A policy registry (`policies/registry.toml`): its policies are offered, and the
+    /// reference's action label selects among them (a specialist while its label holds, the
+    /// generalist otherwise); `select_policy <name>` overrides, `select_policy ""` resumes.
+    #[arg(long)]
+    pub registry: Option<PathBuf>,
+    /// A specialist's label must hold this long before it takes over (s).
+    #[arg(long, default_value_t = 0.5)]
+    pub select_dwell_secs: f64,
+    /// Another label must hold this long before a specialist hands back (s).
+    #[arg(long, default_value_t = 1.0)]
+    pub select_release_secs: f64,
     /// Stop after this much simulated time (default: run until Ctrl-C).
     #[arg(long)]
     pub duration_secs: Option<f64>,
@@ -214,12 +225,24 @@ pub fn controllers(
     for path in policy_manifests {
         let mut policy = assets::load_policy(path)?;
         check_rate(policy.manifest(), config).with_context(|| format!("policy {}", path.display()))?;
-        wire_keypoints(&mut policy, model)?;
+        wire_keypoints(&mut policy, model, config)?;
         tracing::info!(policy = policy.name(), manifest = %path.display(), "policy loaded");
         out.push(Box::new(policy));
         manifests.push(Some(path.display().to_string()));
     }
     Ok((out, manifests))
+}
+
+/// A registry file: the selection options (its text, the timing) and its manifests' paths
+/// (relative ones from the repository root, where the registry's own are written).
+pub fn load_registry(path: &std::path::Path, dwell_secs: f64, release_secs: f64) -> Result<(Option<crate::rt::SelectionOptions>, Vec<PathBuf>)> {
+    anyhow::ensure!((0.0..=10.0).contains(&dwell_secs), "--select-dwell-secs {dwell_secs} is not in [0, 10]");
+    anyhow::ensure!((0.0..=10.0).contains(&release_secs), "--select-release-secs {release_secs} is not in [0, 10]");
+    let text = assets::read_text(path)?;
+    let registry = exbody_policy::Registry::parse(&text).with_context(|| format!("registry {}", path.display()))?;
+    let manifests = registry.entries.iter().map(|e| PathBuf::from(&e.manifest)).collect();
+    let selector = exbody_policy::SelectorConfig { dwell_secs, release_secs };
+    Ok((Some(crate::rt::SelectionOptions { registry_toml: text, selector }), manifests))
 }
 
 /// Refuses a policy trained at another control rate than the twin's loop runs at: run at the
@@ -235,14 +258,25 @@ pub fn check_rate(manifest: &exbody_policy::Manifest, config: &TwinConfig) -> Re
     Ok(())
 }
 
-/// Gives a policy that observes the robot's key bodies (`keybody_diff`) forward kinematics
-/// of `model`; other policies are left alone.
-pub fn wire_keypoints(policy: &mut exbody_policy::OnnxPolicy, model: &Arc<exbody_twin::G1Model>) -> Result<bool> {
-    if !policy.manifest().obs.iter().any(|t| t.kind == exbody_policy::TermKind::KeybodyDiff) {
+/// Gives a policy forward kinematics of `model`: the robot's key bodies when it observes them
+/// (`keybody_diff`), and a reference frame's own key bodies when it reads them
+/// (`ref_keypoints_local`, `keybody_diff`) and the frame has none (the built-in program, live
+/// blends). Other policies are left alone. True when anything was wired.
+pub fn wire_keypoints(policy: &mut exbody_policy::OnnxPolicy, model: &Arc<exbody_twin::G1Model>, config: &TwinConfig) -> Result<bool> {
+    let robot = policy.manifest().obs.iter().any(|t| t.kind == exbody_policy::TermKind::KeybodyDiff);
+    let reference = policy.reads_reference_keypoints();
+    if !robot && !reference {
         return Ok(false);
     }
-    let fk = exbody_twin::KeypointFk::new(Arc::clone(model))?;
-    policy.set_keypoint_provider(Arc::new(move |s, out| fk.compute(s, out)));
+    let fk = Arc::new(exbody_twin::KeypointFk::new(Arc::clone(model))?);
+    if robot {
+        let fk = Arc::clone(&fk);
+        policy.set_keypoint_provider(Arc::new(move |s, out| fk.compute(s, out)));
+    }
+    if reference {
+        let config = config.clone();
+        policy.set_reference_keypoint_provider(Arc::new(move |f, out| fk.compute(&crate::eval::reference_sensors(f, &config), out)));
+    }
     Ok(true)
 }
 
@@ -341,9 +375,21 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let control_hz = config.control_hz();
     let physics_hz = 1.0 / config.sim.dt_secs;
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
-    let (controllers, manifests) = controllers(&config, &model, &args.policies)?;
+    let (selection, registry_manifests) = match &args.registry {
+        Some(path) => load_registry(path, args.select_dwell_secs, args.select_release_secs)?,
+        None => (None, Vec::new()),
+    };
+    let mut manifest_paths = args.policies.clone();
+    manifest_paths.extend(registry_manifests.into_iter().filter(|p| !args.policies.contains(p)));
+    let (controllers, manifests) = controllers(&config, &model, &manifest_paths)?;
+    // With a registry the session starts on its generalist (unless --controller says otherwise).
+    let initial_controller = args.controller.clone().or_else(|| {
+        selection.as_ref().and_then(|s: &crate::rt::SelectionOptions| {
+            exbody_policy::Registry::parse(&s.registry_toml).ok().map(|r| r.generalist().name.clone())
+        })
+    });
     let builtin = BuiltinProgram::embedded_with(config.default_pose(), config.sim.spawn_height_m, args.builtin_walk)?;
-    if args.builtin_walk && args.controller.as_deref().is_none_or(|c| c == ReferencePd::NAME) {
+    if args.builtin_walk && initial_controller.as_deref().is_none_or(|c| c == ReferencePd::NAME) {
         tracing::warn!("--builtin-walk with reference_pd: the puppet cannot step and will fall in the walk");
     }
     anyhow::ensure!(
@@ -369,6 +415,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         }),
         balance_controller: args.balance.clone(),
         switch_blend_secs: args.switch_blend_secs,
+        selection,
     };
     // The retargeter's G1 model, parsed once: file sources and human pose frames share it.
     let retarget_model = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
@@ -422,7 +469,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
             .map(|(c, m)| recording::ControllerInfo { name: c.name().to_owned(), hash: c.content_hash(), manifest: m.clone() })
             .collect(),
         initial_source: args.source.clone(),
-        initial_controller: args.controller.clone(),
+        initial_controller: initial_controller.clone(),
         control_hz,
         physics_hz,
         host: host_description(),
@@ -465,7 +512,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     }
     let mut rt = RtLoop::new(twin, controllers, &args.source, Box::new(live), vec![rerun_q.clone(), zenoh_q.clone(), record_q.clone()])?;
     rt.set_options(loop_options)?;
-    if let Some(name) = &args.controller {
+    if let Some(name) = &initial_controller {
         rt.select_controller(name)?;
     }
     println!("exbody session {id}");

@@ -425,7 +425,7 @@ fn teacher_policy_gets_robot_keypoints_from_the_twin() {
     assert_eq!(bare.observation_stats().missing_robot_keypoints, 1, "unwired: keypoints missing");
 
     let mut wired = exbody::assets::load_policy(&teacher).expect("teacher");
-    assert!(exbody::session::wire_keypoints(&mut wired, &model).expect("wires"));
+    assert!(exbody::session::wire_keypoints(&mut wired, &model, &cfg).expect("wires"));
     for _ in 0..3 {
         wired.act(&input);
     }
@@ -433,8 +433,27 @@ fn teacher_policy_gets_robot_keypoints_from_the_twin() {
     // The keybody_diff block differs from the unwired one (robot keypoints are not zeros).
     assert_ne!(wired.last_observation(), bare.last_observation());
 
-    let mut student = exbody::assets::load_policy(&repo_root().join("policies/exbody2_student.toml")).expect("student");
-    assert!(!exbody::session::wire_keypoints(&mut student, &model).expect("no-op"), "the student has no keybody term");
+    // The student reads the reference's key bodies: a frame without them (the built-in
+    // program's) gets the forward kinematics of its own pose, not zeros.
+    let student_manifest = repo_root().join("policies/exbody2_student.toml");
+    let mut unwired = exbody::assets::load_policy(&student_manifest).expect("student");
+    let mut student = exbody::assets::load_policy(&student_manifest).expect("student");
+    assert!(exbody::session::wire_keypoints(&mut student, &model, &cfg).expect("wires"), "the student reads reference key bodies");
+    let mut frame = samples::motion_frame();
+    frame.keypoints_m = None;
+    let input = exbody_twin::ControlInput { sensors: &s, reference: Some(&frame), velocity_cmd: [0.0; 3] };
+    student.act(&input);
+    unwired.act(&input);
+    let mut want = [0.0; 36];
+    exbody_twin::KeypointFk::new(Arc::clone(&model)).expect("fk").compute(&exbody::eval::reference_sensors(&frame, &cfg), &mut want);
+    // ref_keypoints_local: after 10 x 75 proprio and 23 reference joints
+    let block = |p: &exbody_policy::OnnxPolicy| p.last_observation()[773..809].to_vec();
+    let got = block(&student);
+    assert!(want.iter().any(|v| v.abs() > 0.05), "a real pose has key bodies away from the pelvis");
+    for (g, w) in got.iter().zip(want) {
+        assert!((f64::from(*g) - w).abs() < 1e-5, "student ref key bodies {got:?} vs FK {want:?}");
+    }
+    assert!(block(&unwired).iter().all(|v| *v == 0.0), "unwired, a frame without key bodies reads zeros");
 }
 
 /// Observation layouts built by the engine on a state recorded by the demo

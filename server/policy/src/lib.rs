@@ -17,6 +17,7 @@ mod math;
 mod metadata;
 pub mod observation;
 pub mod policy;
+pub mod selection;
 
 pub use joints::{G1_JOINTS_29, G1_WRIST_JOINTS, JointMap};
 pub use manifest::{
@@ -24,7 +25,8 @@ pub use manifest::{
     PhaseEncoding, PhaseSpec, PolicyKind, ReferenceSource, TermKind, WristHandling, YawAlignment,
 };
 pub use observation::{ModelReference, ObservationBuilder, ObservationInput, ObservationStats, ReferenceInput};
-pub use policy::{FailReason, HealthMonitor, KeypointProvider, OnnxPolicy, PolicyHealth, PolicyStatus};
+pub use policy::{FailReason, HealthMonitor, KeypointProvider, OnnxPolicy, PolicyHealth, PolicyStatus, ReferenceKeypointProvider};
+pub use selection::{Decision, Registry, RegistryEntry, Role, Selector, SelectorConfig};
 
 /// Why a manifest or a policy was refused.
 #[derive(Debug, thiserror::Error)]

@@ -15,7 +15,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
 
-use exbody_schema::{ACTION_DIM, G1_WRIST_JOINTS, NUM_KEY_BODIES, NUM_WRISTS};
+use exbody_schema::{ACTION_DIM, G1_WRIST_JOINTS, MotionFrame, NUM_KEY_BODIES, NUM_WRISTS};
 use exbody_twin::{ControlInput, Controller, Gains, Sensors, WristCommand};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::{bail, format_err};
@@ -23,7 +23,7 @@ use tract_onnx::tract_hir::infer::{Factoid, GenericFactoid};
 
 use crate::PolicyError;
 use crate::joints::JointMap;
-use crate::manifest::{Manifest, ReferenceSource, WristHandling};
+use crate::manifest::{Manifest, ReferenceSource, TermKind, WristHandling};
 use crate::metadata;
 use crate::observation::{ModelReference, ObservationBuilder, ObservationInput, ObservationStats, ReferenceInput};
 
@@ -147,6 +147,10 @@ impl HealthMonitor {
 /// Shared (an `Arc`), so a copied policy ([`Controller::boxed_clone`]) keeps it.
 pub type KeypointProvider = Arc<dyn Fn(&Sensors, &mut [f64; 3 * NUM_KEY_BODIES]) + Send + Sync>;
 
+/// The local key bodies of a reference pose (forward kinematics of its joints and root
+/// orientation), for sources whose frames carry none (the built-in program, blends).
+pub type ReferenceKeypointProvider = Arc<dyn Fn(&MotionFrame, &mut [f64; 3 * NUM_KEY_BODIES]) + Send + Sync>;
+
 /// Model tensors the policy feeds and reads, by position.
 #[derive(Clone)]
 struct ModelIo {
@@ -178,6 +182,7 @@ pub struct OnnxPolicy {
     motion_step: u64,
     keypoints: Option<KeypointProvider>,
     keypoint_buf: [f64; 3 * NUM_KEY_BODIES],
+    reference_keypoints: Option<ReferenceKeypointProvider>,
     health: Arc<HealthShared>,
     last_error: Option<String>,
     /// FNV-1a of the ONNX bytes and of the parsed manifest, for recordings.
@@ -345,6 +350,7 @@ impl OnnxPolicy {
             motion_step,
             keypoints: None,
             keypoint_buf: [0.0; 3 * NUM_KEY_BODIES],
+            reference_keypoints: None,
             health: Arc::new(HealthShared::default()),
             last_error: None,
             content_hash: format!(
@@ -416,6 +422,7 @@ impl OnnxPolicy {
             motion_step: self.motion_step,
             keypoints: self.keypoints.clone(),
             keypoint_buf: self.keypoint_buf,
+            reference_keypoints: self.reference_keypoints.clone(),
             health: Arc::new(self.health.copied()),
             last_error: self.last_error.clone(),
             content_hash: self.content_hash.clone(),
@@ -425,6 +432,17 @@ impl OnnxPolicy {
     /// Wires the robot's local key-body positions (for `keybody_diff`).
     pub fn set_keypoint_provider(&mut self, provider: KeypointProvider) {
         self.keypoints = Some(provider);
+    }
+
+    /// Wires the key bodies of a reference frame that has none (for `ref_keypoints_local`
+    /// and `keybody_diff`): its own forward kinematics instead of zeros.
+    pub fn set_reference_keypoint_provider(&mut self, provider: ReferenceKeypointProvider) {
+        self.reference_keypoints = Some(provider);
+    }
+
+    /// Whether the observation reads the reference's key bodies.
+    pub fn reads_reference_keypoints(&self) -> bool {
+        self.manifest.obs.iter().any(|t| matches!(t.kind, TermKind::RefKeypointsLocal | TermKind::KeybodyDiff))
     }
 
     /// The default-pose targets returned while failed.
@@ -561,7 +579,16 @@ impl Controller for OnnxPolicy {
             }
             None => None,
         };
-        let reference = match (&self.manifest.reference, &self.model_ref, input.reference) {
+        // A frame without key bodies gets its own (forward kinematics of its pose).
+        let filled = match (&self.reference_keypoints, input.reference) {
+            (Some(fk), Some(f)) if f.keypoints_m.is_none() && matches!(self.manifest.reference, ReferenceSource::MotionFrame) => {
+                let mut k = [0.0; 3 * NUM_KEY_BODIES];
+                fk(f, &mut k);
+                Some(MotionFrame { keypoints_m: Some(k.to_vec()), ..f.clone() })
+            }
+            _ => None,
+        };
+        let reference = match (&self.manifest.reference, &self.model_ref, filled.as_ref().or(input.reference)) {
             (ReferenceSource::Model { .. }, Some(r), _) => ReferenceInput::Model(r),
             (ReferenceSource::MotionFrame, _, Some(f)) => ReferenceInput::Motion(f),
             _ => ReferenceInput::None,

@@ -117,6 +117,7 @@ pub fn session_info() -> SessionInfo {
         clip_from_tick: Some(200),
         clips: vec!["recordings/20261212-154600-abcd-clip1.exrec".into()],
         replay: Some(crate::ReplayStatus { tick: 450, first_tick: 100, total_ticks: 600, speed: 0.5, paused: true, seeking_to: Some(520) }),
+        selection: Some("exbody2_walk: label `walk` held 0.50 s (dwell 0.50 s)".into()),
     }
 }
 

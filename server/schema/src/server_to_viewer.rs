@@ -87,6 +87,9 @@ pub struct SessionInfo {
     /// Set when the server is a replay (`exbody replay --publish`).
     #[serde(default)]
     pub replay: Option<ReplayStatus>,
+    /// Automatic policy selection's last decision and its reason (`policy: reason`).
+    #[serde(default)]
+    pub selection: Option<String>,
 }
 
 /// Where a replay stands (`SessionInfo.replay`).
