@@ -1326,6 +1326,7 @@ def sample_session_info() -> SessionInfo:
         clip_from_tick=200,
         clips=["recordings/20261212-154600-abcd-clip1.exrec"],
         replay=ReplayStatus(tick=450, first_tick=100, total_ticks=600, speed=0.5, paused=True, seeking_to=520),
+        selection="exbody2_walk: label `walk` held 0.50 s (dwell 0.50 s)",
     )
 
 

@@ -769,3 +769,59 @@ def test_g1_batch_fallen(g1):
     sim.state = low
     sim.state[0, sim.qpos0 + sim.fq + 2] = 0.3
     assert list(sim.fallen()) == [True, True]
+
+
+def test_g1_batch_without_visual_meshes_is_the_same_physics():
+    """The training model drops the visual meshes (76 MB per environment's model): masses,
+    inertias and 0.4 s of pushed, noisy-target stepping are identical to the full model's."""
+    from g1_mujoco import G1Batch
+
+    tm = obsmod.Manifest.load(obsmod.TWIST2_MANIFEST)
+    body = tm.index_of(list(EXBODY2_JOINTS))
+    lean = G1Batch(2, tm.kp[body], tm.kd[body], nthread=1)
+    full = G1Batch(2, tm.kp[body], tm.kd[body], nthread=1, visual_meshes=True)
+    assert lean.base_model.nmesh == 0 and full.base_model.nmesh > 0
+    assert lean.base_model.nbuffer < 0.2 * full.base_model.nbuffer
+    assert np.array_equal(lean.base_model.body_mass, full.base_model.body_mass)
+    assert np.array_equal(lean.base_model.body_inertia, full.base_model.body_inertia)
+    rng = np.random.default_rng(3)
+    for sim in (lean, full):
+        sim.reset(np.arange(2), np.tile([0.0, 0.0, 0.79], (2, 1)), np.tile([1.0, 0, 0, 0], (2, 1)), np.tile(tm.default[body], (2, 1)))
+    for k in range(20):
+        targets = tm.default[body] + rng.normal(0, 0.1, size=(2, 23))
+        if k == 5:
+            for sim in (lean, full):
+                sim.push(np.array([1]), np.array([[0.4, -0.2, 0.0]]))
+        lean.step(targets)
+        full.step(targets)
+        assert np.array_equal(lean.qpos, full.qpos) and np.array_equal(lean.qvel, full.qvel), f"step {k}"
+
+
+def test_compare_pools_steps_and_judges_against_the_baseline(tmp_path, capsys):
+    """compare.py on hand-made reports: per-step means pooled over clips (not means of clip
+    means), only the clips every report has, the no-fall share, the MPKPE ratio and the
+    two-sided target verdict (a policy can fail on falls or on error)."""
+    import compare
+
+    base = {"results": [_result("01", "twin", 4, 0, 100, 0.02, 0.1), _result("02", "twin", 4, 0, 300, 0.06, 0.1),
+                        _result("09", "twin", 4, 0, 100, 0.5, 0.5)]}  # 09: only here, left out
+    good = {"results": [_result("01", "twin", 4, 0, 100, 0.03, 0.1), _result("02", "twin", 4, 0, 300, 0.07, 0.1)]}
+    bad = {"results": [_result("01", "twin", 4, 2, 100, 0.02, 0.1), _result("02", "twin", 4, 0, 300, 0.06, 0.1)]}
+    far = {"results": [_result("01", "twin", 4, 0, 100, 0.2, 0.1), _result("02", "twin", 4, 0, 300, 0.2, 0.1)]}
+    paths = {}
+    for name, rep in (("base", base), ("good", good), ("bad", bad), ("far", far)):
+        paths[name] = tmp_path / f"{name}.json"
+        paths[name].write_text(json.dumps(rep))
+    compare.main([*(f"--report={n}={p}" for n, p in paths.items()), "--baseline", "base", "--sims", "twin"])
+    rows = {ln.split("|")[2].strip(): [c.strip() for c in ln.split("|")[1:-1]]
+            for ln in capsys.readouterr().out.splitlines() if ln.startswith("| all |")}
+    # base MPKPE = 0.5 * (upper 0.5 + lower pooled (0.02 * 100 + 0.06 * 300) / 400 = 0.05) = 0.275
+    assert rows["base"][2] == "2" and float(rows["base"][6]) == pytest.approx(0.275, abs=1e-4), rows["base"]
+    assert rows["good"][9].startswith("pass"), rows["good"]
+    assert rows["bad"][4] == "75.0%" and rows["bad"][9].startswith("fail"), rows["bad"]  # 2 of 8 loops fell
+    # far: lower 0.2 -> MPKPE 0.35, ratio 1.27 < 1.5: passes; a tighter bound fails it
+    assert float(rows["far"][8]) == pytest.approx(0.35 / 0.275, abs=0.01) and rows["far"][9].startswith("pass")
+    compare.main([*(f"--report={n}={p}" for n, p in paths.items()), "--baseline", "base", "--sims", "twin",
+                  "--max-mpkpe-ratio", "1.2"])
+    far_tight = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| all | far |")][0]
+    assert "fail" in far_tight, far_tight

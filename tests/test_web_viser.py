@@ -140,6 +140,10 @@ def test_hud_says_what_the_state_says():
     assert standing["reference"].value == "standing (source silent)" and standing["reference"].level == "warn"
     unshaped = {r.key: r for r in hudmod.rows(_snap(M.replace(st, reference_mode=None), info))}
     assert unshaped["reference"].value == "as sent" and unshaped["reference"].level == "idle"
+    # Automatic selection: the decision and its reason; without a registry it says so.
+    assert rows["selection"].value == info.selection and rows["selection"].level == "ok"
+    manual = {r.key: r for r in hudmod.rows(_snap(st, M.replace(info, selection=None)))}
+    assert manual["selection"].value == "manual (no registry)" and manual["selection"].level == "idle"
     evil = M.replace(st, source="<img src=x onerror=alert(1)>")
     html = hudmod.to_html(hudmod.rows(_snap(evil, info)))
     assert "<img" not in html and "&lt;img" in html

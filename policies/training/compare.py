@@ -3,7 +3,8 @@
 
 Each report holds, per clip and simulator, the error sums over every step of every loop and the
 falls. For each clip group (`--group NAME=SPEC`: `all`, `category:cmu/walk,deepmimic/walk`,
-`clips:<file of names>` such as a run's held-out list, `not-clips:<file>`) and simulator this
+`clips:<file of names>` such as a run's held-out list, `not-clips:<file>`, and `A+B` for both)
+and simulator this
 prints one row per policy: clips, loops without a fall, E_vel, MPKPE, MPJPE (the paper's
 per-step averages over every loop), and, against the policy named by `--baseline`, the MPKPE
 ratio and the verdict of `--target` (no fall in >= 90 % of loops and MPKPE within 1.5x of the
@@ -47,6 +48,10 @@ def names_in(path: str) -> set[str]:
 
 
 def group_filter(spec: str):
+    """A clip filter; `A+B` keeps the clips both A and B keep."""
+    if "+" in spec:
+        parts = [group_filter(p) for p in spec.split("+")]
+        return lambda r: all(f(r) for f in parts)
     kind, _, arg = spec.partition(":")
     if kind == "all":
         return lambda r: True

@@ -60,10 +60,22 @@ class Randomisation:
                    motor_strength=(0.9, 1.1))
 
 
+def strip_visual_meshes(spec) -> None:
+    """Deletes the visual meshes (mesh geoms that touch nothing, and the mesh assets): 76 MB of
+    the model's 81, copied into every environment's model otherwise. The bodies' inertials are
+    explicit in the MJCF, so masses and inertias do not change (`tests/test_training.py` checks
+    that the trajectories are the same)."""
+    for g in list(spec.geoms):
+        if g.type == mujoco.mjtGeom.mjGEOM_MESH and g.contype == 0 and g.conaffinity == 0:
+            spec.delete(g)
+    for mesh in list(spec.meshes):
+        spec.delete(mesh)
+
+
 class G1Batch:
     def __init__(self, n: int, kp: np.ndarray, kd: np.ndarray, *, twin_config: Path = TWIN_CONFIG,
                  nthread: int | None = None, randomisation: Randomisation | None = None, seed: int = 0,
-                 foot_sensors: bool = False):
+                 foot_sensors: bool = False, visual_meshes: bool = False):
         with open(twin_config, "rb") as f:
             self.cfg = tomllib.load(f)
         if mujoco_g1.wrists_pd(self.cfg):
@@ -78,7 +90,13 @@ class G1Batch:
                                 objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=f, reftype=mujoco.mjtObj.mjOBJ_GEOM,
                                 refname="floor", intprm=[3, 3, 1])  # data found|force, reduce netforce, num 1
 
-        base, _, _ = mujoco_g1.build(self.cfg, twin_joint_params=False, edit=add_foot_sensors if foot_sensors else None)
+        def edit(spec):
+            if not visual_meshes:
+                strip_visual_meshes(spec)
+            if foot_sensors:
+                add_foot_sensors(spec)
+
+        base, _, _ = mujoco_g1.build(self.cfg, twin_joint_params=False, edit=edit)
         self.foot_sensor_adr = None
         if foot_sensors:
             self.foot_sensor_adr = np.array([int(base.sensor_adr[mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_SENSOR, f"contact_{f}")])

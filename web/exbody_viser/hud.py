@@ -96,7 +96,7 @@ def rows(snap: Snapshot, sender: str | None = None) -> list[Row]:
     out.append(Row("session", "Session", info.session_id if info else "-", "ok" if info else "idle"))
     if st is None:
         for key, label in (("source", "Source"), ("policy", "Policy"), ("reference", "Reference"),
-                           ("label", "Action"), ("run", "State"),
+                           ("label", "Action"), ("selection", "Selection"), ("run", "State"),
                            ("error", "Tracking error"), ("worst", "Worst joint"), ("loop", "Loop"),
                            ("rejected", "Rejected")):
             out.append(Row(key, label, "-", "idle"))
@@ -108,6 +108,9 @@ def rows(snap: Snapshot, sender: str | None = None) -> list[Row]:
         mode_level = "idle" if mode is None else ("ok" if mode == "tracking" else "warn")
         out.append(Row("reference", "Reference", mode or "as sent", mode_level))
         out.append(Row("label", "Action", st.label or "-", "ok" if st.label else "idle"))
+        # Automatic selection by label (serve --registry): its last decision and the reason.
+        selection = getattr(info, "selection", None) if info else None
+        out.append(Row("selection", "Selection", selection or "manual (no registry)", "ok" if selection else "idle"))
         if st.fallen:
             run, run_level = "FALLEN", "bad"
         elif st.paused:

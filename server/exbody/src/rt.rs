@@ -59,6 +59,10 @@ pub struct LoopOptions {
     /// makes the same decisions.
     #[serde(default)]
     pub selection: Option<SelectionOptions>,
+    /// A switched-to controller starts warm ([`exbody_twin::Controller::warm_start`]) from
+    /// the PD targets the twin holds (false in recordings made before: they replay as made).
+    #[serde(default)]
+    pub warm_switch: bool,
 }
 
 /// The registry and the selector's timing ([`exbody_policy::selection`]).
@@ -632,6 +636,8 @@ struct Bookkeeping {
     /// Automatic selection by label ([`LoopOptions::selection`]) and its last decision.
     selector: Option<exbody_policy::Selector>,
     selection: Option<Arc<str>>,
+    /// The PD targets of the last tick (what a switched-to controller warm-starts from).
+    last_targets: Option<[f64; ACTION_DIM]>,
 }
 
 fn copy_parts(
@@ -700,6 +706,7 @@ impl RtLoop {
             switch_blend: None,
             selector: None,
             selection: None,
+            last_targets: None,
         };
         let standing_pose = twin.config().default_pose();
         let standing_height_m = twin.config().sim.spawn_height_m;
@@ -927,13 +934,24 @@ impl RtLoop {
         let total = (self.options.switch_blend_secs * self.control_hz).round() as u32;
         if i == from || total == 0 {
             self.activate_controller(i);
+            self.warm_start(i);
             return;
         }
         let old_gains = self.controllers[from].gains();
         self.activate_controller(i);
+        self.warm_start(i);
         self.twin.set_gains(old_gains);
         self.book.switch_blend = Some(SwitchBlend { from, done: 0, total });
         tracing::info!(tick = self.book.tick, from = self.controllers[from].name(), to = self.controllers[i].name(), ticks = total, "controller switch: cross-fading");
+    }
+
+    /// [`LoopOptions::warm_switch`]: the new controller starts from the targets the twin holds.
+    fn warm_start(&mut self, i: usize) {
+        if self.options.warm_switch
+            && let Some(t) = self.book.last_targets
+        {
+            self.controllers[i].warm_start(&t);
+        }
     }
 
     fn activate_controller(&mut self, i: usize) {
@@ -1152,6 +1170,7 @@ impl RtLoop {
                 self.twin.set_wrist_command(wrists.as_ref());
             }
             self.twin.step(&targets);
+            self.book.last_targets = Some(targets);
         }
         let sensors = self.twin.sensors();
 

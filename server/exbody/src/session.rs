@@ -416,6 +416,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         balance_controller: args.balance.clone(),
         switch_blend_secs: args.switch_blend_secs,
         selection,
+        warm_switch: true,
     };
     // The retargeter's G1 model, parsed once: file sources and human pose frames share it.
     let retarget_model = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;

@@ -656,6 +656,22 @@ impl Controller for OnnxPolicy {
         targets
     }
 
+    /// The last action as if the policy had commanded `targets_rad` (inverting target =
+    /// default + scale x action, clipped): its first observation after a switch then says what
+    /// the twin is doing, not "zero action".
+    fn warm_start(&mut self, targets_rad: &[f64; ACTION_DIM]) {
+        let clip = self.manifest.action.clip.unwrap_or(f64::INFINITY);
+        for (t, target) in targets_rad.iter().enumerate() {
+            if let Some(p) = self.map.policy_of(t) {
+                let scale = self.manifest.action.scale[p];
+                if scale != 0.0 && target.is_finite() {
+                    let a = ((target - self.manifest.joints[p].default_rad) / scale).clamp(-clip, clip);
+                    self.last_action[p] = a as f32;
+                }
+            }
+        }
+    }
+
     /// Identifies the weights and the manifest (gains, layout) in recordings.
     fn needs_fallback(&self) -> bool {
         self.health_monitor().needs_fallback()

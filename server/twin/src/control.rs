@@ -34,6 +34,10 @@ pub trait Controller: Send {
     fn act(&mut self, input: &ControlInput<'_>) -> [f64; ACTION_DIM];
     /// Called when the controller becomes active (clear histories).
     fn reset(&mut self) {}
+    /// Just activated (after [`Controller::reset`]) while the twin holds `targets_rad`: a
+    /// controller with memory (its last action, an observation history) starts from them
+    /// instead of from zero, so its first action is not a jump. Default: nothing.
+    fn warm_start(&mut self, _targets_rad: &[f64; ACTION_DIM]) {}
     /// True when the controller can no longer be trusted (a policy producing non-finite
     /// actions, an inference error): the loop then switches to the standing controller.
     fn needs_fallback(&self) -> bool {
