@@ -3,7 +3,8 @@
 
 Each report holds, per clip and simulator, the error sums over every step of every loop and the
 falls. For each clip group (`--group NAME=SPEC`: `all`, `category:cmu/walk,deepmimic/walk`,
-`clips:<file of names>` such as a run's held-out list, `not-clips:<file>`, and `A+B` for both)
+`clips:<file of names>` such as a run's held-out list, `trained-clips:<run's clips.txt>`,
+`not-clips:<file>`, and `A+B` for both)
 and simulator this
 prints one row per policy: clips, loops without a fall, E_vel, MPKPE, MPJPE (the paper's
 per-step averages over every loop), and, against the policy named by `--baseline`, the MPKPE
@@ -61,10 +62,15 @@ def group_filter(spec: str):
     if kind == "clips":
         names = names_in(arg)
         return lambda r: r["clip"] in names
+    if kind == "trained-clips":
+        # a dagger run's clips.txt: its training clips (the lines that are not "held")
+        names = {ln.split("\t")[0] for ln in Path(arg).read_text().splitlines()
+                 if ln and not ln.startswith("#") and not ln.startswith("held\t")}
+        return lambda r: r["clip"] in names
     if kind == "not-clips":
         names = names_in(arg)
         return lambda r: r["clip"] not in names
-    raise SystemExit(f"unknown group {spec!r} (all, category:..., clips:FILE, not-clips:FILE)")
+    raise SystemExit(f"unknown group {spec!r} (all, category:..., clips:FILE, trained-clips:FILE, not-clips:FILE)")
 
 
 def summarise(results: list[dict]) -> dict:

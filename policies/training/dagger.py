@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         last = it + 1 == args.iters
         if frozen and ((it + 1) % args.ckpt_every == 0 or last):
             save_checkpoint(ckpt, student, opt, it + 1, total_steps, log)
-            export(student, student_m, layout, args.out, args.name, hidden, train, held, teacher_m)
+            export(student, student_m, layout, args.out, args.name, hidden, train, held, teacher_m, role_of(args))
             plot_curves(log, args.out / "curves.png")
     return 0
 
@@ -312,7 +312,17 @@ def save_checkpoint(path: Path, student, opt, it: int, steps: int, log: list) ->
     os.replace(tmp, path)
 
 
-def export(student, m: Manifest, layout: Manifest, out: Path, name: str, hidden: list[int], train, held, teacher_m) -> Path:
+def role_of(args) -> tuple[str, str]:
+    """(what the exported student is, its one-line description) for the manifest."""
+    if args.labels:
+        start = f"fine-tuned from {args.init}" if args.init else "trained from scratch"
+        return (f"ExBody2-layout specialist for {args.labels}, {start}",
+                f"specialist tracker for {args.labels} motions in the ExBody2 student layout, distilled from TWIST2")
+    return ("ExBody2-layout generalist student", "general whole-body tracker in the ExBody2 student layout, distilled from TWIST2")
+
+
+def export(student, m: Manifest, layout: Manifest, out: Path, name: str, hidden: list[int], train, held, teacher_m,
+           role: tuple[str, str] = ("ExBody2-layout generalist student", "general whole-body tracker in the ExBody2 student layout, distilled from TWIST2")) -> Path:
     """`<name>.onnx` (obs [batch, 819] -> actions [batch, 23]) and `<name>.toml`, the manifest:
     the ExBody2 student layout (its [[obs]] list as in policies/exbody2_student.toml) with the
     student's joint values."""
@@ -334,7 +344,7 @@ def export(student, m: Manifest, layout: Manifest, out: Path, name: str, hidden:
     joints = "\n".join(
         f'  {{ name = "{n}", kp = {kp:.1f}, kd = {kd:.1f}, default_rad = {d:.4f} }},'
         for n, kp, kd, d in zip(m.names, m.kp, m.kd, m.default))
-    manifest = f'''# ExBody2-layout generalist student, trained here (policies/training/dagger.py): DAgger from
+    manifest = f'''# {role[0]}, trained here (policies/training/dagger.py): DAgger from
 # TWIST2's general tracker (MIT, copyright Yanjie Ze; Ze et al. 2025) in MuJoCo on {len(train)} retargeted
 # clips ({len(held)} held out). Observation: the ExBody2 student layout (policies/exbody2_student.toml,
 # 819 values); MLP {StudentObs.SIZE} -> {" -> ".join(map(str, hidden))} -> 23 with its normaliser in the graph.
@@ -344,7 +354,7 @@ name = "{name}"
 kind = "exbody2_student"
 source = "exbody policies/training/dagger.py (teacher: {teacher_m.path.name})"
 license = "Apache-2.0"
-description = "general whole-body tracker in the ExBody2 student layout, distilled from TWIST2"
+description = "{role[1]}"
 control_rate_hz = 50.0
 history_order = "step_major"
 history_init = "repeat_first"

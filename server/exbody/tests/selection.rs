@@ -1,0 +1,233 @@
+//! Automatic policy selection in the loop, with the shipped policies (`policies/registry.toml`:
+//! the ExBody2 generalist and its walk and dance specialists, all committed, no `../shared`):
+//! the built-in program cycles through labelled motions (idle, gesture, dance, squat, balance,
+//! walk), the selector hands the twin to the specialist of each label after its dwell and back
+//! to the generalist after its release, cross-faded; the same session with hard switches jumps
+//! more; a recording of it replays with the same decisions, bit for bit.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use exbody::rt::{Inputs, LiveInputs, LoopOptions, RtLoop, SelectionOptions, SimClock, SinkQueue, TickRecord};
+use exbody_motion::BuiltinProgram;
+use exbody_policy::SelectorConfig;
+use exbody_twin::{Twin, TwinConfig};
+
+fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+const REGISTRY: &str = "policies/registry.toml";
+const DWELL: f64 = 0.5;
+const RELEASE: f64 = 1.0;
+
+fn registry_loop(blend_secs: f64, sinks: Vec<SinkQueue>) -> (RtLoop, LoopOptions) {
+    registry_loop_with(blend_secs, true, sinks)
+}
+
+fn registry_loop_with(blend_secs: f64, warm_switch: bool, sinks: Vec<SinkQueue>) -> (RtLoop, LoopOptions) {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let (options, manifests) = exbody::session::load_registry(&repo_root().join(REGISTRY), DWELL, RELEASE).expect("registry");
+    let manifests: Vec<PathBuf> = manifests.into_iter().map(|m| repo_root().join(m)).collect();
+    let (ctrls, _) = exbody::session::controllers(&cfg, &model, &manifests).expect("controllers");
+    let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+    let builtin = BuiltinProgram::embedded_with(cfg.default_pose(), cfg.sim.spawn_height_m, true).expect("builtin");
+    let inputs = Arc::new(Inputs::default());
+    let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(LiveInputs::new(inputs, builtin)), sinks).expect("loop");
+    let options = LoopOptions {
+        shaper: Some(Default::default()),
+        switch_blend_secs: blend_secs,
+        selection: options,
+        warm_switch,
+        ..Default::default()
+    };
+    lp.set_options(options.clone()).expect("options");
+    lp.select_controller("exbody2_generalist").expect("generalist");
+    (lp, options)
+}
+
+fn run(blend_secs: f64, warm_switch: bool, ticks: u64) -> (Vec<Arc<TickRecord>>, u64) {
+    let sink = SinkQueue::new("t", ticks as usize + 10);
+    let rx = sink.receiver();
+    let (mut lp, _) = registry_loop_with(blend_secs, warm_switch, vec![sink]);
+    let falls = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(ticks)).falls;
+    (rx.try_iter().collect(), falls)
+}
+
+fn label(r: &TickRecord) -> Option<&str> {
+    r.reference.as_ref().and_then(|f| f.label.as_deref())
+}
+
+/// The policy the selector must want at each tick, from the labels alone (an independent
+/// statement of the rule: a specialist once its label has held DWELL, the generalist once a
+/// label without a specialist has held RELEASE).
+fn expected(recs: &[Arc<TickRecord>]) -> Vec<String> {
+    let specialist = |l: Option<&str>| match l {
+        Some("walk") => Some("exbody2_walk"),
+        Some("dance") => Some("exbody2_dance"),
+        _ => None,
+    };
+    let mut want = "exbody2_generalist".to_owned();
+    let mut since = 0usize;
+    let mut out = Vec::new();
+    for (i, r) in recs.iter().enumerate() {
+        if i > 0 && label(r) != label(&recs[i - 1]) {
+            since = i;
+        }
+        let held = (i - since) as f64 / 50.0;
+        match specialist(label(r)) {
+            Some(s) if held + 1e-9 >= DWELL => want = s.to_owned(),
+            None if held + 1e-9 >= RELEASE => want = "exbody2_generalist".to_owned(),
+            _ => {}
+        }
+        out.push(want.clone());
+    }
+    out
+}
+
+fn tick_jump(recs: &[Arc<TickRecord>], i: usize) -> f64 {
+    recs[i].targets_rad.iter().zip(&recs[i + 1].targets_rad).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+}
+
+/// The largest one-tick PD target change within 30 ticks after a switch, and everywhere else
+/// (the motion's own).
+fn jumps(recs: &[Arc<TickRecord>], switches: &[usize]) -> (f64, f64) {
+    let near = |i: usize| switches.iter().any(|&k| i + 2 >= k && i < k + 30);
+    let (mut at, mut away) = (0.0f64, 0.0f64);
+    for i in 0..recs.len() - 1 {
+        let j = tick_jump(recs, i);
+        if near(i) { at = at.max(j) } else { away = away.max(j) }
+    }
+    (at, away)
+}
+
+fn switches_of(recs: &[Arc<TickRecord>]) -> Vec<usize> {
+    (1..recs.len()).filter(|&i| recs[i].controller != recs[i - 1].controller).collect()
+}
+
+#[test]
+fn the_selector_follows_the_labels_blended_without_a_fall() {
+    // Two passes of the 40 s program and the idle after (dance at 10 s, squat at 16 s, walk at
+    // 30 s, idle at 40 s): 8 switches, the last 1 s into the third pass.
+    let ticks = 4100;
+    let (recs, falls) = run(0.5, true, ticks);
+    assert_eq!(recs.len() as u64, ticks);
+    let want = expected(&recs);
+    let switches: Vec<usize> = (1..recs.len()).filter(|&i| recs[i].controller != recs[i - 1].controller).collect();
+    let names: Vec<(usize, &str)> = switches.iter().map(|&i| (i, &*recs[i].controller)).collect();
+    eprintln!("switches (tick, to): {names:?}");
+    // The loop acts on the decision in the tick it is made: active == wanted, every tick.
+    for (i, (r, w)) in recs.iter().zip(&want).enumerate() {
+        assert_eq!(&*r.controller, w.as_str(), "tick {i} (label {:?}): active {} wanted {w}", label(r), r.controller);
+    }
+    assert_eq!(switches.len(), 8, "{names:?}");
+    for s in ["exbody2_walk", "exbody2_dance", "exbody2_generalist"] {
+        assert!(names.iter().any(|(_, n)| *n == s), "{s} never took over: {names:?}");
+    }
+    assert_eq!(falls, 0, "the twin fell under automatic selection");
+    let last = recs.iter().rev().find_map(|r| r.selection.clone()).expect("a decision is reported");
+    assert!(last.contains(':') && (last.contains("held") || last.contains("label")), "decision without a reason: {last}");
+    // What a switch costs: the largest one-tick PD target change in the 30 ticks after the
+    // switches against the largest anywhere else (the motion's own), three ways.
+    let (blend_at, blend_away) = jumps(&recs, &switches);
+    let (hard, hard_falls) = run(0.0, true, ticks);
+    let (cold, cold_falls) = run(0.0, false, ticks);
+    let (hard_at, hard_away) = jumps(&hard, &switches_of(&hard));
+    let (cold_at, cold_away) = jumps(&cold, &switches_of(&cold));
+    eprintln!(
+        "| switching (8 switches, 82 s) | max one-tick PD target change after a switch (rad) | elsewhere (rad) | falls |\n\
+         |---|---:|---:|---:|\n\
+         | warm start, 0.5 s cross-fade (serve's default) | {blend_at:.3} | {blend_away:.3} | {falls} |\n\
+         | warm start, hard | {hard_at:.3} | {hard_away:.3} | {hard_falls} |\n\
+         | cold (history and last action from zero), hard | {cold_at:.3} | {cold_away:.3} | {cold_falls} |"
+    );
+    assert_eq!(switches_of(&hard), switches, "the decisions do not depend on the blend");
+    // No spike of its own: a switch moves the targets no more than the motion does elsewhere.
+    assert!(blend_at <= 1.25 * blend_away, "a switch spikes: {blend_at:.3} rad vs {blend_away:.3} elsewhere");
+    // And the warm start and the blend are what keep it so: a cold hard switch jumps.
+    assert!(cold_at > 1.5 * blend_at, "a cold hard switch jumps no more ({cold_at:.3}) than the blended one ({blend_at:.3})");
+}
+
+#[test]
+fn a_recorded_session_with_automatic_selection_replays_bit_for_bit() {
+    let dir = std::env::temp_dir().join(format!("exbody-selection-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("sel.exrec");
+    let q = SinkQueue::new("recorder", 3000);
+    let (mut lp, options) = registry_loop(0.5, vec![q.clone()]);
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let manifests = exbody::session::load_registry(&repo_root().join(REGISTRY), DWELL, RELEASE).expect("registry").1;
+    let controllers = std::iter::once(exbody::recording::ControllerInfo {
+        name: "reference_pd".into(),
+        hash: exbody_twin::Controller::content_hash(&exbody_twin::ReferencePd::from_config(&cfg)),
+        manifest: None,
+    })
+    .chain(manifests.iter().map(|m| {
+        let p = exbody::assets::load_policy(&repo_root().join(m)).expect("policy");
+        exbody::recording::ControllerInfo {
+            name: exbody_twin::Controller::name(&p).to_owned(),
+            hash: exbody_twin::Controller::content_hash(&p),
+            manifest: Some(repo_root().join(m).display().to_string()),
+        }
+    }))
+    .collect();
+    let header = exbody::recording::RecordingHeader {
+        format_version: exbody::recording::FORMAT_VERSION,
+        schema_version: exbody_schema::SCHEMA_VERSION,
+        exbody_version: env!("CARGO_PKG_VERSION").to_owned(),
+        session_id: "selection-test".into(),
+        started_unix_secs: 0.0,
+        twin_config_toml: exbody_twin::DEFAULT_CONFIG_TOML.to_owned(),
+        urdf_hash: String::new(),
+        controllers,
+        initial_source: "builtin".into(),
+        initial_controller: Some("exbody2_generalist".into()),
+        control_hz: 50.0,
+        physics_hz: 500.0,
+        host: "test".into(),
+        trimmed_from: None,
+        clip_from_tick: None,
+        loop_options: options,
+    };
+    let recorder = exbody::recording::spawn_recorder(&path, &header, q.receiver(), || 0, None).expect("recorder");
+    // 32 s: through gesture, dance (a specialist in and out) and squat.
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(1600));
+    drop(lp);
+    drop(q);
+    recorder.join().expect("recorder thread").expect("recorder");
+    let rec = exbody::recording::read_recording(&path).expect("recording");
+    let switched = rec.ticks.windows(2).filter(|w| w[0].state.controller != w[1].state.controller).count();
+    assert!(switched >= 2, "the recorded session has {switched} switches");
+    let (outcome, _) = exbody::replay::replay_headless(&rec, None, None, None).expect("replay");
+    assert_eq!(outcome.first_divergence, None, "the replay diverged");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_bad_registry_is_refused_with_the_reason() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+    let (ctrls, _) = exbody::session::controllers(&cfg, &model, &[repo_root().join("policies/exbody2_generalist.toml")]).expect("controllers");
+    let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+    let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(LiveInputs::new(Arc::new(Inputs::default()), builtin)), vec![]).expect("loop");
+    // The registry names specialists this loop has not loaded.
+    let text = std::fs::read_to_string(repo_root().join(REGISTRY)).expect("registry");
+    let options = LoopOptions {
+        selection: Some(SelectionOptions { registry_toml: text, selector: SelectorConfig::default() }),
+        ..Default::default()
+    };
+    let e = lp.set_options(options).expect_err("unloaded specialists").to_string();
+    assert!(e.contains("exbody2_walk") && e.contains("not a loaded controller"), "{e}");
+    let broken = "[[policy]]\nname = \"a\"\nmanifest = \"a.toml\"\nrole = \"specialist\"\n";
+    let e = lp
+        .set_options(LoopOptions {
+            selection: Some(SelectionOptions { registry_toml: broken.into(), selector: SelectorConfig::default() }),
+            ..Default::default()
+        })
+        .expect_err("broken")
+        .to_string();
+    assert!(e.contains("needs the labels"), "{e}");
+}
