@@ -231,3 +231,48 @@ fn a_bad_registry_is_refused_with_the_reason() {
         .to_string();
     assert!(e.contains("needs the labels"), "{e}");
 }
+
+/// The issue's switching run, too long for every test run (about 4 minutes): 26 passes of the
+/// built-in program (104 automatic switches) against the generalist alone on the same
+/// references; falls, the largest one-tick PD target change after a switch, and the mean
+/// joint error to the tracked reference over the whole sequence. Run with
+/// `cargo test --release -p exbody --test selection -- --ignored --nocapture`; the printed
+/// table is in the README.
+#[test]
+#[ignore = "long: 2 x 52 000 ticks; run with --ignored --nocapture"]
+fn a_hundred_automatic_switches() {
+    let ticks = 26 * 2000 + 100;
+    let mean_joint_error = |recs: &[Arc<TickRecord>]| -> f64 {
+        let errs: Vec<f64> = recs
+            .iter()
+            .filter_map(|r| {
+                let f = r.tracked.as_ref()?;
+                let q = &r.sensors.joint_pos_rad;
+                Some(q.iter().zip(&f.joint_pos_rad).map(|(a, b)| (a - b).abs()).sum::<f64>() / q.len() as f64)
+            })
+            .collect();
+        errs.iter().sum::<f64>() / errs.len() as f64
+    };
+    let (auto, auto_falls) = run(0.5, true, ticks);
+    let switches = switches_of(&auto);
+    let (at, away) = jumps(&auto, &switches);
+    // The generalist alone: the same loop, automatic selection off.
+    let sink = SinkQueue::new("t", ticks as usize + 10);
+    let rx = sink.receiver();
+    let (mut lp, mut options) = registry_loop(0.5, vec![sink]);
+    options.selection = None;
+    lp.set_options(options).expect("options");
+    let gen_falls = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(ticks)).falls;
+    let generalist: Vec<Arc<TickRecord>> = rx.try_iter().collect();
+    eprintln!(
+        "| run ({ticks} ticks) | switches | falls | max one-tick target change after a switch / elsewhere (rad) | mean |q - reference| (rad) |\n\
+         |---|---:|---:|---:|---:|\n\
+         | automatic selection | {} | {auto_falls} | {at:.3} / {away:.3} | {:.4} |\n\
+         | generalist only | 0 | {gen_falls} | - | {:.4} |",
+        switches.len(),
+        mean_joint_error(&auto),
+        mean_joint_error(&generalist)
+    );
+    assert!(switches.len() >= 100, "{} switches", switches.len());
+    assert_eq!(auto_falls, 0, "falls under automatic selection");
+}
