@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -63,6 +62,7 @@ import observations as obsmod  # noqa: E402
 import rotations as rot  # noqa: E402
 import twist2_obs_reference as ref  # noqa: E402
 from exbody_msgs import EXBODY2_JOINTS  # noqa: E402
+from training_support import run_bin, train_env, training_python  # noqa: E402
 from test_e2e_serve import exbody_bin, free_port, require  # noqa: E402
 from test_twist2_obs import block_report  # noqa: E402
 
@@ -77,17 +77,8 @@ OBS_TOL = 1e-4
 REF_TOL = 1e-5
 
 
-def missing_prerequisite(msg: str) -> None:
-    """`require`'s rule for things that are not files (the training venv)."""
-    if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
-        pytest.fail(msg)
-    pytest.skip(msg)
 
 
-def run_bin(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    p = subprocess.run([str(exbody_bin()), *args], capture_output=True, text=True, timeout=timeout, cwd=REPO)
-    assert p.returncode == 0, f"exbody {' '.join(args)}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}"
-    return p
 
 
 def trace_eval(manifest: Path, clip: Path, out: Path, ticks: int, cache: Path | None = None) -> list[dict]:
@@ -512,24 +503,9 @@ def test_twist2_obs_matches_the_reference_implementation(tmp_path):
 
 @pytest.fixture(scope="module")
 def train_python() -> Path:
-    env_py = os.environ.get("EXBODY_TRAIN_PYTHON")
-    if env_py:
-        return Path(env_py)
-    timeout = float(os.environ.get("EXBODY_TRAIN_VENV_TIMEOUT", "120"))
-    try:
-        p = subprocess.run(["bash", str(TRAINING / "setup_venv.sh")], capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        missing_prerequisite(f"the training venv was not made within {timeout:.0f} s (policies/training/setup_venv.sh; "
-                             "EXBODY_TRAIN_VENV_TIMEOUT gives it longer)")
-    if p.returncode != 0:
-        missing_prerequisite(f"policies/training/setup_venv.sh failed: {p.stderr[-2000:]}")
-    py = Path(p.stdout.strip().splitlines()[-1])
-    assert py.is_file(), p.stdout
-    return py
+    return training_python()
 
 
-def train_env() -> dict:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 @pytest.fixture(scope="module")

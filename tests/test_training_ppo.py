@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -49,7 +48,8 @@ TRAINING = REPO / "policies" / "training"
 sys.path.insert(0, str(TRAINING))
 sys.path.insert(0, str(REPO / "tests"))
 
-from test_e2e_serve import exbody_bin, free_port, require  # noqa: E402
+from training_support import missing_prerequisite, run_bin, train_env, training_python  # noqa: E402
+from test_e2e_serve import free_port, require  # noqa: E402
 
 SHARED = REPO.parent / "shared"
 CMU_02 = SHARED / "data" / "mocap" / "cmu" / "amc" / "02"
@@ -59,20 +59,10 @@ OBS_TOL = 1e-4
 NAME = "exbody2_teacher"
 
 
-def missing_prerequisite(msg: str) -> None:
-    if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
-        pytest.fail(msg)
-    pytest.skip(msg)
 
 
-def run_bin(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    p = subprocess.run([str(exbody_bin()), *args], capture_output=True, text=True, timeout=timeout, cwd=REPO)
-    assert p.returncode == 0, f"exbody {' '.join(args)}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}"
-    return p
 
 
-def train_env() -> dict:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 # ---- rewards on hand-made states ------------------------------------------------------------
@@ -274,20 +264,7 @@ def test_keybody_fk_is_mujoco_and_the_clips_convention(fk, retargeted):
 
 @pytest.fixture(scope="module")
 def train_python() -> Path:
-    env_py = os.environ.get("EXBODY_TRAIN_PYTHON")
-    if env_py:
-        return Path(env_py)
-    timeout = float(os.environ.get("EXBODY_TRAIN_VENV_TIMEOUT", "120"))
-    try:
-        p = subprocess.run(["bash", str(TRAINING / "setup_venv.sh")], capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        missing_prerequisite(f"the training venv was not made within {timeout:.0f} s (policies/training/setup_venv.sh; "
-                             "EXBODY_TRAIN_VENV_TIMEOUT gives it longer)")
-    if p.returncode != 0:
-        missing_prerequisite(f"policies/training/setup_venv.sh failed: {p.stderr[-2000:]}")
-    py = Path(p.stdout.strip().splitlines()[-1])
-    assert py.is_file(), p.stdout
-    return py
+    return training_python()
 
 
 @pytest.fixture(scope="module")
