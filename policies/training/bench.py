@@ -2,7 +2,8 @@
 """Throughput of the CPU training backend (`g1_mujoco.G1Batch`), policy steps per second.
 
 For each batch size and thread count: `G1Batch.step` (one `mujoco.rollout` call per policy step,
-10 physics steps of PD each) on standing G1s with targets jittered around the default pose,
+10 physics steps of PD each) on standing G1s with targets jittered around the default pose, with
+one shared model (no randomisation) and with a randomised model per environment (training's),
 against the reference measured in the same run: the same model stepped by a plain Python loop
 of `mujoco.mj_step` over the environments (one thread). Then, with `--dagger`, a whole DAgger
 iteration (teacher ONNX + observations + student + physics, and the student's updates) read
@@ -29,7 +30,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from g1_mujoco import G1Batch  # noqa: E402
+from g1_mujoco import G1Batch, Randomisation  # noqa: E402
 from observations import TWIST2_MANIFEST, Manifest  # noqa: E402
 
 sys.path.insert(0, str(HERE.parents[1] / "motion_sources"))
@@ -84,18 +85,23 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(0)
     print(f"machine: {platform.machine()} / {platform.processor() or platform.platform()} / "
           f"mujoco {mujoco.__version__}; {args.repeats} repeats, median (min-max)\n")
-    print("| envs | threads | G1Batch (rollout) steps/s | reference: mj_step loop steps/s | ratio |")
-    print("|---:|---:|---:|---:|---:|")
+    print("| envs | threads | G1Batch, one shared model (no randomisation) steps/s | G1Batch, a randomised model per env steps/s "
+          "| reference: mj_step loop steps/s | ratio shared / reference | ratio per-env / reference |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     for n in args.envs:
         steps = max(5, int(args.seconds * 50))
         ref = None
         for th in args.threads:
             sim = G1Batch(n, tm.kp[body], tm.kd[body], nthread=th)
+            assert sim.shared_model
             if ref is None:
                 ref = [rate_loop(sim, default, steps, rng) for _ in range(args.repeats)]
             got = [rate_batch(sim, default, steps, rng) for _ in range(args.repeats)]
-            print(f"| {n} | {th} | {spread(got)} | {spread(ref)} | {statistics.median(got) / statistics.median(ref):.2f} |",
-                  flush=True)
+            dr = G1Batch(n, tm.kp[body], tm.kd[body], nthread=th, randomisation=Randomisation.paper())
+            got_dr = [rate_batch(dr, default, steps, rng) for _ in range(args.repeats)]
+            r = statistics.median(ref)
+            print(f"| {n} | {th} | {spread(got)} | {spread(got_dr)} | {spread(ref)} | {statistics.median(got) / r:.2f} | "
+                  f"{statistics.median(got_dr) / r:.2f} |", flush=True)
     if args.dagger:
         rows = [json.loads(x) for x in (args.dagger / "log.jsonl").read_text().splitlines() if x.strip()]
         rows = [r for r in rows if r.get("loss") is not None]

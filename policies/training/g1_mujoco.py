@@ -127,12 +127,21 @@ class G1Batch:
         if len(self.foot_geoms) == 0:
             raise ValueError(f"no colliding geoms on the foot bodies {feet}")
         self.randomisation = randomisation or Randomisation()
-        self.models = [copy.deepcopy(base) for _ in range(n)]
+        # One model per environment only when something is randomised (a shared one is 5 MB
+        # instead of 5 MB x n; no consistent speed difference, BENCHMARKS.md).
+        self.shared_model = self.randomisation == Randomisation()
+        if self.shared_model:
+            m0 = copy.deepcopy(base)
+            self.models = [m0] * n
+        else:
+            self.models = [copy.deepcopy(base) for _ in range(n)]
         self.rerandomise(np.arange(n))
         self.nthread = nthread or max(1, os.cpu_count() or 1)
         self.datas = [mujoco.MjData(base) for _ in range(self.nthread)]
         self.scratch = mujoco.MjData(base)
         self.pool = rollout.Rollout(nthread=self.nthread)
+        # rollout takes and returns mjSTATE_FULLPHYSICS: the solver's warm start does not carry
+        # over between policy steps (it does between mj_step calls).
         self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         self.nstate = mujoco.mj_stateSize(base, self.spec)
         self.decimation = int(self.cfg["sim"]["decimation"])
@@ -158,6 +167,8 @@ class G1Batch:
 
     def rerandomise(self, ids: np.ndarray) -> None:
         r, u = self.randomisation, self.rng.uniform
+        if self.shared_model:
+            ids = np.arange(1)  # one model; its draws are all 1 (no randomisation)
         for i in ids:
             m = self.models[i]
             m.geom_friction[self.floor, 0] = self.base_friction[0] * u(*r.friction)
