@@ -51,7 +51,27 @@ def require(paths: list[Path], what: str) -> None:
         pytest.fail(f"exbody binary not found at {exbody_bin()} (build it or set EXBODY_BIN)")
 
 
+_HANDED_OUT: set[int] = set()
+
+
 def free_port() -> int:
+    """A loopback port free now, below the kernel's ephemeral range (32768-60999 here): a port
+    the kernel hands out (bind to 0) can be taken by any outgoing connection before the server
+    under test binds it, which once failed a test with "Address already in use". Never the same
+    port twice in one test process."""
+    import random
+
+    for _ in range(200):
+        port = random.randint(20000, 32000)
+        if port in _HANDED_OUT:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _HANDED_OUT.add(port)
+        return port
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
