@@ -509,6 +509,9 @@ class TwinState:
         ("rejected_msgs", ("u64",)),
         ("wrist_pos_rad", ("opt_fvec",)),
         ("reference_mode", ("opt_str",)),
+        ("recognised_label", ("opt_str",)),
+        ("recognised_confidence", ("opt_f64",)),
+        ("switch_blend", ("opt_f64",)),
     )
 
     tick: int
@@ -533,6 +536,11 @@ class TwinState:
     wrist_pos_rad: list[float] | None = None
     #: What the loop does with the reference (tracking, blending, standing ...); None: unshaped.
     reference_mode: str | None = None
+    #: The action recogniser's label at its last run and its probability (with a recogniser).
+    recognised_label: str | None = None
+    recognised_confidence: float | None = None
+    #: A controller cross-fade in progress: how far (0..1); None: none.
+    switch_blend: float | None = None
 
 
 @dataclass(kw_only=True)
@@ -719,6 +727,9 @@ def _validate_twin_state(t: TwinState) -> None:
     check_values("ref_joint_pos_rad", t.ref_joint_pos_rad, ACTION_DIM)
     if t.wrist_pos_rad is not None:
         check_values("wrist_pos_rad", t.wrist_pos_rad, NUM_WRISTS)
+    for name, v in (("recognised_confidence", t.recognised_confidence), ("switch_blend", t.switch_blend)):
+        if v is not None and not (0.0 <= v <= 1.0):
+            raise SchemaError.invalid(name, f"{_fmt_float(v)} is not in [0, 1]")
 
 
 def _validate_session_info(s: SessionInfo) -> None:
@@ -1305,6 +1316,9 @@ def sample_twin_state() -> TwinState:
         rejected_msgs=3,
         wrist_pos_rad=_ramp(NUM_WRISTS, 0.3),
         reference_mode="tracking",
+        recognised_label="walk",
+        recognised_confidence=0.875,
+        switch_blend=0.25,
     )
 
 

@@ -87,6 +87,15 @@ pub fn load_policy_with(manifest_path: &Path, change: impl FnOnce(&mut exbody_po
     exbody_policy::OnnxPolicy::load(&bytes, manifest).map_err(|e| anyhow::anyhow!("{}: {e}", manifest_path.display()))
 }
 
+/// The action recogniser of `manifest_path` (`recogniser.toml`; its model beside it).
+pub fn load_recogniser(manifest_path: &Path) -> Result<exbody_policy::Recogniser> {
+    let text = read_text(manifest_path)?;
+    let manifest = exbody_policy::RecogniserManifest::parse(&text).with_context(|| format!("recogniser manifest {}", manifest_path.display()))?;
+    let onnx = manifest_path.parent().unwrap_or(Path::new(".")).join(&manifest.model);
+    let bytes = std::fs::read(&onnx).with_context(|| format!("reading the recogniser {}", onnx.display()))?;
+    exbody_policy::Recogniser::load(&bytes, manifest).map_err(|e| anyhow::anyhow!("{}: {e}", manifest_path.display()))
+}
+
 /// A file of this repository (a helper script, the venv's Python), looked up from the current
 /// folder upwards, then in the source tree the binary was built from.
 pub fn repo_file(rel: &str) -> PathBuf {

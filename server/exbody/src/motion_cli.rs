@@ -26,6 +26,24 @@ pub enum MotionCommand {
     Retarget(RetargetArgs),
     /// Log a clip (human skeleton + retargeted G1, or a library clip) to rerun.
     Inspect(InspectArgs),
+    /// Run the action recogniser over clips played once at the control rate, as the loop
+    /// would: one line per run (tick, label, probability), then each clip's summary.
+    Recognise(RecogniseArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct RecogniseArgs {
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// The recogniser manifest.
+    #[arg(long, default_value = session::DEFAULT_RECOGNISER)]
+    pub recogniser: PathBuf,
+    /// One JSON object a run (with every class's probability) instead of text.
+    #[arg(long)]
+    pub json: bool,
+    /// G1 URDF for clips that need retargeting (default: the installed description).
+    #[arg(long)]
+    pub urdf: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Default)]
@@ -112,7 +130,53 @@ pub fn run(cmd: &MotionCommand) -> Result<()> {
         MotionCommand::Import(a) => import(a),
         MotionCommand::Retarget(a) => retarget(a),
         MotionCommand::Inspect(a) => inspect(a),
+        MotionCommand::Recognise(a) => recognise(a),
     }
+}
+
+fn recognise(args: &RecogniseArgs) -> Result<()> {
+    let path = if args.recogniser.is_relative() && !args.recogniser.exists() {
+        assets::repo_file(&args.recogniser.display().to_string())
+    } else {
+        args.recogniser.clone()
+    };
+    let recogniser = assets::load_recogniser(&path)?;
+    let model = robot_model(args.urdf.as_deref())?;
+    let hz = recogniser.manifest().control_hz;
+    for file in &args.files {
+        let track = load_track(file, &model, &default_cache_dir())?;
+        let label = track.label.clone();
+        let options = exbody_motion::player::PlayOptions { looping: false, ..Default::default() };
+        let player = exbody_motion::player::ClipPlayer::new(track, options).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+        let ticks = (player.pass_secs() * hz).floor() as u64 + 1;
+        let mut state = recogniser.state();
+        let (mut runs, mut agree) = (0_u64, 0_u64);
+        for tick in 0..ticks {
+            let f = player.frame("recognise", tick, tick as f64 / hz);
+            let joint_pos_rad = <[f64; exbody_schema::ACTION_DIM]>::try_from(f.joint_pos_rad.as_slice())
+                .map_err(|_| anyhow::anyhow!("{}: a frame with {} joints", file.display(), f.joint_pos_rad.len()))?;
+            let pose = exbody_policy::RecogniserPose { root_pos_m: f.root_pos_m, root_quat_wxyz: f.root_quat_wxyz, joint_pos_rad };
+            let Some(r) = state.push(&recogniser, tick, pose).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))? else {
+                continue;
+            };
+            runs += 1;
+            agree += u64::from(label.as_deref() == Some(r.label.as_str()));
+            if args.json {
+                let line = serde_json::json!({"file": file.display().to_string(), "tick": tick, "label": r.label,
+                    "confidence": r.confidence, "probs": r.probs});
+                println!("{line}");
+            } else {
+                println!("{}  tick {tick:5}  {:<10} p {:.3}", file.display(), r.label, r.confidence);
+            }
+        }
+        let share = if runs > 0 { agree as f64 / runs as f64 } else { 0.0 };
+        if args.json {
+            println!("{}", serde_json::json!({"file": file.display().to_string(), "clip_label": label, "runs": runs, "agree": share}));
+        } else {
+            println!("{}: label {}, {runs} runs, {:.0}% agree", file.display(), label.as_deref().unwrap_or("-"), 100.0 * share);
+        }
+    }
+    Ok(())
 }
 
 // ---------------------------------------------------------------- loading

@@ -222,6 +222,9 @@ impl ReplaySetup {
                 }
             }
             let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks.clone())?;
+            if let Some(r) = crate::session::recorded_recogniser(&rec.header.loop_options)? {
+                rt.set_recogniser(r);
+            }
             rt.set_options(rec.header.loop_options.clone())?;
             // The counterfactual controller (from the start), else the one the session started with.
             let first = if self.switch_at == 0 { controller } else { None };

@@ -70,6 +70,31 @@ pub struct LoopOptions {
 pub struct SelectionOptions {
     pub registry_toml: String,
     pub selector: exbody_policy::SelectorConfig,
+    /// The action recogniser for references without a label (`None`: the source's labels
+    /// only; recordings made before have none).
+    #[serde(default)]
+    pub recogniser: Option<RecogniserOptions>,
+}
+
+/// Which recogniser the loop runs ([`exbody_policy::recogniser`]) and whose labels win.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RecogniserOptions {
+    /// The manifest as given (a replay loads the model from it again).
+    pub manifest_path: String,
+    /// The model's content hash ([`exbody_policy::Recogniser::content_hash`]).
+    pub onnx_hash: String,
+    pub label_from: LabelFrom,
+}
+
+/// Where the selector's label comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum LabelFrom {
+    /// The source's label when its frames carry one, the recogniser's otherwise.
+    #[default]
+    Source,
+    /// The recogniser's alone (the source's labels are ignored).
+    Recogniser,
 }
 
 /// A controller switch in progress ([`LoopOptions::switch_blend_secs`]).
@@ -495,6 +520,10 @@ pub struct TickRecord {
     pub clip_from_tick: Option<u64>,
     /// Automatic selection's last decision with its reason (`policy: reason`).
     pub selection: Option<Arc<str>>,
+    /// The action recogniser's label at its last run and its probability.
+    pub recognised: Option<(Arc<str>, f64)>,
+    /// A controller cross-fade in progress: how far (0..1).
+    pub switch_blend: Option<f64>,
 }
 
 impl TickRecord {
@@ -525,6 +554,9 @@ impl TickRecord {
             rejected_msgs: self.rejected_msgs,
             wrist_pos_rad: s.wrists.map(|w| w.pos_rad.to_vec()),
             reference_mode: self.reference_mode.map(str::to_owned),
+            recognised_label: self.recognised.as_ref().map(|(l, _)| l.to_string()),
+            recognised_confidence: self.recognised.as_ref().map(|(_, p)| *p),
+            switch_blend: self.switch_blend,
         }
     }
 }
@@ -600,6 +632,8 @@ pub struct RtLoop {
     standing_pose: [f64; ACTION_DIM],
     standing_height_m: f64,
     events: Vec<ShaperEvent>,
+    /// The action recogniser's model ([`RtLoop::set_recogniser`]).
+    recogniser: Option<exbody_policy::Recogniser>,
 }
 
 /// Everything of a loop that stepping changes, copied after some tick: the twin's physics,
@@ -638,6 +672,11 @@ struct Bookkeeping {
     selection: Option<Arc<str>>,
     /// The PD targets of the last tick (what a switched-to controller warm-starts from).
     last_targets: Option<[f64; ACTION_DIM]>,
+    /// The recogniser's window and last output, and the source it is of.
+    recognition: Option<exbody_policy::RecogniserState>,
+    recognition_source: Option<Arc<str>>,
+    /// Its last confident-or-not label and probability (for the records).
+    recognised: Option<(Arc<str>, f64)>,
 }
 
 fn copy_parts(
@@ -707,6 +746,9 @@ impl RtLoop {
             selector: None,
             selection: None,
             last_targets: None,
+            recognition: None,
+            recognition_source: None,
+            recognised: None,
         };
         let standing_pose = twin.config().default_pose();
         let standing_height_m = twin.config().sim.spawn_height_m;
@@ -723,6 +765,7 @@ impl RtLoop {
             standing_pose,
             standing_height_m,
             events: Vec::new(),
+            recogniser: None,
         };
         let gains = lp.controllers[0].gains();
         lp.twin.set_gains(gains);
@@ -753,8 +796,30 @@ impl RtLoop {
             }
             None => None,
         };
+        self.book.recognition = match options.selection.as_ref().and_then(|s| s.recogniser.as_ref()) {
+            Some(ro) => {
+                let r = self.recogniser.as_ref().ok_or_else(|| {
+                    anyhow::anyhow!("the selection runs the recogniser {} but none is loaded", ro.manifest_path)
+                })?;
+                if r.content_hash() != ro.onnx_hash {
+                    tracing::warn!("recogniser {} differs from the recorded one ({} vs {})", ro.manifest_path, r.content_hash(), ro.onnx_hash);
+                }
+                Some(r.state())
+            }
+            None => None,
+        };
         self.options = options;
         Ok(())
+    }
+
+    /// The action recogniser automatic selection may run (before [`Self::set_options`]).
+    pub fn set_recogniser(&mut self, recogniser: exbody_policy::Recogniser) {
+        self.recogniser = Some(recogniser);
+    }
+
+    /// The recogniser's last output (None without one or before it ran).
+    pub fn recognition(&self) -> Option<&exbody_policy::Recognition> {
+        self.book.recognition.as_ref().and_then(|s| s.last())
     }
 
     /// The selector's last decision and its reason (None without automatic selection).
@@ -1057,19 +1122,72 @@ impl RtLoop {
         if self.book.balancing.is_some() || self.book.estop {
             return false;
         }
-        let label = if stale { None } else { self.book.last_reference.as_ref().and_then(|f| f.label.clone()) };
+        let source_label = if stale { None } else { self.book.last_reference.as_ref().and_then(|f| f.label.clone()) };
+        let recognised = match (&self.recogniser, self.book.recognition.as_ref().and_then(|s| s.last())) {
+            (Some(m), Some(r)) if !stale => r.confident(m.manifest().threshold).map(|l| (l.to_owned(), r.confidence)),
+            _ => None,
+        };
+        let label_from = self.options.selection.as_ref().and_then(|s| s.recogniser.as_ref()).map(|r| r.label_from);
+        let (label, origin) = match (label_from, source_label) {
+            (Some(LabelFrom::Source) | None, Some(l)) => (Some(l), "the source's".to_owned()),
+            (Some(_), _) => match recognised {
+                Some((l, p)) => (Some(l), format!("recognised, p {p:.2}")),
+                None => (None, "nothing recognised with confidence".to_owned()),
+            },
+            (None, None) => (None, "the source has none".to_owned()),
+        };
         let tick = self.book.tick;
         let Some(d) = self.book.selector.as_mut().and_then(|s| s.decide(tick, label.as_deref())) else {
             return false;
         };
-        tracing::info!(tick, policy = %d.policy, "policy selection: {}", d.reason);
-        self.book.selection = Some(format!("{}: {}", d.policy, d.reason).into());
+        tracing::info!(tick, policy = %d.policy, "policy selection: {} ({origin})", d.reason);
+        self.book.selection = Some(format!("{}: {} ({origin})", d.policy, d.reason).into());
         match self.controllers.iter().position(|c| c.name() == d.policy) {
             Some(i) if i != self.book.active_controller => {
                 self.switch_controller(i);
                 true
             }
             _ => true,
+        }
+    }
+
+    /// The recogniser's tick: the source's frame into its window (cleared while the source
+    /// is stale or when another source takes over); every stride ticks it classifies.
+    fn recognise(&mut self, stale: bool) {
+        let (Some(model), Some(state)) = (&self.recogniser, self.book.recognition.as_mut()) else {
+            return;
+        };
+        let source = &self.book.active_source;
+        if stale || self.book.recognition_source.as_ref() != Some(source) {
+            self.book.recognition_source = Some(Arc::clone(source));
+            state.clear();
+            self.book.recognised = None;
+            if stale {
+                return;
+            }
+        }
+        let Some(f) = self.book.last_reference.as_deref() else {
+            return;
+        };
+        let Ok(joint_pos_rad) = <[f64; ACTION_DIM]>::try_from(f.joint_pos_rad.as_slice()) else {
+            return;
+        };
+        let pose = exbody_policy::RecogniserPose { root_pos_m: f.root_pos_m, root_quat_wxyz: f.root_quat_wxyz, joint_pos_rad };
+        match state.push(model, self.book.tick, pose) {
+            Ok(Some(r)) => {
+                let changed = self.book.recognised.as_ref().is_none_or(|(l, _)| **l != *r.label);
+                let label: Arc<str> = match &self.book.recognised {
+                    Some((l, _)) if !changed => Arc::clone(l),
+                    _ => r.label.as_str().into(),
+                };
+                self.book.recognised = Some((label, r.confidence));
+            }
+            Ok(None) => {}
+            Err(e) => {
+                tracing::warn!(tick = self.book.tick, "recogniser: {e}; its window starts again");
+                state.clear();
+                self.book.recognised = None;
+            }
         }
     }
 
@@ -1125,6 +1243,7 @@ impl RtLoop {
             info_changed = true;
         }
         info_changed |= self.balance_handover(&sensors_before, tracked.as_deref());
+        self.recognise(stale);
         info_changed |= self.select_by_label(stale);
         let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };
         let mut targets = self.controllers[self.book.active_controller].act(&input);
@@ -1209,6 +1328,8 @@ impl RtLoop {
             info_changed,
             clip_from_tick: self.book.clip_from,
             selection: self.book.selection.clone(),
+            recognised: self.book.recognised.clone(),
+            switch_blend: self.book.switch_blend.map(|b| f64::from(b.done) / f64::from(b.total.max(1))),
         });
         if !self.muted {
             for s in &self.sinks {

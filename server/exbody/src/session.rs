@@ -88,6 +88,17 @@ pub struct ServeArgs {
     /// Another label must hold this long before a specialist hands back (s).
     #[arg(long, default_value_t = 1.0)]
     pub select_release_secs: f64,
+    /// The action recogniser that labels references without a label of their own (with
+    /// --registry; default `policies/recogniser/recogniser.toml` when it is there).
+    #[arg(long)]
+    pub recogniser: Option<PathBuf>,
+    /// No action recogniser: only the sources' own labels select.
+    #[arg(long, conflicts_with = "recogniser")]
+    pub no_recogniser: bool,
+    /// Whose label selects: the source's when its frames carry one (else the recogniser's),
+    /// or the recogniser's alone.
+    #[arg(long, value_enum, default_value_t = crate::rt::LabelFrom::Source)]
+    pub label_from: crate::rt::LabelFrom,
     /// Stop after this much simulated time (default: run until Ctrl-C).
     #[arg(long)]
     pub duration_secs: Option<f64>,
@@ -233,6 +244,17 @@ pub fn controllers(
     Ok((out, manifests))
 }
 
+/// The recogniser `serve --registry` runs when none is named.
+pub const DEFAULT_RECOGNISER: &str = "policies/recogniser/recogniser.toml";
+
+/// The recogniser a recording's options name, loaded again (None when they name none).
+pub fn recorded_recogniser(options: &crate::rt::LoopOptions) -> Result<Option<exbody_policy::Recogniser>> {
+    match options.selection.as_ref().and_then(|s| s.recogniser.as_ref()) {
+        Some(ro) => Ok(Some(crate::assets::load_recogniser(std::path::Path::new(&ro.manifest_path)).context("the recording's recogniser")?)),
+        None => Ok(None),
+    }
+}
+
 /// A registry file: the selection options (its text, the timing) and its manifests' paths
 /// (relative ones from the repository root, where the registry's own are written).
 pub fn load_registry(path: &std::path::Path, dwell_secs: f64, release_secs: f64) -> Result<(Option<crate::rt::SelectionOptions>, Vec<PathBuf>)> {
@@ -242,7 +264,7 @@ pub fn load_registry(path: &std::path::Path, dwell_secs: f64, release_secs: f64)
     let registry = exbody_policy::Registry::parse(&text).with_context(|| format!("registry {}", path.display()))?;
     let manifests = registry.entries.iter().map(|e| PathBuf::from(&e.manifest)).collect();
     let selector = exbody_policy::SelectorConfig { dwell_secs, release_secs };
-    Ok((Some(crate::rt::SelectionOptions { registry_toml: text, selector }), manifests))
+    Ok((Some(crate::rt::SelectionOptions { registry_toml: text, selector, recogniser: None }), manifests))
 }
 
 /// Refuses a policy trained at another control rate than the twin's loop runs at: run at the
@@ -375,9 +397,33 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let control_hz = config.control_hz();
     let physics_hz = 1.0 / config.sim.dt_secs;
     let twin = Twin::new(Arc::clone(&model), config.clone())?;
-    let (selection, registry_manifests) = match &args.registry {
+    let (mut selection, registry_manifests) = match &args.registry {
         Some(path) => load_registry(path, args.select_dwell_secs, args.select_release_secs)?,
         None => (None, Vec::new()),
+    };
+    let recogniser = match (&mut selection, &args.recogniser) {
+        (None, Some(_)) => anyhow::bail!("--recogniser needs --registry (it labels the references automatic selection reads)"),
+        (Some(sel), explicit) if !args.no_recogniser => {
+            let default = crate::assets::repo_file(DEFAULT_RECOGNISER);
+            let path = explicit.clone().or_else(|| default.is_file().then_some(default));
+            match path {
+                Some(path) => {
+                    let r = crate::assets::load_recogniser(&path)?;
+                    tracing::info!(recogniser = %path.display(), labels = ?r.manifest().labels, "action recogniser loaded");
+                    sel.recogniser = Some(crate::rt::RecogniserOptions {
+                        manifest_path: path.display().to_string(),
+                        onnx_hash: r.content_hash().to_owned(),
+                        label_from: args.label_from,
+                    });
+                    Some(r)
+                }
+                None => {
+                    anyhow::ensure!(args.label_from == crate::rt::LabelFrom::Source, "--label-from recogniser: no recogniser ({DEFAULT_RECOGNISER} is absent; name one with --recogniser)");
+                    None
+                }
+            }
+        }
+        _ => None,
     };
     let mut manifest_paths = args.policies.clone();
     manifest_paths.extend(registry_manifests.into_iter().filter(|p| !args.policies.contains(p)));
@@ -512,6 +558,9 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         live.add_clip(&args.source, player);
     }
     let mut rt = RtLoop::new(twin, controllers, &args.source, Box::new(live), vec![rerun_q.clone(), zenoh_q.clone(), record_q.clone()])?;
+    if let Some(r) = recogniser {
+        rt.set_recogniser(r);
+    }
     rt.set_options(loop_options)?;
     if let Some(name) = &initial_controller {
         rt.select_controller(name)?;

@@ -216,7 +216,7 @@ fn a_bad_registry_is_refused_with_the_reason() {
     // The registry names specialists this loop has not loaded.
     let text = std::fs::read_to_string(repo_root().join(REGISTRY)).expect("registry");
     let options = LoopOptions {
-        selection: Some(SelectionOptions { registry_toml: text, selector: SelectorConfig::default() }),
+        selection: Some(SelectionOptions { registry_toml: text, selector: SelectorConfig::default(), recogniser: None }),
         ..Default::default()
     };
     let e = lp.set_options(options).expect_err("unloaded specialists").to_string();
@@ -224,7 +224,7 @@ fn a_bad_registry_is_refused_with_the_reason() {
     let broken = "[[policy]]\nname = \"a\"\nmanifest = \"a.toml\"\nrole = \"specialist\"\n";
     let e = lp
         .set_options(LoopOptions {
-            selection: Some(SelectionOptions { registry_toml: broken.into(), selector: SelectorConfig::default() }),
+            selection: Some(SelectionOptions { registry_toml: broken.into(), selector: SelectorConfig::default(), recogniser: None }),
             ..Default::default()
         })
         .expect_err("broken")

@@ -17,6 +17,7 @@ mod math;
 mod metadata;
 pub mod observation;
 pub mod policy;
+pub mod recogniser;
 pub mod selection;
 
 pub use joints::{G1_JOINTS_29, G1_WRIST_JOINTS, JointMap};
@@ -26,6 +27,7 @@ pub use manifest::{
 };
 pub use observation::{ModelReference, ObservationBuilder, ObservationInput, ObservationStats, ReferenceInput};
 pub use policy::{FailReason, HealthMonitor, KeypointProvider, OnnxPolicy, PolicyHealth, PolicyStatus, ReferenceKeypointProvider};
+pub use recogniser::{Pose as RecogniserPose, Recogniser, RecogniserManifest, RecogniserState, Recognition};
 pub use selection::{Decision, Registry, RegistryEntry, Role, Selector, SelectorConfig};
 
 /// Why a manifest or a policy was refused.

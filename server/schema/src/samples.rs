@@ -96,6 +96,9 @@ pub fn twin_state() -> TwinState {
         rejected_msgs: 3,
         wrist_pos_rad: Some(ramp(crate::NUM_WRISTS, 0.3)),
         reference_mode: Some("tracking".into()),
+        recognised_label: Some("walk".into()),
+        recognised_confidence: Some(0.875),
+        switch_blend: Some(0.25),
     }
 }
 

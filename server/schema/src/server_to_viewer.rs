@@ -40,6 +40,15 @@ pub struct TwinState {
     /// refused)`, `standing (source silent)`, `waiting`; `None`: passed through unshaped.
     #[serde(default)]
     pub reference_mode: Option<String>,
+    /// The action recogniser's label at its last run (automatic selection with a
+    /// recogniser), and its probability.
+    #[serde(default)]
+    pub recognised_label: Option<String>,
+    #[serde(default)]
+    pub recognised_confidence: Option<f64>,
+    /// A controller cross-fade in progress: how far (0..1); `None`: none.
+    #[serde(default)]
+    pub switch_blend: Option<f64>,
 }
 
 impl Message for TwinState {
@@ -57,6 +66,13 @@ impl Message for TwinState {
         check_values("ref_joint_pos_rad", &self.ref_joint_pos_rad, Some(ACTION_DIM))?;
         if let Some(w) = &self.wrist_pos_rad {
             check_values("wrist_pos_rad", w, Some(crate::NUM_WRISTS))?;
+        }
+        for (name, v) in [("recognised_confidence", self.recognised_confidence), ("switch_blend", self.switch_blend)] {
+            if let Some(v) = v
+                && !(0.0..=1.0).contains(&v)
+            {
+                return Err(SchemaError::Invalid { field: name, reason: format!("{v} is not in [0, 1]") });
+            }
         }
         Ok(())
     }
