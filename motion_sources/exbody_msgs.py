@@ -398,10 +398,14 @@ CONTROL_OPS: tuple[str, ...] = (
     "set_speed",
     "estop",
     "release",
+    "set_registry",
 )
 """Every ``op`` of ``ControlCommand`` (Rust variant names in snake_case)."""
 
 CONTROL_OPS_WITH_NAME: frozenset[str] = frozenset({"select_source", "select_policy"})
+
+MAX_REGISTRY_BYTES = 64 * 1024
+"""Longest registry text a ``set_registry`` may carry (bytes, UTF-8)."""
 
 MAX_REPLAY_SPEED = 16.0
 """Fastest replay speed a viewer may ask for (``set_speed``)."""
@@ -410,12 +414,13 @@ MAX_REPLAY_SPEED = 16.0
 @dataclass
 class ControlCommand:
     """What a control request asks for: ``op`` and, for ``select_*``, ``name``; ``tick`` for
-    ``seek``, ``factor`` for ``set_speed``."""
+    ``seek``, ``factor`` for ``set_speed``, ``toml`` for ``set_registry``."""
 
     op: str
     name: str | None = None
     tick: int | None = None
     factor: float | None = None
+    toml: str | None = None
 
     @classmethod
     def start_recording(cls) -> "ControlCommand":
@@ -713,6 +718,9 @@ def _validate_control(c: Control) -> None:
         if not (math.isfinite(f) and 0.0 < f <= MAX_REPLAY_SPEED):
             raise SchemaError.invalid(
                 "command.factor", f"speed factor {_fmt_float(f)} is not in (0, {_fmt_float(MAX_REPLAY_SPEED)}]")
+    if c.command.op == "set_registry" and len(c.command.toml.encode()) > MAX_REGISTRY_BYTES:
+        n = len(c.command.toml.encode())
+        raise SchemaError.invalid("command.toml", f"{n} bytes of registry text, at most {MAX_REGISTRY_BYTES}")
 
 
 def _validate_twin_state(t: TwinState) -> None:
@@ -818,6 +826,10 @@ def _enc_command(name: str, v: Any) -> dict[str, Any]:
         raise ValueError(f"`{name}`: op `{v.op}` takes no tick")
     if v.op != "set_speed" and v.factor is not None:
         raise ValueError(f"`{name}`: op `{v.op}` takes no factor")
+    if v.op != "set_registry" and v.toml is not None:
+        raise ValueError(f"`{name}`: op `{v.op}` takes no toml")
+    if v.op == "set_registry":
+        return {"op": v.op, "toml": _enc_str(f"{name}.toml", v.toml)}
     if v.op in CONTROL_OPS_WITH_NAME:
         return {"op": v.op, "name": _enc_str(f"{name}.name", v.name)}
     if v.op == "seek":
@@ -992,6 +1004,10 @@ def _dec_command(path: str, v: Any) -> ControlCommand:
         if "factor" not in v:
             raise _Malformed(f"`{path}`: missing field `factor`")
         return ControlCommand(op, factor=_dec_float(f"{path}.factor", v["factor"]))
+    if op == "set_registry":
+        if "toml" not in v:
+            raise _Malformed(f"`{path}`: missing field `toml`")
+        return ControlCommand(op, toml=_dec_str(f"{path}.toml", v["toml"]))
     # Unit variants ignore any other entries, as serde does.
     return ControlCommand(op)
 

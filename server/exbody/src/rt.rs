@@ -74,6 +74,52 @@ pub struct SelectionOptions {
     /// only; recordings made before have none).
     #[serde(default)]
     pub recogniser: Option<RecogniserOptions>,
+    /// The guards of automatic switches (`None`: none; recordings made before have none).
+    #[serde(default)]
+    pub guards: Option<SwitchGuards>,
+}
+
+/// When an automatic switch waits, is refused, or is overruled by a fall risk.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SwitchGuards {
+    /// A switch waits while the twin is in single support faster than this (m/s,
+    /// horizontal base speed) ...
+    pub unsafe_speed_mps: f64,
+    /// ... for at most this long (s); then it goes ahead.
+    pub max_wait_secs: f64,
+    /// A switch is refused when the incoming policy's first PD targets are further than
+    /// this from the outgoing one's in some joint (rad); the dwell then starts again.
+    pub max_first_jump_rad: f64,
+    /// Fall risk: the base tilted this much beyond the reference's (rad) ...
+    pub fall_risk_tilt_rad: f64,
+    /// ... or the mean joint tracking error above this (rad) ...
+    pub fall_risk_error_rad: f64,
+    /// ... for this many ticks in a row, under a specialist: the generalist takes over at
+    /// once and holds for `fall_risk_hold_secs` whatever the label says.
+    pub fall_risk_ticks: u32,
+    pub fall_risk_hold_secs: f64,
+}
+
+impl Default for SwitchGuards {
+    fn default() -> Self {
+        Self {
+            unsafe_speed_mps: 0.5,
+            max_wait_secs: 1.0,
+            max_first_jump_rad: 0.5,
+            fall_risk_tilt_rad: 0.35,
+            fall_risk_error_rad: 0.3,
+            fall_risk_ticks: 10,
+            fall_risk_hold_secs: 2.0,
+        }
+    }
+}
+
+/// An automatic switch decided and not yet made (waiting out an unsafe phase).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PendingSwitch {
+    to: usize,
+    since: u64,
+    waiting_logged: bool,
 }
 
 /// Which recogniser the loop runs ([`exbody_policy::recogniser`]) and whose labels win.
@@ -677,6 +723,12 @@ struct Bookkeeping {
     recognition_source: Option<Arc<str>>,
     /// Its last confident-or-not label and probability (for the records).
     recognised: Option<(Arc<str>, f64)>,
+    /// An automatic switch waiting for a safe phase; one made this tick, to be checked
+    /// (the outgoing controller's index).
+    pending_switch: Option<PendingSwitch>,
+    switch_check: Option<usize>,
+    /// Ticks in a row at fall risk under a specialist.
+    risk_ticks: u32,
 }
 
 fn copy_parts(
@@ -749,6 +801,9 @@ impl RtLoop {
             recognition: None,
             recognition_source: None,
             recognised: None,
+            pending_switch: None,
+            switch_check: None,
+            risk_ticks: 0,
         };
         let standing_pose = twin.config().default_pose();
         let standing_height_m = twin.config().sim.spawn_height_m;
@@ -930,6 +985,8 @@ impl RtLoop {
                     _ => name.as_str(),
                 };
                 let idx = self.controllers.iter().position(|k| k.name() == wanted);
+                // A manual choice is the operator's: no automatic switch waits beside it.
+                self.book.pending_switch = None;
                 if let (Some(_), Some(sel)) = (idx, self.book.selector.as_mut()) {
                     let d = sel.set_manual((!name.is_empty()).then_some(name.as_str()));
                     tracing::info!(sender = c.sender, policy = %d.policy, "policy selection: {}", d.reason);
@@ -972,12 +1029,44 @@ impl RtLoop {
                 }
                 self.book.estop = false;
             }
+            ControlCommand::SetRegistry { toml } => return self.set_registry(&c.sender, toml),
             ControlCommand::Seek { .. } | ControlCommand::SetSpeed { .. } => {
                 tracing::warn!(sender = c.sender, op = ?c.command, "only a replay seeks or changes speed: request ignored");
                 return false;
             }
         }
         true
+    }
+
+    /// A new registry for automatic selection (`set_registry`): refused with the reason when
+    /// it does not parse or names a policy not loaded (the running one stays). True when taken.
+    fn set_registry(&mut self, sender: &str, toml: &str) -> bool {
+        let names = self.controller_names();
+        let Some(sel) = self.book.selector.as_mut() else {
+            tracing::warn!(sender, "set_registry: this session has no automatic selection (serve --registry): ignored");
+            return false;
+        };
+        let parsed = exbody_policy::Registry::parse(toml).map_err(|e| e.to_string()).and_then(|r| {
+            match r.entries.iter().find(|e| !names.contains(&e.name)) {
+                Some(e) => Err(format!("policy `{}` is not loaded in this session (have: {}; a new policy needs a restart)", e.name, names.join(", "))),
+                None => Ok(r),
+            }
+        });
+        match parsed {
+            Ok(r) => {
+                let summary: Vec<String> = r.entries.iter().map(|e| format!("{} ({:?}{})", e.name, e.role, if e.labels.is_empty() { String::new() } else { format!(": {}", e.labels.join(", ")) })).collect();
+                tracing::info!(sender, tick = self.book.tick, "registry replaced: {}", summary.join("; "));
+                sel.set_registry(r, self.book.tick);
+                self.book.selection = Some(format!("{}: registry replaced ({})", sel.chosen(), summary.join("; ")).into());
+                true
+            }
+            Err(why) => {
+                tracing::warn!(sender, "set_registry refused, the running registry stays: {why}");
+                let chosen = sel.chosen().to_owned();
+                self.book.selection = Some(format!("{chosen}: registry refused ({why})").into());
+                true
+            }
+        }
     }
 
     /// Makes the named controller active before the first tick (a `--controller` flag).
@@ -1118,8 +1207,9 @@ impl RtLoop {
     /// Automatic selection: the source's label (none while it is stale) to the selector; a
     /// decision switches (cross-faded) to its policy. Not while the balance controller holds
     /// the twin or an e-stop stands it. True when the controller changed.
-    fn select_by_label(&mut self, stale: bool) -> bool {
+    fn select_by_label(&mut self, stale: bool, s: &Sensors) -> bool {
         if self.book.balancing.is_some() || self.book.estop {
+            self.book.pending_switch = None;
             return false;
         }
         let source_label = if stale { None } else { self.book.last_reference.as_ref().and_then(|f| f.label.clone()) };
@@ -1138,17 +1228,140 @@ impl RtLoop {
         };
         let tick = self.book.tick;
         let Some(d) = self.book.selector.as_mut().and_then(|s| s.decide(tick, label.as_deref())) else {
-            return false;
+            return self.pending_switch(s);
         };
         tracing::info!(tick, policy = %d.policy, "policy selection: {} ({origin})", d.reason);
         self.book.selection = Some(format!("{}: {} ({origin})", d.policy, d.reason).into());
-        match self.controllers.iter().position(|c| c.name() == d.policy) {
-            Some(i) if i != self.book.active_controller => {
-                self.switch_controller(i);
-                true
-            }
-            _ => true,
+        self.book.pending_switch = match self.controllers.iter().position(|c| c.name() == d.policy) {
+            Some(i) if i != self.book.active_controller => Some(PendingSwitch { to: i, since: tick, waiting_logged: false }),
+            _ => None,
+        };
+        self.pending_switch(s);
+        true
+    }
+
+    fn guards(&self) -> Option<SwitchGuards> {
+        self.options.selection.as_ref().and_then(|s| s.guards)
+    }
+
+    /// Makes the decided switch unless the twin is in an unsafe phase (single support at
+    /// speed), for at most [`SwitchGuards::max_wait_secs`]. True when the session info
+    /// changed (a switch, or the wait began).
+    fn pending_switch(&mut self, s: &Sensors) -> bool {
+        let Some(mut p) = self.book.pending_switch else {
+            return false;
+        };
+        if p.to == self.book.active_controller {
+            self.book.pending_switch = None;
+            return false;
         }
+        if let Some(g) = self.guards() {
+            let speed = s.base_lin_vel_mps[0].hypot(s.base_lin_vel_mps[1]);
+            let single = s.foot_contact[0] != s.foot_contact[1];
+            let waited = (self.book.tick - p.since) as f64 / self.control_hz;
+            if single && speed > g.unsafe_speed_mps && waited + 1e-9 < g.max_wait_secs {
+                let first = !p.waiting_logged;
+                if first {
+                    p.waiting_logged = true;
+                    let to = self.controllers[p.to].name();
+                    tracing::info!(tick = self.book.tick, to, "policy switch waits: single support at {speed:.2} m/s");
+                    self.book.selection = Some(format!("{to}: waiting (single support at {speed:.2} m/s)").into());
+                }
+                self.book.pending_switch = Some(p);
+                return first;
+            }
+            if p.waiting_logged {
+                let to = self.controllers[p.to].name();
+                let why = if waited + 1e-9 >= g.max_wait_secs { "waited the longest allowed" } else { "safe phase" };
+                tracing::info!(tick = self.book.tick, to, "policy switch after {waited:.2} s ({why})");
+                self.book.selection = Some(format!("{to}: switched after waiting {waited:.2} s ({why})").into());
+            }
+            self.book.switch_check = Some(self.book.active_controller);
+        }
+        self.book.pending_switch = None;
+        self.switch_controller(p.to);
+        true
+    }
+
+    /// The fall-risk handover: under a specialist the automatic selector chose, a tilt or
+    /// tracking error past [`SwitchGuards`]' limits for long enough hands the twin to the
+    /// generalist at once (no cross-fade), held there whatever the label. True when it did.
+    fn fall_risk_handover(&mut self, s: &Sensors, reference: Option<&MotionFrame>) -> bool {
+        let (Some(g), Some(sel)) = (self.guards(), self.book.selector.as_ref()) else {
+            return false;
+        };
+        let active = self.book.active_controller;
+        let specialist = sel.registry().get(self.controllers[active].name()).is_some_and(|e| e.role == exbody_policy::Role::Specialist);
+        if !specialist || sel.manual().is_some() || self.book.balancing.is_some() || self.book.estop {
+            self.book.risk_ticks = 0;
+            return false;
+        }
+        let tilt = exbody_motion::shaper::tilt_rad;
+        let tilt_excess = tilt(s.base_quat_wxyz) - reference.map_or(0.0, |r| tilt(r.root_quat_wxyz));
+        let error = reference.filter(|r| r.joint_pos_rad.len() == ACTION_DIM).map_or(0.0, |r| {
+            s.joint_pos_rad.iter().zip(&r.joint_pos_rad).map(|(a, b)| (a - b).abs()).sum::<f64>() / ACTION_DIM as f64
+        });
+        if tilt_excess > g.fall_risk_tilt_rad || error > g.fall_risk_error_rad {
+            self.book.risk_ticks += 1;
+        } else {
+            self.book.risk_ticks = 0;
+        }
+        if self.book.risk_ticks < g.fall_risk_ticks {
+            return false;
+        }
+        self.book.risk_ticks = 0;
+        let generalist = sel.registry().generalist().name.clone();
+        let Some(i) = self.controllers.iter().position(|c| c.name() == generalist) else {
+            return false;
+        };
+        let why = format!("fall risk under {} (tilt {tilt_excess:.2} rad beyond the reference, joint error {error:.2} rad)", self.controllers[active].name());
+        tracing::warn!(tick = self.book.tick, "{why}: {generalist} takes over at once");
+        self.book.selection = Some(format!("{generalist}: {why}, handed over at once").into());
+        let until = self.book.tick + (g.fall_risk_hold_secs * self.control_hz).round() as u64;
+        if let Some(sel) = self.book.selector.as_mut() {
+            sel.force(&generalist, until);
+        }
+        self.book.pending_switch = None;
+        self.activate_controller(i);
+        self.warm_start(i);
+        true
+    }
+
+    /// A switch made this tick under guards: refused when the incoming controller's first
+    /// targets jump too far from the outgoing one's (`old`, computed this tick); the loop is
+    /// then back on the outgoing controller as if nothing happened. True when refused.
+    fn refuse_far_switch(&mut self, from: usize, targets: &[f64; ACTION_DIM], old: &[f64; ACTION_DIM]) -> bool {
+        let Some(g) = self.guards() else { return false };
+        let (joint, jump) = targets
+            .iter()
+            .zip(old)
+            .map(|(a, b)| (a - b).abs())
+            .enumerate()
+            .fold((0, 0.0_f64), |(bj, bv), (j, v)| if v > bv { (j, v) } else { (bj, bv) });
+        if jump <= g.max_first_jump_rad {
+            return false;
+        }
+        let to = self.book.active_controller;
+        let why = format!(
+            "{}'s first targets are {jump:.2} rad from {}'s at {} (limit {:.2})",
+            self.controllers[to].name(),
+            self.controllers[from].name(),
+            exbody_schema::EXBODY2_JOINTS[joint],
+            g.max_first_jump_rad
+        );
+        tracing::warn!(tick = self.book.tick, "policy switch refused: {why}");
+        self.book.selection = Some(format!("{}: switch refused ({why})", self.controllers[from].name()).into());
+        self.book.switch_blend = None;
+        self.book.active_controller = from;
+        self.book.controller_name = self.controllers[from].name().into();
+        let gains = self.controllers[from].gains();
+        self.twin.set_gains(gains);
+        let tick = self.book.tick;
+        let name = self.controllers[from].name().to_owned();
+        if let Some(sel) = self.book.selector.as_mut() {
+            sel.revert(&name, tick);
+        }
+        true
     }
 
     /// The recogniser's tick: the source's frame into its window (cleared while the source
@@ -1243,10 +1456,23 @@ impl RtLoop {
             info_changed = true;
         }
         info_changed |= self.balance_handover(&sensors_before, tracked.as_deref());
+        info_changed |= self.fall_risk_handover(&sensors_before, tracked.as_deref());
         self.recognise(stale);
-        info_changed |= self.select_by_label(stale);
+        info_changed |= self.select_by_label(stale, &sensors_before);
         let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };
         let mut targets = self.controllers[self.book.active_controller].act(&input);
+        // A guarded switch made this tick: the outgoing controller acts too (once: a
+        // cross-fade reuses it); too far a jump undoes the switch.
+        let mut outgoing = None;
+        if let Some(from) = self.book.switch_check.take() {
+            let old = self.controllers[from].act(&input);
+            if self.refuse_far_switch(from, &targets, &old) {
+                targets = old;
+                info_changed = true;
+            } else {
+                outgoing = Some((from, old));
+            }
+        }
         // A failing policy hands over to the standing controller, in this very tick.
         let fallback = if self.controllers[self.book.active_controller].needs_fallback() {
             self.controllers.iter().position(|c| c.name() == FALLBACK_CONTROLLER).filter(|i| *i != self.book.active_controller)
@@ -1259,7 +1485,10 @@ impl RtLoop {
         {
             b.done += 1;
             let w = smoothstep(f64::from(b.done) / f64::from(b.total));
-            let old = self.controllers[b.from].act(&input);
+            let old = match outgoing {
+                Some((from, old)) if from == b.from => old,
+                _ => self.controllers[b.from].act(&input),
+            };
             for (t, o) in targets.iter_mut().zip(old) {
                 *t = o + w * (*t - o);
             }

@@ -92,6 +92,10 @@ pub struct ServeArgs {
     /// --registry; default `policies/recogniser/recogniser.toml` when it is there).
     #[arg(long)]
     pub recogniser: Option<PathBuf>,
+    /// Automatic switches without their guards (no waiting for a safe phase, no refusal of
+    /// a far first action, no fall-risk handover to the generalist): for comparisons.
+    #[arg(long)]
+    pub no_switch_guards: bool,
     /// No action recogniser: only the sources' own labels select.
     #[arg(long, conflicts_with = "recogniser")]
     pub no_recogniser: bool,
@@ -244,6 +248,44 @@ pub fn controllers(
     Ok((out, manifests))
 }
 
+/// How often the registry file is looked at for changes.
+const REGISTRY_POLL: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Watches the registry file: when it changes, its text goes to the loop as a
+/// `set_registry` control (checked there; recorded, so replays select the same way). An
+/// unreadable file is reported once per change and the running registry stays.
+fn watch_registry(path: PathBuf, inputs: Arc<Inputs>) -> Result<()> {
+    let stamp = |p: &std::path::Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let mut last = stamp(&path);
+    std::thread::Builder::new()
+        .name("registry-watch".into())
+        .spawn(move || {
+            let mut seq = 0;
+            loop {
+                std::thread::sleep(REGISTRY_POLL);
+                let now = stamp(&path);
+                if now == last {
+                    continue;
+                }
+                last = now;
+                match std::fs::read_to_string(&path) {
+                    Ok(toml) => {
+                        seq += 1;
+                        tracing::info!(registry = %path.display(), "registry file changed: handing it to the loop");
+                        inputs.push_control(exbody_schema::Control {
+                            sender: "registry-file".into(),
+                            seq,
+                            command: exbody_schema::ControlCommand::SetRegistry { toml },
+                        });
+                    }
+                    Err(e) => tracing::warn!(registry = %path.display(), "registry file changed but does not read ({e}): the running registry stays"),
+                }
+            }
+        })
+        .context("starting the registry watcher")?;
+    Ok(())
+}
+
 /// The recogniser `serve --registry` runs when none is named.
 pub const DEFAULT_RECOGNISER: &str = "policies/recogniser/recogniser.toml";
 
@@ -264,7 +306,7 @@ pub fn load_registry(path: &std::path::Path, dwell_secs: f64, release_secs: f64)
     let registry = exbody_policy::Registry::parse(&text).with_context(|| format!("registry {}", path.display()))?;
     let manifests = registry.entries.iter().map(|e| PathBuf::from(&e.manifest)).collect();
     let selector = exbody_policy::SelectorConfig { dwell_secs, release_secs };
-    Ok((Some(crate::rt::SelectionOptions { registry_toml: text, selector, recogniser: None }), manifests))
+    Ok((Some(crate::rt::SelectionOptions { registry_toml: text, selector, recogniser: None, guards: Some(Default::default()) }), manifests))
 }
 
 /// Refuses a policy trained at another control rate than the twin's loop runs at: run at the
@@ -401,6 +443,9 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         Some(path) => load_registry(path, args.select_dwell_secs, args.select_release_secs)?,
         None => (None, Vec::new()),
     };
+    if let (Some(sel), true) = (&mut selection, args.no_switch_guards) {
+        sel.guards = None;
+    }
     let recogniser = match (&mut selection, &args.recogniser) {
         (None, Some(_)) => anyhow::bail!("--recogniser needs --registry (it labels the references automatic selection reads)"),
         (Some(sel), explicit) if !args.no_recogniser => {
@@ -479,6 +524,9 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     // Human pose frames (RGB pose estimation, VR) are retargeted live, off the loop's thread.
     let (human_q, _human_thread) = bus::spawn_human_retargeter(Arc::clone(&inputs), retarget_model.clone(), 30.0)?;
     let _human_sub = bus::subscribe_human(&zsession, &keys, &inputs, human_q)?;
+    if let Some(path) = &args.registry {
+        watch_registry(path.clone(), Arc::clone(&inputs))?;
+    }
 
     let id = session_id();
     let rrd_path = args.recordings_dir.join(format!("{id}.rrd"));

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
-use exbody::rt::{Inputs, LiveInputs, LoopOptions, RtLoop, SelectionOptions, SimClock, SinkQueue, TickRecord};
+use exbody::rt::{Inputs, LiveInputs, LoopOptions, RtLoop, SelectionOptions, SimClock, SinkQueue, SwitchGuards, TickRecord};
 use exbody_motion::BuiltinProgram;
 use exbody_policy::SelectorConfig;
 use exbody_twin::{Twin, TwinConfig};
@@ -27,15 +27,25 @@ fn registry_loop(blend_secs: f64, sinks: Vec<SinkQueue>) -> (RtLoop, LoopOptions
 }
 
 fn registry_loop_with(blend_secs: f64, warm_switch: bool, sinks: Vec<SinkQueue>) -> (RtLoop, LoopOptions) {
+    let (lp, options, _) = guarded_loop(blend_secs, warm_switch, None, sinks);
+    (lp, options)
+}
+
+/// The registry loop with these switch guards (None: unguarded, the selector's rule alone),
+/// and its inputs (for controls).
+fn guarded_loop(blend_secs: f64, warm_switch: bool, guards: Option<SwitchGuards>, sinks: Vec<SinkQueue>) -> (RtLoop, LoopOptions, Arc<Inputs>) {
     let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
     let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
-    let (options, manifests) = exbody::session::load_registry(&repo_root().join(REGISTRY), DWELL, RELEASE).expect("registry");
+    let (mut options, manifests) = exbody::session::load_registry(&repo_root().join(REGISTRY), DWELL, RELEASE).expect("registry");
+    if let Some(o) = options.as_mut() {
+        o.guards = guards;
+    }
     let manifests: Vec<PathBuf> = manifests.into_iter().map(|m| repo_root().join(m)).collect();
     let (ctrls, _) = exbody::session::controllers(&cfg, &model, &manifests).expect("controllers");
     let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
     let builtin = BuiltinProgram::embedded_with(cfg.default_pose(), cfg.sim.spawn_height_m, true).expect("builtin");
     let inputs = Arc::new(Inputs::default());
-    let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(LiveInputs::new(inputs, builtin)), sinks).expect("loop");
+    let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(LiveInputs::new(Arc::clone(&inputs), builtin)), sinks).expect("loop");
     let options = LoopOptions {
         shaper: Some(Default::default()),
         switch_blend_secs: blend_secs,
@@ -45,7 +55,135 @@ fn registry_loop_with(blend_secs: f64, warm_switch: bool, sinks: Vec<SinkQueue>)
     };
     lp.set_options(options.clone()).expect("options");
     lp.select_controller("exbody2_generalist").expect("generalist");
-    (lp, options)
+    (lp, options, inputs)
+}
+
+/// Runs the guarded registry loop; `controls` are pushed before the first tick.
+fn run_guarded(guards: SwitchGuards, ticks: u64, controls: Vec<exbody_schema::ControlCommand>) -> (Vec<Arc<TickRecord>>, u64) {
+    run_guarded_dwell(guards, DWELL, ticks, controls)
+}
+
+fn run_guarded_dwell(guards: SwitchGuards, dwell_secs: f64, ticks: u64, controls: Vec<exbody_schema::ControlCommand>) -> (Vec<Arc<TickRecord>>, u64) {
+    let sink = SinkQueue::new("t", ticks as usize + 10);
+    let rx = sink.receiver();
+    let (mut lp, mut options, inputs) = guarded_loop(0.5, true, Some(guards), vec![sink]);
+    if let Some(sel) = options.selection.as_mut() {
+        sel.selector.dwell_secs = dwell_secs;
+    }
+    lp.set_options(options).expect("options");
+    for (seq, command) in controls.into_iter().enumerate() {
+        inputs.push_control(exbody_schema::Control { sender: "test".into(), seq: seq as u64, command });
+    }
+    let falls = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(ticks)).falls;
+    (rx.try_iter().collect(), falls)
+}
+
+fn selections(recs: &[Arc<TickRecord>]) -> Vec<(usize, String)> {
+    let mut out: Vec<(usize, String)> = Vec::new();
+    for (i, r) in recs.iter().enumerate() {
+        if let Some(s) = &r.selection
+            && out.last().is_none_or(|(_, l)| **l != **s)
+        {
+            out.push((i, s.to_string()));
+        }
+    }
+    out
+}
+
+#[test]
+fn guarded_switches_wait_out_single_support_at_speed() {
+    // The built-in walk (30-40 s) is slow, under the default 0.5 m/s: any speed in single
+    // support counts here. A dwell is looked for that puts the unguarded walk switch in single
+    // support (the first steps); guarded, that switch waits for the next double support.
+    let guards = SwitchGuards { unsafe_speed_mps: 0.05, ..SwitchGuards::default() };
+    let unguarded = SwitchGuards { unsafe_speed_mps: f64::INFINITY, ..guards };
+    let unsafe_at = |recs: &[Arc<TickRecord>], k: usize| {
+        let s = &recs[k - 1].sensors; // what the loop saw when it switched
+        s.foot_contact[0] != s.foot_contact[1] && s.base_lin_vel_mps[0].hypot(s.base_lin_vel_mps[1]) > guards.unsafe_speed_mps
+    };
+    let walk_switch = |recs: &[Arc<TickRecord>]| switches_of(recs).into_iter().find(|&k| &*recs[k].controller == "exbody2_walk");
+    let (dwell, plain_k) = (12..=24)
+        .map(|d| f64::from(d) / 10.0)
+        .find_map(|dwell| {
+            let (plain, _) = run_guarded_dwell(unguarded, dwell, 1700, vec![]);
+            let k = walk_switch(&plain)?;
+            unsafe_at(&plain, k).then_some((dwell, k))
+        })
+        .expect("some dwell between 1.2 and 2.4 s puts the walk switch in single support");
+    let (recs, falls) = run_guarded_dwell(guards, dwell, 1700, vec![]);
+    assert_eq!(falls, 0);
+    let k = walk_switch(&recs).expect("the walk specialist takes over");
+    let decided = selections(&recs);
+    eprintln!("dwell {dwell}: unguarded switch at {plain_k}, guarded at {k}\n{decided:#?}");
+    assert!(k > plain_k, "the guarded switch did not wait ({k} vs {plain_k})");
+    assert!(decided.iter().any(|(i, s)| *i == plain_k && s.contains("waiting (single support")), "{decided:?}");
+    let forced = recs[k].selection.as_deref().is_some_and(|r| r.contains("waited the longest"));
+    assert!(!unsafe_at(&recs, k) || forced, "the guarded switch at {k} is in single support at speed too");
+    assert!(recs[k].selection.as_deref().is_some_and(|r| r.contains("switched after waiting")), "{:?}", recs[k].selection);
+    // Every other switch of the guarded run is in a safe phase too.
+    for k in switches_of(&recs) {
+        let forced = recs[k].selection.as_deref().is_some_and(|r| r.contains("waited the longest"));
+        assert!(!unsafe_at(&recs, k) || forced, "switch at tick {k} in single support at speed");
+    }
+}
+
+#[test]
+fn a_far_first_action_is_refused_and_the_dwell_starts_again() {
+    // Any jump is too far: every automatic switch is refused, the generalist stays.
+    let guards = SwitchGuards { max_first_jump_rad: 1e-9, ..SwitchGuards::default() };
+    let (recs, falls) = run_guarded(guards, 1200, vec![]);
+    assert_eq!(falls, 0);
+    assert!(switches_of(&recs).is_empty(), "switched: {:?}", switches_of(&recs));
+    assert!(recs.iter().all(|r| &*r.controller == "exbody2_generalist"));
+    let refusals: Vec<usize> = selections(&recs).into_iter().filter(|(_, s)| s.contains("switch refused")).map(|(i, _)| i).collect();
+    eprintln!("refusals at {refusals:?}: {:?}", recs[refusals[0]].selection);
+    // The dance at 10 s: refused after the dwell, again a dwell later, and so on.
+    assert!(refusals.len() >= 3, "{refusals:?}");
+    for w in refusals.windows(2) {
+        assert!(w[1] - w[0] >= (DWELL * 50.0) as usize, "refusals {refusals:?} closer than the dwell");
+    }
+    let why = recs[refusals[0]].selection.as_deref().unwrap_or_default();
+    assert!(why.contains("exbody2_dance's first targets are") && why.contains("rad from exbody2_generalist's"), "{why}");
+}
+
+#[test]
+fn a_fall_risk_under_a_specialist_hands_to_the_generalist_at_once_and_holds() {
+    // Any tracking error is a risk: the specialist is handed back after 10 ticks.
+    let guards = SwitchGuards { fall_risk_error_rad: 0.0, fall_risk_ticks: 10, fall_risk_hold_secs: 2.0, ..SwitchGuards::default() };
+    let (recs, falls) = run_guarded(guards, 800, vec![]);
+    assert_eq!(falls, 0);
+    let switches = switches_of(&recs);
+    let names: Vec<(usize, &str)> = switches.iter().map(|&i| (i, &*recs[i].controller)).collect();
+    eprintln!("{names:?}");
+    let took = names.iter().find(|(_, n)| *n == "exbody2_dance").expect("the dance specialist takes over").0;
+    let back = names.iter().find(|(i, n)| *i > took && *n == "exbody2_generalist").expect("handed back").0;
+    // The risk counts from the specialist's first tick: back 10 ticks later, in one tick.
+    assert_eq!(back - took, 10, "{names:?}");
+    let why = recs[back].selection.as_deref().unwrap_or_default();
+    assert!(why.contains("fall risk under exbody2_dance") && why.contains("at once"), "{why}");
+    // Held on the generalist for 2 s although the dance label holds.
+    assert!(names.iter().all(|(i, _)| *i <= back || *i >= back + 100), "{names:?}");
+}
+
+#[test]
+fn a_registry_set_while_running_applies_and_a_bad_one_is_refused() {
+    let text = std::fs::read_to_string(repo_root().join(REGISTRY)).expect("registry");
+    // The walk specialist now serves the dance, and the dance specialist the walk.
+    let swapped = text.replace("labels = [\"walk\"]", "labels = [\"@\"]").replace("labels = [\"dance\"]", "labels = [\"walk\"]").replace("labels = [\"@\"]", "labels = [\"dance\"]");
+    assert_ne!(swapped, text);
+    let unknown = text.replace("name = \"exbody2_dance\"", "name = \"exbody2_ballet\"");
+    let set = |toml: &str| exbody_schema::ControlCommand::SetRegistry { toml: toml.to_owned() };
+    let (recs, falls) = run_guarded(SwitchGuards::default(), 700, vec![set(&swapped), set(&unknown), set("not toml [[")]);
+    assert_eq!(falls, 0);
+    let names: Vec<(usize, &str)> = switches_of(&recs).iter().map(|&i| (i, &*recs[i].controller)).collect();
+    let decided = selections(&recs);
+    eprintln!("{names:?}\n{decided:#?}");
+    // Tick 0 applied all three: the swap, then two refusals (the swap stays).
+    assert!(decided[0].1.contains("registry refused") && decided[0].1.contains("parse"), "{:?}", decided[0]);
+    assert!(recs[0].controls.len() == 3);
+    // The dance (10 s) goes to the walk specialist.
+    assert!(names.iter().any(|(i, n)| *n == "exbody2_walk" && (500..560).contains(i)), "{names:?}");
+    assert!(!names.iter().any(|(_, n)| *n == "exbody2_dance"), "{names:?}");
 }
 
 fn run(blend_secs: f64, warm_switch: bool, ticks: u64) -> (Vec<Arc<TickRecord>>, u64) {
@@ -216,7 +354,7 @@ fn a_bad_registry_is_refused_with_the_reason() {
     // The registry names specialists this loop has not loaded.
     let text = std::fs::read_to_string(repo_root().join(REGISTRY)).expect("registry");
     let options = LoopOptions {
-        selection: Some(SelectionOptions { registry_toml: text, selector: SelectorConfig::default(), recogniser: None }),
+        selection: Some(SelectionOptions { registry_toml: text, selector: SelectorConfig::default(), recogniser: None, guards: None }),
         ..Default::default()
     };
     let e = lp.set_options(options).expect_err("unloaded specialists").to_string();
@@ -224,7 +362,7 @@ fn a_bad_registry_is_refused_with_the_reason() {
     let broken = "[[policy]]\nname = \"a\"\nmanifest = \"a.toml\"\nrole = \"specialist\"\n";
     let e = lp
         .set_options(LoopOptions {
-            selection: Some(SelectionOptions { registry_toml: broken.into(), selector: SelectorConfig::default(), recogniser: None }),
+            selection: Some(SelectionOptions { registry_toml: broken.into(), selector: SelectorConfig::default(), recogniser: None, guards: None }),
             ..Default::default()
         })
         .expect_err("broken")

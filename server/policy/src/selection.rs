@@ -169,12 +169,37 @@ pub struct Selector {
     label: Option<String>,
     since: u64,
     manual: Option<String>,
+    /// No automatic decision before this tick (a fall-risk handover holds the generalist).
+    hold_until: u64,
 }
 
 impl Selector {
     pub fn new(registry: Registry, config: SelectorConfig, control_hz: f64) -> Self {
         let chosen = registry.generalist().name.clone();
-        Self { registry, config, control_hz, chosen, label: None, since: 0, manual: None }
+        Self { registry, config, control_hz, chosen, label: None, since: 0, manual: None, hold_until: 0 }
+    }
+
+    /// A new registry (a reload): the chosen policy and a manual choice stay; the label's
+    /// dwell starts again under the new rules.
+    pub fn set_registry(&mut self, registry: Registry, tick: u64) {
+        self.registry = registry;
+        self.since = tick;
+    }
+
+    /// The switch to the chosen policy did not happen (refused, or it is waiting): the
+    /// selector is back on `running`, and the label's dwell starts again from `tick`.
+    pub fn revert(&mut self, running: &str, tick: u64) {
+        if self.manual.is_none() {
+            self.chosen = running.to_owned();
+            self.since = tick;
+        }
+    }
+
+    /// Hands over to `name` now and makes no automatic decision before `until_tick` (a
+    /// fall-risk handover to the generalist; the loop makes none under a manual choice).
+    pub fn force(&mut self, name: &str, until_tick: u64) {
+        self.chosen = name.to_owned();
+        self.hold_until = until_tick;
     }
 
     pub fn registry(&self) -> &Registry {
@@ -213,7 +238,7 @@ impl Selector {
             self.label = label.map(str::to_owned);
             self.since = tick;
         }
-        if self.manual.is_some() {
+        if self.manual.is_some() || tick < self.hold_until {
             return None;
         }
         let held_secs = (tick - self.since) as f64 / self.control_hz;
@@ -324,6 +349,31 @@ labels = ["dance"]
         assert_eq!(s.set_manual(None).policy, "gen");
         // walk has held since tick 0: the walker takes over at once
         assert_eq!(run(&mut s, 100, &[Some("walk")]), vec![(100, "walker".to_owned())]);
+    }
+
+    #[test]
+    fn a_reverted_switch_waits_out_the_dwell_again_and_a_forced_hand_over_holds() {
+        let mut s = selector();
+        assert_eq!(run(&mut s, 0, &vec![Some("walk"); 26]), vec![(25, "walker".to_owned())]);
+        // The loop refused the walker at tick 25: back on gen, the dwell counts from there.
+        s.revert("gen", 25);
+        assert_eq!(s.chosen(), "gen");
+        assert_eq!(run(&mut s, 26, &vec![Some("walk"); 30]), vec![(50, "walker".to_owned())]);
+        // A fall risk at tick 60 hands to gen and holds it for 100 ticks whatever the label.
+        s.force("gen", 160);
+        assert_eq!(run(&mut s, 60, &vec![Some("walk"); 100]), vec![]);
+        assert_eq!(run(&mut s, 160, &[Some("walk")]), vec![(160, "walker".to_owned())]);
+    }
+
+    #[test]
+    fn a_new_registry_applies_its_rules_and_restarts_the_dwell() {
+        let mut s = selector();
+        let swapped = REG.replace("labels = [\"walk\", \"run\"]", "labels = [\"squat\"]");
+        assert_eq!(run(&mut s, 0, &vec![Some("walk"); 10]), vec![]);
+        s.set_registry(Registry::parse(&swapped).expect("registry"), 10);
+        // walk has no specialist now; squat does, after its dwell from its first tick.
+        assert_eq!(run(&mut s, 10, &vec![Some("walk"); 40]), vec![]);
+        assert_eq!(run(&mut s, 50, &vec![Some("squat"); 30]), vec![(75, "walker".to_owned())]);
     }
 
     #[test]

@@ -46,7 +46,15 @@ pub enum ControlCommand {
     Estop,
     /// Ends an `Estop`: tracking resumes (blending back into the source).
     Release,
+    /// Automatic selection: replace the policy registry with this text (the registry file's
+    /// format). Refused with the reason when it does not parse or names a policy the session
+    /// has not loaded; the running registry then stays. The server sends it itself when the
+    /// registry file changes; the text is recorded, so a replay selects the same way.
+    SetRegistry { toml: String },
 }
+
+/// Longest registry text a `set_registry` may carry (bytes).
+pub const MAX_REGISTRY_BYTES: usize = 64 * 1024;
 
 /// Fastest replay speed a viewer may ask for (`set_speed`).
 pub const MAX_REPLAY_SPEED: f64 = 16.0;
@@ -65,6 +73,10 @@ impl Message for Control {
                     reason: format!("speed factor {factor} is not in (0, {MAX_REPLAY_SPEED}]"),
                 })
             }
+            ControlCommand::SetRegistry { toml } if toml.len() > MAX_REGISTRY_BYTES => Err(SchemaError::Invalid {
+                field: "command.toml",
+                reason: format!("{} bytes of registry text, at most {MAX_REGISTRY_BYTES}", toml.len()),
+            }),
             _ => Ok(()),
         }
     }
