@@ -122,7 +122,13 @@ def test_hud_says_what_the_state_says():
     rows = {r.key: r for r in hudmod.rows(_snap(st, info), "viser-x-c0")}
     assert rows["server"].value == "connected"
     assert rows["session"].value == info.session_id
-    assert rows["source"].value == "builtin" and rows["policy"].value == "reference_pd"
+    assert rows["source"].value == "builtin"
+    # The sample is mid-switch (blend 0.25) with a recognised label.
+    assert rows["policy"].value == "reference_pd (switching: blend 25%)" and rows["policy"].level == "warn"
+    assert rows["recognised"].value == "walk (p 0.88)" and rows["recognised"].level == "ok"
+    settled = {r.key: r for r in hudmod.rows(_snap(M.replace(st, switch_blend=None, recognised_label=None,
+                                                              recognised_confidence=None), info))}
+    assert settled["policy"].value == "reference_pd" and settled["recognised"].value == "-"
     mean, worst, _ = hudmod.tracking_error(st)
     expect = [abs(a - b) for a, b in zip(st.ref_joint_pos_rad, st.joint_pos_rad)]
     assert math.isclose(mean, sum(expect) / len(expect)) and math.isclose(worst, max(expect))

@@ -96,18 +96,27 @@ def rows(snap: Snapshot, sender: str | None = None) -> list[Row]:
     out.append(Row("session", "Session", info.session_id if info else "-", "ok" if info else "idle"))
     if st is None:
         for key, label in (("source", "Source"), ("policy", "Policy"), ("reference", "Reference"),
-                           ("label", "Action"), ("selection", "Selection"), ("run", "State"),
+                           ("label", "Action"), ("recognised", "Recognised"), ("selection", "Selection"),
+                           ("run", "State"),
                            ("error", "Tracking error"), ("worst", "Worst joint"), ("loop", "Loop"),
                            ("rejected", "Rejected")):
             out.append(Row(key, label, "-", "idle"))
     else:
         live = level == "ok"
         out.append(Row("source", "Source", st.source))
-        out.append(Row("policy", "Policy", st.controller))
+        blend = getattr(st, "switch_blend", None)
+        if blend is None:
+            out.append(Row("policy", "Policy", st.controller))
+        else:
+            out.append(Row("policy", "Policy", f"{st.controller} (switching: blend {100 * blend:.0f}%)", "warn"))
         mode = st.reference_mode
         mode_level = "idle" if mode is None else ("ok" if mode == "tracking" else "warn")
         out.append(Row("reference", "Reference", mode or "as sent", mode_level))
         out.append(Row("label", "Action", st.label or "-", "ok" if st.label else "idle"))
+        # The action recogniser (serve --registry with a recogniser): its label and probability.
+        rl, rp = getattr(st, "recognised_label", None), getattr(st, "recognised_confidence", None)
+        out.append(Row("recognised", "Recognised", f"{rl} (p {rp:.2f})" if rl is not None and rp is not None else "-",
+                       "ok" if rl is not None else "idle"))
         # Automatic selection by label (serve --registry): its last decision and the reason.
         selection = getattr(info, "selection", None) if info else None
         out.append(Row("selection", "Selection", selection or "manual (no registry)", "ok" if selection else "idle"))

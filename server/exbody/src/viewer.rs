@@ -203,6 +203,7 @@ pub fn send_blueprint(rec: &rerun::RecordingStream) -> Result<()> {
                     plots("base height (m)", "/plots/base"),
                     plots("foot contacts", "/plots/contacts"),
                     plots("loop compute (µs)", "/plots/loop"),
+                    plots("selection: recognised label's probability, switch blend", "/plots/selection"),
                 ])
                 .into(),
                 TextDocumentView::new("session").with_origin("/status").into(),
@@ -311,6 +312,7 @@ impl TickLogger {
         rec.log_static("plots/base/height_m", &rerun::SeriesLines::new().with_names(["base height (m)"]))?;
         rec.log_static("plots/contacts", &rerun::SeriesLines::new().with_names(["left", "right"]))?;
         rec.log_static("plots/loop", &rerun::SeriesLines::new().with_names(["compute (µs)", "rejected messages"]))?;
+        rec.log_static("plots/selection", &rerun::SeriesLines::new().with_names(["recognised label's probability", "switch blend (0-1)"]))?;
         rec.log_static("world/contacts", &rerun::Points3D::update_fields().with_radii([0.03]))?;
         rec.log_static("world/base_velocity", &rerun::Arrows3D::update_fields().with_colors([rerun::Color::from_rgb(80, 160, 255)]))?;
         let green = rerun::Color::from_unmultiplied_rgba(REFERENCE_RGBA[0], REFERENCE_RGBA[1], REFERENCE_RGBA[2], REFERENCE_RGBA[3]);
@@ -367,17 +369,25 @@ impl TickLogger {
         rec.log("plots/base/height_m", &rerun::Scalars::single(s.base_pos_m[2]))?;
         rec.log("plots/contacts", &rerun::Scalars::new(s.foot_contact.map(|c| if c { 1.0 } else { 0.0 })))?;
         rec.log("plots/loop", &rerun::Scalars::new([compute_us.unwrap_or(f64::NAN), s.rejected_msgs as f64]))?;
+        if s.recognised_confidence.is_some() || s.switch_blend.is_some() {
+            rec.log("plots/selection", &rerun::Scalars::new([s.recognised_confidence.unwrap_or(f64::NAN), s.switch_blend.unwrap_or(f64::NAN)]))?;
+        }
         if s.tick % (self.every * 12) == 0 {
             rec.log(
                 "status",
                 &rerun::TextDocument::new(format!(
-                    "tick: {} ({:.2} s)\nsource: {}\ncontroller: {}\nreference: {}\nlabel: {}\npaused: {}\nrejected messages: {}",
+                    "tick: {} ({:.2} s)\nsource: {}\ncontroller: {}{}\nreference: {}\nlabel: {}\nrecognised: {}\npaused: {}\nrejected messages: {}",
                     s.tick,
                     s.sim_time_secs,
                     s.source,
                     s.controller,
+                    s.switch_blend.map_or_else(String::new, |b| format!(" (switch blend {:.0}%)", 100.0 * b)),
                     s.reference_mode.as_deref().unwrap_or(""),
                     s.label.as_deref().unwrap_or(""),
+                    match (&s.recognised_label, s.recognised_confidence) {
+                        (Some(l), Some(p)) => format!("{l} (p {p:.2})"),
+                        _ => "-".to_owned(),
+                    },
                     s.paused,
                     s.rejected_msgs
                 )),
