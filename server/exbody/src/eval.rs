@@ -170,6 +170,12 @@ fn errors_against(s: &Sensors, f: &MotionFrame, reference: &[f64; 3 * NUM_KEY_BO
     }
 }
 
+/// The paper's errors of the robot state `s` against the reference frame `f` (its key bodies
+/// from the same forward kinematics): what `exbody eval` averages, for one step.
+pub fn step_errors(s: &Sensors, f: &MotionFrame, fk: &KeypointFk, config: &TwinConfig) -> StepErrors {
+    errors_against(s, f, &reference_keypoints(f, fk, config), fk)
+}
+
 /// Sums of step errors.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct ErrorSums {

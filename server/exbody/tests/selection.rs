@@ -241,6 +241,34 @@ fn jumps(recs: &[Arc<TickRecord>], switches: &[usize]) -> (f64, f64) {
     (at, away)
 }
 
+/// The largest one-tick change of any joint's applied torque (N m) within 30 ticks after a
+/// switch, and everywhere else.
+fn torque_jumps(recs: &[Arc<TickRecord>], switches: &[usize]) -> (f64, f64) {
+    let near = |i: usize| switches.iter().any(|&k| i + 2 >= k && i < k + 30);
+    let (mut at, mut away) = (0.0f64, 0.0f64);
+    for i in 0..recs.len() - 1 {
+        let a = &recs[i].sensors.joint_torque_nm;
+        let j = a.iter().zip(&recs[i + 1].sensors.joint_torque_nm).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        if near(i) { at = at.max(j) } else { away = away.max(j) }
+    }
+    (at, away)
+}
+
+/// The paper's tracking errors (`exbody eval`'s step errors) against the source's reference,
+/// averaged over every tick that has one.
+fn paper_metrics(recs: &[Arc<TickRecord>]) -> exbody::eval::StepErrors {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let fk = exbody_twin::KeypointFk::new(model).expect("fk");
+    let mut sums = exbody::eval::ErrorSums::default();
+    for r in recs {
+        if let Some(f) = &r.reference {
+            sums.add(&exbody::eval::step_errors(&r.sensors, f, &fk, &cfg));
+        }
+    }
+    sums.mean()
+}
+
 fn switches_of(recs: &[Arc<TickRecord>]) -> Vec<usize> {
     (1..recs.len()).filter(|&i| recs[i].controller != recs[i - 1].controller).collect()
 }
@@ -274,12 +302,15 @@ fn the_selector_follows_the_labels_blended_without_a_fall() {
     let (cold, cold_falls) = run(0.0, false, ticks);
     let (hard_at, hard_away) = jumps(&hard, &switches_of(&hard));
     let (cold_at, cold_away) = jumps(&cold, &switches_of(&cold));
+    let (tb_at, tb_away) = torque_jumps(&recs, &switches);
+    let (th_at, th_away) = torque_jumps(&hard, &switches_of(&hard));
+    let (tc_at, tc_away) = torque_jumps(&cold, &switches_of(&cold));
     eprintln!(
-        "| switching (8 switches, 82 s) | max one-tick PD target change after a switch (rad) | elsewhere (rad) | falls |\n\
+        "| switching (8 switches, 82 s) | max one-tick PD target change after a switch / elsewhere (rad) | max one-tick torque change after a switch / elsewhere (N m) | falls |\n\
          |---|---:|---:|---:|\n\
-         | warm start, 0.5 s cross-fade (serve's default) | {blend_at:.3} | {blend_away:.3} | {falls} |\n\
-         | warm start, hard | {hard_at:.3} | {hard_away:.3} | {hard_falls} |\n\
-         | cold (history and last action from zero), hard | {cold_at:.3} | {cold_away:.3} | {cold_falls} |"
+         | warm start, 0.5 s cross-fade (serve's default) | {blend_at:.3} / {blend_away:.3} | {tb_at:.1} / {tb_away:.1} | {falls} |\n\
+         | warm start, hard | {hard_at:.3} / {hard_away:.3} | {th_at:.1} / {th_away:.1} | {hard_falls} |\n\
+         | cold (history and last action from zero), hard | {cold_at:.3} / {cold_away:.3} | {tc_at:.1} / {tc_away:.1} | {cold_falls} |"
     );
     assert_eq!(switches_of(&hard), switches, "the decisions do not depend on the blend");
     // No spike of its own: a switch moves the targets no more than the motion does elsewhere.
@@ -402,14 +433,22 @@ fn a_hundred_automatic_switches() {
     lp.set_options(options).expect("options");
     let gen_falls = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(ticks)).falls;
     let generalist: Vec<Arc<TickRecord>> = rx.try_iter().collect();
+    let (tat, taway) = torque_jumps(&auto, &switches);
+    let (pa, pg) = (paper_metrics(&auto), paper_metrics(&generalist));
     eprintln!(
-        "| run ({ticks} ticks) | switches | falls | max one-tick target change after a switch / elsewhere (rad) | mean |q - reference| (rad) |\n\
-         |---|---:|---:|---:|---:|\n\
-         | automatic selection | {} | {auto_falls} | {at:.3} / {away:.3} | {:.4} |\n\
-         | generalist only | 0 | {gen_falls} | - | {:.4} |",
+        "| run ({ticks} ticks) | switches | falls | max one-tick target change after a switch / elsewhere (rad) | torque, same (N m) | mean |q - tracked| (rad) | MPKPE (m) | MPJPE (rad) | E_vel (m/s) |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|---:|\n\
+         | automatic selection | {} | {auto_falls} | {at:.3} / {away:.3} | {tat:.1} / {taway:.1} | {:.4} | {:.4} | {:.4} | {:.4} |\n\
+         | generalist only | 0 | {gen_falls} | - | - | {:.4} | {:.4} | {:.4} | {:.4} |",
         switches.len(),
         mean_joint_error(&auto),
-        mean_joint_error(&generalist)
+        pa.mpkpe_m(),
+        pa.mpjpe_rad(),
+        pa.vel_mps,
+        mean_joint_error(&generalist),
+        pg.mpkpe_m(),
+        pg.mpjpe_rad(),
+        pg.vel_mps,
     );
     assert!(switches.len() >= 100, "{} switches", switches.len());
     assert_eq!(auto_falls, 0, "falls under automatic selection");
