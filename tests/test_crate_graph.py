@@ -18,16 +18,16 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
-# Packages each workspace crate must not reach. The physics engine (rapier3d) is still reached
-# by exbody-motion and exbody-policy through exbody-twin (its `Controller`, `Sensors` and G1
-# model): the control-crate split of the architecture issue removes that, and then rapier3d
-# joins their forbidden sets.
+# Packages each workspace crate must not reach. The physics engine (rapier3d) is the twin's
+# alone: controllers, the policy runtime and the retargeter share `exbody-control` (config,
+# G1 model, kinematics, sensors, the `Controller` trait), which does not build it.
 IO_STACKS = {"zenoh", "rerun", "re_sdk", "tonic", "tokio"}
 FORBIDDEN = {
     "exbody-schema": IO_STACKS | {"rapier3d", "tract-onnx", "nalgebra"},
+    "exbody-control": IO_STACKS | {"rapier3d", "rapier3d-urdf", "tract-onnx"},
     "exbody-twin": IO_STACKS | {"tract-onnx"},
-    "exbody-motion": IO_STACKS | {"tract-onnx"},
-    "exbody-policy": IO_STACKS,
+    "exbody-motion": IO_STACKS | {"tract-onnx", "rapier3d", "rapier3d-urdf"},
+    "exbody-policy": IO_STACKS | {"rapier3d", "rapier3d-urdf"},
 }
 
 
@@ -74,5 +74,6 @@ def test_core_crates_reach_no_io_stack():
         assert not bad, f"{crate} depends on {bad} (ARCHITECTURE.md: the core crates do no I/O)"
     # And the binary crate is where the stacks are.
     assert {"zenoh", "rerun", "tract-onnx", "rapier3d"} <= reach["exbody"]
-    # The known exception, stated so that its removal is noticed.
-    assert "rapier3d" in reach["exbody-motion"], "exbody-motion no longer reaches rapier3d: add it to FORBIDDEN"
+    # The twin is where the physics engine is, and nothing but the twin and the binary has it.
+    assert "rapier3d" in reach["exbody-twin"]
+    assert {c for c, r in reach.items() if "rapier3d" in r} == {"exbody-twin", "exbody"}, reach

@@ -7,7 +7,7 @@
 //! manifest's `history_order`. Non-finite inputs become 0 and are counted.
 
 use exbody_schema::{ACTION_DIM, MotionFrame, NUM_KEY_BODIES};
-use exbody_twin::Sensors;
+use exbody_control::Sensors;
 
 use crate::joints::{JointMap, twin_index};
 use crate::manifest::{

@@ -16,7 +16,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
 
 use exbody_schema::{ACTION_DIM, G1_WRIST_JOINTS, MotionFrame, NUM_KEY_BODIES, NUM_WRISTS};
-use exbody_twin::{ControlInput, Controller, Gains, Sensors, WristCommand};
+use exbody_control::{ControlInput, Controller, Gains, Sensors, WristCommand};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::{bail, format_err};
 use tract_onnx::tract_hir::infer::{Factoid, GenericFactoid};

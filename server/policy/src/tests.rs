@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS, MotionFrame};
-use exbody_twin::{ControlInput, Controller, Sensors};
+use exbody_control::{ControlInput, Controller, Sensors};
 
 use super::*;
 use crate::math;
@@ -362,7 +362,7 @@ fn isaaclab_term_major_history_5_after_two_steps() {
 
     // Simulated wrists (`wrists = "actuated"` on a `wrists = "pd"` twin): measured.
     let mut sw = sensors(2.0);
-    sw.wrists = Some(exbody_twin::WristState {
+    sw.wrists = Some(exbody_control::WristState {
         pos_rad: [0.35, 0.1, -0.2, -0.4, 0.0, 0.3],
         vel_radps: [1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
     });

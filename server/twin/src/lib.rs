@@ -1,37 +1,17 @@
-//! The G1 physics twin: model preparation, kinematics and the rapier simulation.
+//! The G1 physics twin: the rapier simulation of the model `exbody-control` prepares.
 //!
 //! No I/O: callers hand in the URDF text and the config text. See `server/config/g1_twin.toml`.
+//! What controllers share (config, model, kinematics, sensors, the `Controller` trait) lives
+//! in `exbody-control` and is re-exported here for the twin's users.
 
-pub mod config;
-pub mod control;
-pub mod kinematics;
-pub mod model;
 pub mod twin;
 
-pub use config::{AnkleBalanceConfig, Gains, TwinConfig};
-pub use control::{ControlInput, Controller, ReferencePd, WristCommand};
-pub use kinematics::{Kinematics, KeypointFk, heading_yaw};
-pub use model::G1Model;
-pub use twin::{RawState, Sensors, Twin, WristState};
-
-/// The default twin configuration shipped with the project.
-pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../config/g1_twin.toml");
-
-#[derive(Debug, thiserror::Error)]
-pub enum TwinError {
-    #[error("twin config: {0}")]
-    Config(String),
-    #[error("G1 model: {0}")]
-    Model(String),
-    #[error("URDF does not parse: {0}")]
-    Urdf(String),
-}
-
-/// Parses a URDF and prepares it for the twin.
-pub fn prepare_model(urdf_text: &str, config: &TwinConfig) -> Result<G1Model, TwinError> {
-    let robot = rapier3d_urdf::urdf_rs::read_from_string(urdf_text).map_err(|e| TwinError::Urdf(e.to_string()))?;
-    G1Model::prepare(robot, config)
-}
+pub use exbody_control::{
+    AnkleBalanceConfig, ControlInput, Controller, DEFAULT_CONFIG_TOML, G1Model, Gains, KeypointFk, Kinematics, RawState,
+    ReferencePd, Sensors, TwinConfig, TwinError, WristCommand, WristState, config, control, heading_yaw, kinematics, model,
+    prepare_model,
+};
+pub use twin::Twin;
 
 #[cfg(test)]
 mod tests;

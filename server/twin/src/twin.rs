@@ -10,41 +10,12 @@ use rapier3d_urdf::{UrdfLoaderOptions, UrdfMultibodyOptions, UrdfRobot};
 
 use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS, G1_WRIST_JOINTS, NUM_WRISTS};
 
-use crate::TwinError;
-use crate::config::{Gains, TwinConfig, WristMode};
-use crate::control::WristCommand;
-use crate::model::G1Model;
+use exbody_control::TwinError;
+use exbody_control::config::{Gains, TwinConfig, WristMode};
+use exbody_control::control::WristCommand;
+use exbody_control::model::G1Model;
+use exbody_control::{RawState, Sensors, WristState};
 
-/// Everything a controller or policy may read after a control tick.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Sensors {
-    pub sim_time_secs: f64,
-    pub base_pos_m: [f64; 3],
-    pub base_quat_wxyz: [f64; 4],
-    /// World frame (privileged: a real robot does not measure it).
-    pub base_lin_vel_mps: [f64; 3],
-    /// Base frame (IMU gyro).
-    pub base_ang_vel_radps: [f64; 3],
-    pub roll_pitch_yaw_rad: [f64; 3],
-    /// Gravity direction in the base frame.
-    pub projected_gravity: [f64; 3],
-    pub joint_pos_rad: [f64; ACTION_DIM],
-    pub joint_vel_radps: [f64; ACTION_DIM],
-    /// Mean applied joint torque over the last tick.
-    pub joint_torque_nm: [f64; ACTION_DIM],
-    /// Left, right.
-    pub foot_contact: [bool; 2],
-    pub fallen: bool,
-    /// The wrists when the twin simulates them (`wrists = "pd"`); `None`: welded.
-    pub wrists: Option<WristState>,
-}
-
-/// Wrist joint state, [`G1_WRIST_JOINTS`] order.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct WristState {
-    pub pos_rad: [f64; NUM_WRISTS],
-    pub vel_radps: [f64; NUM_WRISTS],
-}
 
 #[derive(Debug, Clone, Copy)]
 struct Actuator {
@@ -515,21 +486,6 @@ impl Twin {
     }
 }
 
-/// The measured state of a G1 from any simulator (the twin, or a reference simulator in the
-/// fidelity harness), from which [`Sensors`] derives everything else the same way.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RawState {
-    pub sim_time_secs: f64,
-    pub base_pos_m: [f64; 3],
-    pub base_quat_wxyz: [f64; 4],
-    pub base_lin_vel_world_mps: [f64; 3],
-    pub base_ang_vel_body_radps: [f64; 3],
-    pub joint_pos_rad: [f64; ACTION_DIM],
-    pub joint_vel_radps: [f64; ACTION_DIM],
-    pub joint_torque_nm: [f64; ACTION_DIM],
-    pub foot_contact: [bool; 2],
-    pub wrists: Option<WristState>,
-}
 
 /// Explicit PD with a torque cap on one joint; returns the PD torque. The damping part is
 /// integrated implicitly by the multibody (its damping vector holds kd), so the explicit
@@ -547,37 +503,4 @@ fn apply_pd(bodies: &mut RigidBodySet, a: &Actuator, target: f64, q: f64, qd: f6
         rb.add_torque(-axis * explicit, false);
     }
     tau
-}
-
-impl Sensors {
-    /// Derived sensors (roll/pitch/yaw, projected gravity, fall flag) from a raw state; the
-    /// fall thresholds come from `config`.
-    pub fn from_state(s: &RawState, config: &TwinConfig) -> Self {
-        let [w, x, y, z] = s.base_quat_wxyz;
-        // Unit quaternions in (the twin's and MuJoCo's are); not renormalised, so the twin's
-        // sensors stay bit-identical to its pose.
-        let rot = UnitQuaternion::new_unchecked(Quaternion::new(w, x, y, z));
-        let gravity = rot.inverse() * Vector3::new(0.0, 0.0, -1.0);
-        let (roll, pitch, yaw) = rot.euler_angles();
-        let q = rot.quaternion();
-        let tilt = (-gravity.z).clamp(-1.0, 1.0).acos();
-        let height = s.base_pos_m[2];
-        Sensors {
-            sim_time_secs: s.sim_time_secs,
-            base_pos_m: s.base_pos_m,
-            base_quat_wxyz: [q.w, q.i, q.j, q.k],
-            base_lin_vel_mps: s.base_lin_vel_world_mps,
-            base_ang_vel_radps: s.base_ang_vel_body_radps,
-            roll_pitch_yaw_rad: [roll, pitch, yaw],
-            projected_gravity: [gravity.x, gravity.y, gravity.z],
-            joint_pos_rad: s.joint_pos_rad,
-            joint_vel_radps: s.joint_vel_radps,
-            joint_torque_nm: s.joint_torque_nm,
-            foot_contact: s.foot_contact,
-            wrists: s.wrists,
-            fallen: !height.is_finite()
-                || height < config.sim.fallen_height_m
-                || !(tilt <= config.sim.fallen_tilt_rad),
-        }
-    }
 }

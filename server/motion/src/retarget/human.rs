@@ -129,7 +129,7 @@ pub(crate) fn torso_frame(p: &CanonPose) -> UnitQuaternion<f64> {
 
 /// Yaw of a frame's x axis (heading), radians: the twin's definition, so reference and robot
 /// keypoints share one heading frame.
-pub(crate) use exbody_twin::kinematics::heading_yaw;
+pub(crate) use exbody_control::kinematics::heading_yaw;
 
 /// The toe direction of foot `side` (0 left, 1 right): ankle → toe, when the source has toes.
 pub(crate) fn toe_vector(p: &CanonPose, side: usize) -> Option<Vector3<f64>> {

@@ -1,15 +1,15 @@
 //! The G1 as the retargeting IK sees it: the 23-joint kinematic tree (wrists welded), the 12
 //! key bodies, the foot sole boxes, and the proportions measured at the zero pose. Built from
-//! the twin's prepared model ([`exbody_twin::G1Model`]) so the IK and the twin agree on every
-//! frame; the forward kinematics here is a lean copy of [`exbody_twin::Kinematics`] that also
+//! the twin's prepared model ([`exbody_control::G1Model`]) so the IK and the twin agree on every
+//! frame; the forward kinematics here is a lean copy of [`exbody_control::Kinematics`] that also
 //! returns the world axis and origin of every joint (the Jacobian columns need them).
 
 use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
 
 use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS, KEY_BODIES, NUM_KEY_BODIES};
-use exbody_twin::G1Model;
-use exbody_twin::model::Joint;
-use rapier3d_urdf::urdf_rs::Geometry;
+use exbody_control::G1Model;
+use exbody_control::model::Joint;
+use urdf_rs::Geometry;
 
 use super::RetargetError;
 
@@ -190,9 +190,9 @@ impl RobotModel {
     /// Parses the G1 URDF and prepares it with the twin's shipped configuration (wrists welded,
     /// welded links merged, one box per foot).
     pub fn from_urdf(urdf_text: &str) -> Result<Self, RetargetError> {
-        let config = exbody_twin::TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML)
+        let config = exbody_control::TwinConfig::from_toml(exbody_control::DEFAULT_CONFIG_TOML)
             .map_err(|e| RetargetError::Model(e.to_string()))?;
-        let model = exbody_twin::prepare_model(urdf_text, &config).map_err(|e| RetargetError::Model(e.to_string()))?;
+        let model = exbody_control::prepare_model(urdf_text, &config).map_err(|e| RetargetError::Model(e.to_string()))?;
         Self::from_g1_model(&model)
     }
 
@@ -200,7 +200,7 @@ impl RobotModel {
     /// joints movable).
     pub fn from_g1_model(model: &G1Model) -> Result<Self, RetargetError> {
         let err = |m: String| RetargetError::Model(m);
-        let default_pose_rad = exbody_twin::TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML)
+        let default_pose_rad = exbody_control::TwinConfig::from_toml(exbody_control::DEFAULT_CONFIG_TOML)
             .map_err(|e| err(e.to_string()))?
             .default_pose();
         if model.joints.len() != ACTION_DIM {

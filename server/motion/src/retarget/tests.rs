@@ -58,8 +58,8 @@ fn check_clip(clip: &RetargetedClip, reference: &Reference) -> ClipMetrics {
 
 #[test]
 fn model_matches_the_twin_kinematics() {
-    let twin_cfg = exbody_twin::TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
-    let twin_model = exbody_twin::prepare_model(&g1_urdf(), &twin_cfg).expect("twin model");
+    let twin_cfg = exbody_control::TwinConfig::from_toml(exbody_control::DEFAULT_CONFIG_TOML).expect("config");
+    let twin_model = exbody_control::prepare_model(&g1_urdf(), &twin_cfg).expect("twin model");
     let model = g1_model();
     let p = &model.proportions;
     eprintln!("G1 proportions: {p:?}; sole {:?}", model.soles[0]);
@@ -67,7 +67,7 @@ fn model_matches_the_twin_kinematics() {
     // The sole box bottom is 35 mm below the ankle roll joint (the foot cylinders' lowest point).
     assert!((p.ankle_height_m - 0.035).abs() < 1e-3, "{}", p.ankle_height_m);
     let mut rng = crate::test_support::Rng::new(5);
-    let mut kin = exbody_twin::Kinematics::new(&twin_model);
+    let mut kin = exbody_control::Kinematics::new(&twin_model);
     let mut fk = FkState::default();
     for _ in 0..20 {
         let q: [f64; ACTION_DIM] =

@@ -4,7 +4,7 @@
 use exbody_schema::{ACTION_DIM, MotionFrame, NUM_WRISTS};
 
 use crate::config::{AnkleBalanceConfig, Gains, TwinConfig};
-use crate::twin::Sensors;
+use crate::sensors::Sensors;
 
 /// What a controller sees each tick.
 pub struct ControlInput<'a> {

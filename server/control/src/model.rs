@@ -5,7 +5,6 @@
 use std::collections::HashMap;
 
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
-use rapier3d_urdf::urdf_rs;
 use urdf_rs::{Geometry, JointType, Robot};
 
 use crate::TwinError;
