@@ -79,10 +79,11 @@ def free_port() -> int:
 
 class Server:
     """``exbody serve`` on free ports; ``listen``: its zenoh endpoint (default plain TCP on
-    ``zport``; the security tests give a ``tls/`` one)."""
+    ``zport``; the security tests give a ``tls/`` one); ``wrapper``: a command it runs under
+    (``["ip", "netns", "exec", NS]``: in a network namespace)."""
 
     def __init__(self, tmp: Path, extra_args: list[str] | None = None, zport: int | None = None,
-                 listen: str | None = None):
+                 listen: str | None = None, wrapper: list[str] | None = None):
         self.zport, self.web, self.grpc = zport or free_port(), free_port(), free_port()
         self.rec_dir = tmp / "recordings"
         self.prefix = f"e2e{os.getpid()}"
@@ -93,7 +94,7 @@ class Server:
         binary = exbody_bin()
         assert binary.exists(), f"{binary} missing: build with ./dev setup"
         self.proc = subprocess.Popen(
-            [str(binary), "serve", "--listen", listen or f"tcp/127.0.0.1:{self.zport}", "--prefix", self.prefix,
+            [*(wrapper or []), str(binary), "serve", "--listen", listen or f"tcp/127.0.0.1:{self.zport}", "--prefix", self.prefix,
              "--web-port", str(self.web), "--grpc-port", str(self.grpc), "--recordings-dir", str(self.rec_dir),
              *(extra_args or [])],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
