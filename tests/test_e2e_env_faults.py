@@ -3,17 +3,17 @@
 skipped without it, failed instead with EXBODY_REQUIRE_SHARED=1 as in CI):
 
 - a. the disk fills while recording (a tmpfs, then a ballast file leaving 400 kB): the loop
-  keeps ticking and the part recorded before replays bit for bit; the log should say at the
-  time that the ``.exrec`` stopped because the disk is full (it does not yet: xfail), and a
-  disk too small for the ``.rrd``'s meshes should not stop the server from starting (it
-  hangs: xfail);
+  keeps ticking and the part recorded before replays bit for bit; the log says at the time
+  that the ``.exrec`` stopped because the disk is full, and a disk too small for the
+  ``.rrd``'s meshes does not hang the start (the server ticks, or exits with the reason);
 - b. the network between two hosts cut and restored: two network namespaces joined by a veth
   pair (10.213.0.1/30 the server, .2 the source and an operator's control sender), the link
   set down for 12 s (past zenoh's 10 s lease: the sessions close and reconnect), then for
   4 s (TCP holds the connections): the twin stands during each cut (dead-man's rule),
   frames drive it again after the reconnect, and each control is applied at most once
-  (exactly once when the connection survives). After a 4 s cut the source stays refused (its
-  backlog arrives, then a frame seconds newer is "from the future", for good: xfail);
+  (exactly once when the connection survives). After a 4 s cut the source drives the twin
+  again (its backlog arrives, then frames seconds newer: a clock that jumped, taken once it
+  holds);
 - c. viewers that vanish mid-stream: a headless Chromium with the rerun web viewer and the
   viser page open, killed with SIGKILL, then the viser app (a zenoh twin-state subscriber)
   killed the same way: the loop keeps its rate, nothing panics, the recording is whole;
@@ -208,11 +208,6 @@ def test_a_what_was_recorded_before_the_disk_filled_reads_and_replays(full_disk)
     assert_replays(d.rec)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "today the recorder thread returns the write error and nobody hears of it until the session ends "
-    "(session.rs: `recorder.join()` logs `the recorder failed`, then `recording written` and 0 records "
-    "dropped by the recorder); the loop goes on pushing into its queue. Fix in server/exbody/src/recording.rs "
-    "spawn_recorder: log the error when the write fails, then drain and count the records it cannot write"))
 def test_a_the_log_says_at_once_that_the_recording_stopped_on_a_full_disk(full_disk):
     d = full_disk
     while_running = plain(d.srv.lines[:d.n_before_stop])
@@ -220,11 +215,6 @@ def test_a_the_log_says_at_once_that_the_recording_stopped_on_a_full_disk(full_d
     assert said, "no line about the .exrec and the full disk while the server ran:\n" + "\n".join(while_running[-15:])
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "today the server hangs before its first tick: the .rrd's file writer dies of ENOSPC while the "
-    "meshes are flushed, and Viewer::flush (server/exbody/src/viewer.rs, called by session.rs after "
-    "log_static_scene) waits forever in rerun's FileSink::flush_blocking (flush_blocking = Duration::MAX). "
-    "Fix: flush with a timeout and go on without the .rrd (or exit with the reason)"))
 def test_a_a_disk_too_small_for_the_viewer_file_does_not_hang_the_start(tmp_path):
     disk = tmp_path / "disk"
     mount_tmpfs(disk, "2m")
@@ -470,14 +460,6 @@ def test_b_each_control_is_applied_at_most_once_and_exactly_once_when_the_connec
     assert tick_at(n, n.t["up2"]) - 10 <= at[3] <= at[4], (applied, tick_at(n, n.t["up2"]))
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "today a source whose backlog arrives after a cut is refused for good: its buffered frames are "
-    "kept at once, then the next live frame is seconds ahead of the last kept one, which arrived ms "
-    "before (`a time stamp from the future`), and refused frames never move the reference point, so "
-    "every later frame is refused too. Fix in server/exbody/src/rt.rs Inputs::put_frame (the "
-    "FUTURE_TOLERANCE_SECS check): judge a stamp against the source's clock offset (stamp - arrival), "
-    "or take a consistent run of refused frames as the new clock after STALE_AFTER_SECS, as is done "
-    "for a clock that goes back"))
 def test_b_after_a_short_cut_the_source_drives_the_twin_again(network_cut):
     n = network_cut
     refused = [l for l in plain(n.srv.lines) if "a time stamp from the future" in l]

@@ -213,8 +213,11 @@ pub fn spawn_recorder(
     }
     let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
     let mut w = BufWriter::new(file);
-    w.write_all(MAGIC)?;
-    write_block(&mut w, BLOCK_HEADER, &cbor(header)?)?;
+    w.write_all(MAGIC)
+        .and_then(|()| w.flush())
+        .map_err(anyhow::Error::from)
+        .and_then(|()| write_block(&mut w, BLOCK_HEADER, &cbor(header)?))
+        .with_context(|| format!("writing the recording header to {} (is its disk full?)", path.display()))?;
     let path = path.to_path_buf();
     let session_id = header.session_id.clone();
     Ok(std::thread::Builder::new().name("recorder".into()).spawn(move || {
@@ -231,11 +234,31 @@ pub fn spawn_recorder(
             }
             Ok(())
         };
+        // A write that fails (a full disk) stops the recording where it is, says so at once,
+        // and the thread keeps taking the loop's records (never making it wait), counting them.
+        let mut failed: Option<(u64, String)> = None;
+        let mut lost = 0u64;
+        let fail = |at: u64, e: anyhow::Error, failed: &mut Option<(u64, String)>| {
+            let why = format!("{e:#}");
+            tracing::error!(
+                recording = %path.display(),
+                "the recording stopped at tick {at}: {why}; the session goes on unrecorded (free space and start a new session to record again)"
+            );
+            *failed = Some((at, why));
+        };
         for r in rx.iter() {
+            if failed.is_some() {
+                lost += 1;
+                continue;
+            }
             if let (Some(from), Some(on_clip)) = (clip_from, on_clip.as_ref()) {
                 if r.clip_from_tick != Some(from) {
                     // The clip ended before this tick: its ticks must be on disk for the writer.
-                    flush(&mut buf, &mut w).with_context(|| format!("writing {}", path.display()))?;
+                    if let Err(e) = flush(&mut buf, &mut w).with_context(|| format!("writing {}", path.display())) {
+                        lost += buf.len() as u64 + 1;
+                        fail(r.tick, e, &mut failed);
+                        continue;
+                    }
                     clips += 1;
                     let out = clip_path(&path, &session_id, clips);
                     writers.extend(spawn_clip_writer(path.clone(), from, r.tick, out, Arc::clone(on_clip)));
@@ -245,9 +268,17 @@ pub fn spawn_recorder(
             last_tick = Some(r.tick);
             buf.push(TickEntry::from_record(&r));
             ticks += 1;
-            if buf.len() >= TICKS_PER_BLOCK {
-                flush(&mut buf, &mut w).with_context(|| format!("writing {}", path.display()))?;
+            if buf.len() >= TICKS_PER_BLOCK
+                && let Err(e) = flush(&mut buf, &mut w).with_context(|| format!("writing {}", path.display()))
+            {
+                let first = buf.first().map_or(r.tick, |t| t.tick);
+                lost += buf.len() as u64;
+                ticks -= buf.len() as u64;
+                fail(first, e, &mut failed);
             }
+        }
+        if let Some((at, why)) = failed {
+            anyhow::bail!("the recording stopped at tick {at} ({why}); {lost} ticks after it were not recorded");
         }
         flush(&mut buf, &mut w).with_context(|| format!("writing {}", path.display()))?;
         let footer = RecordingFooter {

@@ -173,6 +173,10 @@ const RECOVERED_SECS: f64 = 1.0;
 /// Where the bus leaves inputs for the loop. Writers hold each lock for a copy only.
 pub struct Inputs {
     frames: Mutex<BTreeMap<String, (Arc<MotionFrame>, Instant)>>,
+    /// Per source, the first of a run of frames refused as from the future that agree with
+    /// each other (its stamp and arrival): a clock that jumped ahead, taken once the run has
+    /// lasted [`STALE_AFTER_SECS`] with the old clock silent.
+    future_runs: Mutex<BTreeMap<String, (f64, Instant)>>,
     velocity_cmd: Mutex<([f64; 3], Option<Instant>)>,
     control_tx: Sender<Control>,
     control_rx: Receiver<Control>,
@@ -186,6 +190,7 @@ impl Default for Inputs {
         let (control_tx, control_rx) = crossbeam_channel::bounded(256);
         Self {
             frames: Mutex::new(BTreeMap::new()),
+            future_runs: Mutex::new(BTreeMap::new()),
             velocity_cmd: Mutex::new(([0.0; 3], None)),
             control_tx,
             control_rx,
@@ -261,10 +266,16 @@ impl Inputs {
             let quiet = now.duration_since(*at).as_secs_f64();
             let ahead = frame.stamp_secs - last.stamp_secs;
             if ahead > quiet + FUTURE_TOLERANCE_SECS {
-                drop(frames);
-                let reason = format!("{ahead:.3} s ahead of the source's last frame, {quiet:.3} s ago (a time stamp from the future)");
-                self.reject(&frame.source, &SchemaError::Invalid { field: "stamp_secs", reason });
-                return false;
+                if !self.clock_jumped_ahead(&frame, now, quiet) {
+                    drop(frames);
+                    let reason = format!("{ahead:.3} s ahead of the source's last frame, {quiet:.3} s ago (a time stamp from the future)");
+                    self.reject(&frame.source, &SchemaError::Invalid { field: "stamp_secs", reason });
+                    return false;
+                }
+                tracing::warn!(
+                    source = frame.source,
+                    "the source's clock is {ahead:.2} s ahead after {quiet:.2} s of quiet, steadily for {STALE_AFTER_SECS} s: taken (a connection that stalled and resumed)"
+                );
             }
             if ahead <= 0.0 {
                 if !(ahead < -CLOCK_RESET_SECS && quiet >= STALE_AFTER_SECS) {
@@ -275,6 +286,29 @@ impl Inputs {
         }
         frames.insert(frame.source.clone(), (Arc::new(frame), now));
         true
+    }
+
+    /// A frame from the future by the source's kept clock: part of a run that agrees with
+    /// itself (stamps advancing as time does, within [`FUTURE_TOLERANCE_SECS`]) for
+    /// [`STALE_AFTER_SECS`] while the kept clock has been silent as long? Then it is a clock
+    /// that jumped (frames lost in a stalled connection) and is taken; a flood of future
+    /// stamps beside a live source never is (the kept clock is not silent).
+    fn clock_jumped_ahead(&self, frame: &MotionFrame, now: Instant, quiet: f64) -> bool {
+        let mut runs = self.future_runs.lock().unwrap_or_else(|p| p.into_inner());
+        let consistent = runs.get(&frame.source).is_some_and(|(stamp0, at0)| {
+            let drift = (frame.stamp_secs - stamp0) - now.duration_since(*at0).as_secs_f64();
+            drift.abs() <= FUTURE_TOLERANCE_SECS
+        });
+        if !consistent {
+            runs.insert(frame.source.clone(), (frame.stamp_secs, now));
+            return false;
+        }
+        let lasted = runs.get(&frame.source).map_or(0.0, |(_, at0)| now.duration_since(*at0).as_secs_f64());
+        if lasted >= STALE_AFTER_SECS && quiet >= STALE_AFTER_SECS {
+            runs.remove(&frame.source);
+            return true;
+        }
+        false
     }
 
     pub fn offer_velocity(&self, key: &str, payload: &[u8]) {

@@ -537,8 +537,14 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         viewer::log_static_scene(rec, &model, &mesh_dir)?;
     }
     // On disk now, not at the file stream's first 4 s flush: a session killed early still
-    // leaves an .rrd that shows the robot.
-    viewer.flush()?;
+    // leaves an .rrd that shows the robot. A stream that cannot be written (a full disk) is
+    // reported and the session goes on: the loop and the .exrec do not depend on the .rrd.
+    if let Err(e) = viewer.flush() {
+        tracing::error!(rrd = %rrd_path.display(), "{e:#}: the session goes on without it");
+        // rerun's stream waits for its dead file writer without end when its last handle is
+        // dropped: one handle is leaked on purpose so that never happens (and the process exits).
+        std::mem::forget(viewer.rec.clone());
+    }
 
     let meta = SessionMeta {
         session_id: id.clone(),
@@ -639,11 +645,20 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let dropped = (rerun_q.dropped(), zenoh_q.dropped(), record_q.dropped());
     drop(rt);
     drop((rerun_q, zenoh_q, record_q));
-    match recorder.join() {
-        Ok(Ok(n)) => tracing::info!(ticks = n, "recording closed"),
-        Ok(Err(e)) => tracing::error!("the recorder failed: {e:#}"),
-        Err(_) => tracing::error!("the recorder thread panicked"),
-    }
+    let recorded = match recorder.join() {
+        Ok(Ok(n)) => {
+            tracing::info!(ticks = n, "recording closed");
+            true
+        }
+        Ok(Err(e)) => {
+            tracing::error!("the recorder failed: {e:#}");
+            false
+        }
+        Err(_) => {
+            tracing::error!("the recorder thread panicked");
+            false
+        }
+    };
     if publisher.join().is_err() {
         tracing::error!("the zenoh publisher thread panicked");
     }
@@ -658,7 +673,11 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         "session {id} ended: {} ticks ({:.1} s), {} falls, {} rejected messages, {} late ticks, dropped records rerun/zenoh/recorder {}/{}/{}",
         summary.ticks, summary.sim_time_secs, summary.falls, summary.rejected_msgs, summary.late_ticks, dropped.0, dropped.1, dropped.2
     );
-    println!("recording written: {} and {}", rec_path.display(), rrd_path.display());
+    if recorded {
+        println!("recording written: {} and {}", rec_path.display(), rrd_path.display());
+    } else {
+        println!("recording INCOMPLETE: {} holds the ticks before the recorder failed (see the error above); {}", rec_path.display(), rrd_path.display());
+    }
     Ok(())
 }
 

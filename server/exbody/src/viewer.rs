@@ -45,14 +45,20 @@ impl Viewer {
         std::iter::once(&self.rec).chain(self.live.as_ref()).collect()
     }
 
-    /// Flushes every stream (blocks until written).
+    /// Flushes every stream: blocks until written, for at most [`FLUSH_TIMEOUT`] (a file
+    /// writer that died, of a full disk for example, is never waited for).
     pub fn flush(&self) -> Result<()> {
         for r in self.streams() {
-            r.flush_blocking().context("flushing the rerun recording")?;
+            r.flush_with_timeout(FLUSH_TIMEOUT).map_err(|e| {
+                anyhow::anyhow!("the rerun recording was not written within {} s ({e}); is its disk full?", FLUSH_TIMEOUT.as_secs())
+            })?;
         }
         Ok(())
     }
 }
+
+/// The longest a flush of the rerun streams waits.
+pub const FLUSH_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// Opens the recording streams: an `.rrd` file always, and the web viewer unless `viewer` is
 /// None. Both carry the `tick` and `sim_time` timelines the logger sets (no `log_time`).

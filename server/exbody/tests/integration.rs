@@ -1159,6 +1159,47 @@ fn a_frame_from_the_future_is_refused_and_a_restarted_clock_is_taken() {
     assert_eq!(inputs.rejected(), 1, "only the future frame was refused");
 }
 
+/// A connection that stalled and resumed (TCP delivered what it buffered, then the live
+/// frames, seconds newer): the jump ahead is refused at first, and taken once the new clock has
+/// agreed with itself for STALE_AFTER_SECS while the kept one is silent. Beside a live clock
+/// the same steady future run is never taken.
+#[test]
+fn a_clock_that_jumped_ahead_after_a_stall_is_taken_once_it_holds() {
+    let frame = |t: f64| {
+        let mut f = samples::motion_frame();
+        f.source = "cam".into();
+        f.stamp_secs = t;
+        f
+    };
+    let run = |live_beside: bool| {
+        let inputs = Inputs::default();
+        assert!(inputs.put_frame(frame(10.0)));
+        let (mut taken_at, mut live) = (None, 10.0);
+        let start = std::time::Instant::now();
+        // 0.5 s of frames 4 s ahead at 50 Hz (and, beside, the old clock's own frames).
+        for k in 0..25 {
+            if inputs.put_frame(frame(14.0 + 0.02 * f64::from(k))) && taken_at.is_none() {
+                taken_at = Some((k, start.elapsed().as_secs_f64()));
+            }
+            if live_beside {
+                live += 0.02;
+                inputs.put_frame(frame(live));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        (taken_at, inputs.latest_stamp("cam"), inputs.rejected())
+    };
+    let (taken, latest, rejected) = run(false);
+    let (k, after) = taken.expect("the new clock is taken");
+    // After 0.25 s of it, not before.
+    assert!(after >= 0.25, "taken at frame {k}, {after:.3} s into the run");
+    assert!(latest.is_some_and(|t| t > 14.4), "{latest:?}");
+    assert_eq!(rejected, k as u64, "the frames before it were refused and counted");
+    let (taken, latest, _) = run(true);
+    assert_eq!(taken, None, "a future run beside a live clock was taken");
+    assert!(latest.is_some_and(|t| t < 11.0), "{latest:?}");
+}
+
 /// A policy trained at another control rate is refused by name, with both rates, instead of
 /// running silently at the twin's 50 Hz.
 #[test]
