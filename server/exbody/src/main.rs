@@ -33,13 +33,24 @@ enum Command {
     Motion(motion_cli::MotionCommand),
 }
 
+/// Log lines queued for the writer thread at most.
+const LOG_QUEUE_LINES: usize = 16_384;
+
 fn main() -> std::process::ExitCode {
+    // Log lines go through a bounded channel to a writer thread, so a tick that logs never
+    // waits for stderr (a slow terminal or pipe); a full channel drops lines rather than block.
+    // The guard flushes what is queued when main returns.
+    let (log_writer, log_guard) = tracing_appender::non_blocking::NonBlockingBuilder::default()
+        .lossy(true)
+        .buffered_lines_limit(LOG_QUEUE_LINES)
+        .thread_name("log-writer")
+        .finish(std::io::stderr());
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,re_=warn")),
         )
-        .with_writer(std::io::stderr)
+        .with_writer(log_writer)
         .init();
     let cli = Cli::parse();
     let result = match &cli.command {
@@ -51,6 +62,8 @@ fn main() -> std::process::ExitCode {
         Command::Recordings(cmd) => replay::recordings(cmd),
         Command::Motion(cmd) => motion_cli::run(cmd),
     };
+    // Every queued log line out before the final word.
+    drop(log_guard);
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

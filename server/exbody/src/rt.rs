@@ -714,6 +714,9 @@ pub struct RtLoop {
     events: Vec<ShaperEvent>,
     /// The action recogniser's model ([`RtLoop::set_recogniser`]).
     recogniser: Option<exbody_policy::Recogniser>,
+    /// The twin as built, never stepped: a reset copies it rather than rebuild the physics
+    /// world inside a tick.
+    fresh_twin: Twin,
 }
 
 /// Everything of a loop that stepping changes, copied after some tick: the twin's physics,
@@ -839,6 +842,7 @@ impl RtLoop {
             switch_check: None,
             risk_ticks: 0,
         };
+        let fresh_twin = Twin::new(Arc::clone(twin.model()), twin.config().clone())?;
         let standing_pose = twin.config().default_pose();
         let standing_height_m = twin.config().sim.spawn_height_m;
         let mut lp = Self {
@@ -855,6 +859,7 @@ impl RtLoop {
             standing_height_m,
             events: Vec::new(),
             recogniser: None,
+            fresh_twin,
         };
         let gains = lp.controllers[0].gains();
         lp.twin.set_gains(gains);
@@ -1152,10 +1157,7 @@ impl RtLoop {
     }
 
     fn reset_twin(&mut self) {
-        if let Err(e) = self.twin.reset() {
-            // The twin was built from the same model and config before; a failure here is a bug.
-            tracing::error!("twin reset failed, keeping the current state: {e}");
-        }
+        self.twin.reset_to(&self.fresh_twin);
         let i = self.book.active_controller;
         self.activate_controller(i);
         if let Some(sh) = &mut self.book.shaper {

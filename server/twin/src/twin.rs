@@ -338,10 +338,18 @@ impl Twin {
     /// Back to the default pose at the spawn height, at rest. Rebuilds the physics world so a
     /// reset leaves no solver state behind (warm starts, contacts): replays stay exact.
     pub fn reset(&mut self) -> Result<(), TwinError> {
-        let gains = self.gains.clone();
-        *self = Self::new(Arc::clone(&self.model), self.config.clone())?;
-        self.set_gains(gains);
+        let fresh = Self::new(Arc::clone(&self.model), self.config.clone())?;
+        self.reset_to(&fresh);
         Ok(())
+    }
+
+    /// [`Self::reset`] from a twin built before (fresh from [`Self::new`] with the same model
+    /// and config, never stepped): a copy instead of a rebuild, the same state bit for bit,
+    /// so a loop can prepare its resets outside its ticks. The gains stay.
+    pub fn reset_to(&mut self, fresh: &Twin) {
+        let gains = self.gains.clone();
+        *self = fresh.clone();
+        self.set_gains(gains);
     }
 
     /// Runs one control period (`decimation` physics steps) of PD towards `targets_rad`.
