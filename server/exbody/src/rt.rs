@@ -170,6 +170,11 @@ const ABOUT_TO_FALL_TILT_RAD: f64 = 0.6;
 const RECOVERED_TILT_RAD: f64 = 0.2;
 const RECOVERED_SECS: f64 = 1.0;
 
+/// The watchdog replaces a controller over its budget this many ticks in a row ...
+pub const WATCHDOG_OVERRUNS: u32 = 3;
+/// ... or over this many budgets in one tick.
+pub const WATCHDOG_STALL_FACTOR: u32 = 10;
+
 /// Where the bus leaves inputs for the loop. Writers hold each lock for a copy only.
 pub struct Inputs {
     frames: Mutex<BTreeMap<String, (Arc<MotionFrame>, Instant)>>,
@@ -370,6 +375,10 @@ pub trait InputSource: Send {
     fn boxed_clone(&self) -> Option<Box<dyn InputSource>> {
         None
     }
+    /// A control the loop itself sends (its watchdog), applied before the next tick and
+    /// recorded like any other; inputs that cannot take one (a replay, which has the
+    /// recorded one) ignore it.
+    fn inject_control(&mut self, _c: Control) {}
 }
 
 /// Where [`LiveInputs`] asks for file sources it does not have yet, and gets them.
@@ -519,6 +528,10 @@ impl InputSource for LiveInputs {
 
     fn rejected(&self) -> u64 {
         self.inputs.rejected()
+    }
+
+    fn inject_control(&mut self, c: Control) {
+        self.inputs.push_control(c);
     }
 }
 
@@ -717,6 +730,12 @@ pub struct RtLoop {
     /// The twin as built, never stepped: a reset copies it rather than rebuild the physics
     /// world inside a tick.
     fresh_twin: Twin,
+    /// The inference watchdog ([`RtLoop::set_policy_budget`]) and whether it has fired for
+    /// the active controller.
+    policy_budget: Option<std::time::Duration>,
+    watchdog_fired: Option<usize>,
+    /// Ticks in a row the active controller overran the budget.
+    overruns: u32,
 }
 
 /// Everything of a loop that stepping changes, copied after some tick: the twin's physics,
@@ -860,6 +879,9 @@ impl RtLoop {
             events: Vec::new(),
             recogniser: None,
             fresh_twin,
+            policy_budget: None,
+            watchdog_fired: None,
+            overruns: 0,
         };
         let gains = lp.controllers[0].gains();
         lp.twin.set_gains(gains);
@@ -904,6 +926,17 @@ impl RtLoop {
         };
         self.options = options;
         Ok(())
+    }
+
+    /// The inference watchdog of a live loop: an active controller whose `act` takes longer
+    /// than `budget` (wall time) in [`WATCHDOG_OVERRUNS`] ticks in a row, or longer than
+    /// [`WATCHDOG_STALL_FACTOR`] budgets once, is replaced by the standing controller from the
+    /// next tick, by a `select_policy` control the loop sends itself (recorded, so a replay,
+    /// which runs no watchdog, switches at the same tick). A lone overrun the OS caused (the
+    /// loop's thread preempted) is forgiven. It cannot interrupt an inference that never
+    /// returns; one that comes back late is replaced. `None`: off (replays).
+    pub fn set_policy_budget(&mut self, budget: Option<std::time::Duration>) {
+        self.policy_budget = budget;
     }
 
     /// The action recogniser automatic selection may run (before [`Self::set_options`]).
@@ -1148,6 +1181,8 @@ impl RtLoop {
     }
 
     fn activate_controller(&mut self, i: usize) {
+        self.watchdog_fired = None;
+        self.overruns = 0;
         self.book.switch_blend = None;
         self.book.active_controller = i;
         self.controllers[i].reset();
@@ -1400,6 +1435,38 @@ impl RtLoop {
         true
     }
 
+    /// The inference watchdog ([`Self::set_policy_budget`]): once per overrunning controller.
+    fn watchdog(&mut self, took: std::time::Duration) {
+        let active = self.book.active_controller;
+        let Some(budget) = self.policy_budget else { return };
+        if took <= budget {
+            self.overruns = 0;
+            return;
+        }
+        self.overruns += 1;
+        let stalled = took > budget * WATCHDOG_STALL_FACTOR;
+        if (self.overruns < WATCHDOG_OVERRUNS && !stalled)
+            || self.watchdog_fired == Some(active)
+            || self.controllers[active].name() == FALLBACK_CONTROLLER
+        {
+            return;
+        }
+        self.watchdog_fired = Some(active);
+        tracing::error!(
+            tick = self.book.tick,
+            policy = self.controllers[active].name(),
+            "the policy took {:.1} ms in this tick, over its budget of {:.1} ms {} time(s) in a row: replaced by {FALLBACK_CONTROLLER} from the next tick",
+            took.as_secs_f64() * 1e3,
+            budget.as_secs_f64() * 1e3,
+            self.overruns
+        );
+        self.inputs.inject_control(Control {
+            sender: "watchdog".into(),
+            seq: self.book.tick,
+            command: ControlCommand::SelectPolicy { name: FALLBACK_CONTROLLER.into() },
+        });
+    }
+
     /// The recogniser's tick: the source's frame into its window (cleared while the source
     /// is stale or when another source takes over); every stride ticks it classifies.
     fn recognise(&mut self, stale: bool) {
@@ -1496,7 +1563,9 @@ impl RtLoop {
         self.recognise(stale);
         info_changed |= self.select_by_label(stale, &sensors_before);
         let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };
+        let act_started = Instant::now();
         let mut targets = self.controllers[self.book.active_controller].act(&input);
+        self.watchdog(act_started.elapsed());
         // A guarded switch made this tick: the outgoing controller acts too (once: a
         // cross-fade reuses it); too far a jump undoes the switch.
         let mut outgoing = None;

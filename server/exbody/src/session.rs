@@ -92,6 +92,11 @@ pub struct ServeArgs {
     /// --registry; default `policies/recogniser/recogniser.toml` when it is there).
     #[arg(long)]
     pub recogniser: Option<PathBuf>,
+    /// The inference watchdog: a policy whose inference takes longer than this (ms; the
+    /// default is the whole 50 Hz tick) three ticks in a row, or ten times this once, is
+    /// replaced by the standing controller from the next tick (0: no watchdog).
+    #[arg(long, default_value_t = 20.0)]
+    pub policy_budget_ms: f64,
     /// Automatic switches without their guards (no waiting for a safe phase, no refusal of
     /// a far first action, no fall-risk handover to the generalist): for comparisons.
     #[arg(long)]
@@ -615,6 +620,12 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     if let Some(r) = recogniser {
         rt.set_recogniser(r);
     }
+    anyhow::ensure!(
+        args.policy_budget_ms.is_finite() && (0.0..=10_000.0).contains(&args.policy_budget_ms),
+        "--policy-budget-ms {} is not in [0, 10000]",
+        args.policy_budget_ms
+    );
+    rt.set_policy_budget((args.policy_budget_ms > 0.0).then(|| std::time::Duration::from_secs_f64(args.policy_budget_ms / 1e3)));
     rt.set_options(loop_options)?;
     if let Some(name) = &initial_controller {
         rt.select_controller(name)?;

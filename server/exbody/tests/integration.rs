@@ -316,6 +316,76 @@ fn failing_policy_falls_back_to_the_standing_controller() {
     assert!(recs[switch..].iter().all(|r| &*r.controller == "reference_pd"));
 }
 
+/// The reference PD under another name, whose `act` stalls for `stall` in `stalls` ticks from
+/// tick `slow_from` on (a policy that overruns its tick).
+struct Stalling {
+    inner: exbody_twin::ReferencePd,
+    ticks: u64,
+    slow_from: u64,
+    stall: Duration,
+    /// How many slow ticks.
+    stalls: u64,
+}
+
+impl exbody_twin::Controller for Stalling {
+    fn name(&self) -> &str {
+        "stalling"
+    }
+    fn gains(&self) -> exbody_twin::Gains {
+        self.inner.gains()
+    }
+    fn act(&mut self, input: &exbody_twin::ControlInput<'_>) -> [f64; exbody_schema::ACTION_DIM] {
+        self.ticks += 1;
+        if self.ticks > self.slow_from && self.ticks <= self.slow_from.saturating_add(self.stalls) {
+            std::thread::sleep(self.stall);
+        }
+        self.inner.act(input)
+    }
+}
+
+/// The inference watchdog: a controller that takes 40 ms a tick (budget 15 ms) is replaced by
+/// the standing controller after its third overrun in a row, through a recorded
+/// `select_policy` from "watchdog"; a lone 40 ms tick is forgiven, a 400 ms one is not;
+/// without the watchdog (a replay) nothing is replaced.
+#[test]
+fn a_policy_that_overruns_its_tick_is_replaced_by_the_standing_controller() {
+    let run = |budget: Option<Duration>, stall: Duration, stalls: u64| {
+        let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+        let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+        let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+        let stalling = Stalling { inner: exbody_twin::ReferencePd::from_config(&cfg), ticks: 0, slow_from: 50, stall, stalls };
+        let controllers: Vec<Box<dyn exbody_twin::Controller>> = vec![Box::new(exbody_twin::ReferencePd::from_config(&cfg)), Box::new(stalling)];
+        let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+        let sink = SinkQueue::new("t", 500);
+        let rx = sink.receiver();
+        let mut lp = RtLoop::new(twin, controllers, "builtin", Box::new(LiveInputs::new(Arc::new(Inputs::default()), builtin)), vec![sink]).expect("loop");
+        lp.select_controller("stalling").expect("select");
+        lp.set_policy_budget(budget);
+        lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(60));
+        rx.try_iter().collect::<Vec<_>>()
+    };
+    let budget = Some(Duration::from_millis(15));
+    let recs = run(budget, Duration::from_millis(40), u64::MAX);
+    // Ticks 50, 51, 52 are slow; from tick 53 the standing controller acts.
+    assert!(recs[..53].iter().all(|r| &*r.controller == "stalling"), "replaced before three overruns");
+    assert!(recs[53..].iter().all(|r| &*r.controller == "reference_pd"), "not replaced after the overruns");
+    let c = &recs[53].controls;
+    assert!(
+        c.len() == 1 && c[0].sender == "watchdog" && c[0].command == ControlCommand::SelectPolicy { name: "reference_pd".into() },
+        "{c:?}"
+    );
+    assert!(recs[50].compute_us > 30_000.0, "the slow tick took {} µs", recs[50].compute_us);
+    // One slow tick (a preempted thread looks the same): forgiven.
+    let recs = run(budget, Duration::from_millis(40), 1);
+    assert!(recs.iter().all(|r| &*r.controller == "stalling" && r.controls.is_empty()));
+    // One stall of 400 ms: replaced at once.
+    let recs = run(budget, Duration::from_millis(400), 1);
+    assert!(recs[51..].iter().all(|r| &*r.controller == "reference_pd") && &*recs[50].controller == "stalling");
+    // No watchdog: the slow controller stays.
+    let recs = run(None, Duration::from_millis(40), u64::MAX);
+    assert!(recs.iter().all(|r| &*r.controller == "stalling" && r.controls.is_empty()));
+}
+
 #[test]
 fn a_policy_that_does_not_match_its_manifest_is_refused_by_name() {
     let dir = std::env::temp_dir().join(format!("exbody-bad-manifest-{}", std::process::id()));
