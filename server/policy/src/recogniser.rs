@@ -44,6 +44,12 @@ pub struct RecogniserManifest {
     pub labels: Vec<String>,
     /// Ticks between samples of the window and between runs.
     pub stride_ticks: u32,
+    /// Ticks the velocity and yaw rate are taken over (default: the stride).
+    #[serde(default)]
+    pub lag_ticks: Option<u32>,
+    /// Values a sample (checked against [`SAMPLE_DIM`] when given).
+    #[serde(default)]
+    pub sample_features: Option<usize>,
     /// Samples in the window.
     pub samples: u32,
     /// The control rate the features assume.
@@ -51,7 +57,7 @@ pub struct RecogniserManifest {
     /// A label counts when its probability reaches this.
     pub threshold: f64,
     /// The ONNX file, relative to the manifest.
-    #[serde(default = "default_model")]
+    #[serde(default = "default_model", alias = "onnx")]
     pub model: String,
     /// Input and output tensor names.
     #[serde(default = "default_input")]
@@ -83,6 +89,14 @@ impl RecogniserManifest {
         if m.stride_ticks == 0 || m.samples == 0 || m.samples > 1000 || m.stride_ticks > 1000 {
             return Err(bad(format!("stride_ticks {} / samples {} out of range", m.stride_ticks, m.samples)));
         }
+        if m.lag_ticks.is_some_and(|l| l == 0 || l > 1000) {
+            return Err(bad(format!("lag_ticks {:?} out of range", m.lag_ticks)));
+        }
+        if let Some(n) = m.sample_features
+            && n != SAMPLE_DIM
+        {
+            return Err(bad(format!("{n} values a sample; {FEATURES_V1} has {SAMPLE_DIM}")));
+        }
         if !(m.control_hz.is_finite() && m.control_hz > 0.0) {
             return Err(bad(format!("control_hz {}", m.control_hz)));
         }
@@ -94,6 +108,10 @@ impl RecogniserManifest {
 
     pub fn window_len(&self) -> usize {
         self.samples as usize * SAMPLE_DIM
+    }
+
+    pub fn lag(&self) -> usize {
+        self.lag_ticks.unwrap_or(self.stride_ticks) as usize
     }
 }
 
@@ -204,33 +222,33 @@ fn wrap_pi(a: f64) -> f64 {
     if r <= -std::f64::consts::PI { r + two_pi } else { r }
 }
 
-/// The sample of tick `u` given the pose `s` ticks before (see the module doc).
-fn sample(now: &Pose, before: &Pose, stride_secs: f64, out: &mut Vec<f32>) {
+/// The sample of tick `u` given the pose `lag` ticks before (see the module doc).
+fn sample(now: &Pose, before: &Pose, lag_secs: f64, out: &mut Vec<f32>) {
     let q = math::normalize(now.root_quat_wxyz);
     let yaw = math::yaw(q);
     let yaw_before = math::yaw(math::normalize(before.root_quat_wxyz));
-    let v: [f64; 3] = std::array::from_fn(|i| (now.root_pos_m[i] - before.root_pos_m[i]) / stride_secs);
+    let v: [f64; 3] = std::array::from_fn(|i| (now.root_pos_m[i] - before.root_pos_m[i]) / lag_secs);
     let (s, c) = yaw.sin_cos();
     let g = math::rotate_inv(q, [0.0, 0.0, -1.0]);
     out.extend(now.joint_pos_rad.iter().map(|v| *v as f32));
     out.push(now.root_pos_m[2] as f32);
     out.extend([c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]].map(|x| x as f32));
-    out.push((wrap_pi(yaw - yaw_before) / stride_secs) as f32);
+    out.push((wrap_pi(yaw - yaw_before) / lag_secs) as f32);
     out.extend(g.map(|x| x as f32));
 }
 
 /// The window ending at the last of `history` (oldest first, one pose a tick; earlier ticks
-/// clamp to the first): `samples` samples `stride` ticks apart.
-pub fn window_features(history: &[Pose], stride: usize, samples: usize, control_hz: f64) -> Vec<f32> {
+/// clamp to the first): `samples` samples `stride` ticks apart, velocities over `lag` ticks.
+pub fn window_features(history: &[Pose], stride: usize, samples: usize, lag: usize, control_hz: f64) -> Vec<f32> {
     let mut out = Vec::with_capacity(samples * SAMPLE_DIM);
     let Some(last) = history.len().checked_sub(1) else {
         return out;
     };
     let at = |k: isize| &history[k.clamp(0, last as isize) as usize];
-    let stride_secs = stride as f64 / control_hz;
+    let lag_secs = lag as f64 / control_hz;
     for i in (0..samples).rev() {
         let u = last as isize - (i * stride) as isize;
-        sample(at(u), at(u - stride as isize), stride_secs, &mut out);
+        sample(at(u), at(u - lag as isize), lag_secs, &mut out);
     }
     out
 }
@@ -241,6 +259,7 @@ pub struct RecogniserState {
     history: VecDeque<Pose>,
     capacity: usize,
     stride: usize,
+    lag: usize,
     samples: usize,
     control_hz: f64,
     /// Ticks seen since the window was cleared.
@@ -250,9 +269,9 @@ pub struct RecogniserState {
 
 impl RecogniserState {
     fn new(m: &RecogniserManifest) -> Self {
-        let (stride, samples) = (m.stride_ticks as usize, m.samples as usize);
-        let capacity = samples * stride + 1;
-        Self { history: VecDeque::with_capacity(capacity), capacity, stride, samples, control_hz: m.control_hz, seen: 0, last: None }
+        let (stride, samples, lag) = (m.stride_ticks as usize, m.samples as usize, m.lag());
+        let capacity = (samples - 1) * stride + lag + 1;
+        Self { history: VecDeque::with_capacity(capacity), capacity, stride, lag, samples, control_hz: m.control_hz, seen: 0, last: None }
     }
 
     /// Forgets the window (a new source, a stale one): the next pose starts it again.
@@ -282,7 +301,7 @@ impl RecogniserState {
             return Ok(None);
         }
         let hist: Vec<Pose> = self.history.iter().copied().collect();
-        let window = window_features(&hist, self.stride, self.samples, self.control_hz);
+        let window = window_features(&hist, self.stride, self.samples, self.lag, self.control_hz);
         let probs = model.classify(&window)?;
         let (best, p) = probs
             .iter()
@@ -306,7 +325,7 @@ mod tests {
     fn a_root_walking_sideways_in_its_heading_reads_as_sideways() {
         // Heading 90 degrees, moving +y in the world at 1 m/s: forward in the heading frame.
         let hist: Vec<Pose> = (0..200).map(|t| pose(0.0, t as f64 * 0.02, std::f64::consts::FRAC_PI_2)).collect();
-        let w = window_features(&hist, 5, 20, 50.0);
+        let w = window_features(&hist, 5, 20, 5, 50.0);
         assert_eq!(w.len(), 20 * SAMPLE_DIM);
         let last = &w[19 * SAMPLE_DIM..];
         assert!((last[23] - 0.8).abs() < 1e-6);
@@ -319,13 +338,13 @@ mod tests {
     fn a_turn_through_pi_gives_its_yaw_rate_and_early_ticks_clamp_to_the_first() {
         // 2 rad/s, through the ±pi seam.
         let hist: Vec<Pose> = (0..150).map(|t| pose(0.0, 0.0, 3.0 + t as f64 * 0.04)).collect();
-        let w = window_features(&hist, 5, 20, 50.0);
+        let w = window_features(&hist, 5, 20, 5, 50.0);
         for k in 0..20 {
             let s = &w[k * SAMPLE_DIM..(k + 1) * SAMPLE_DIM];
             assert!((s[27] - 2.0).abs() < 1e-4, "sample {k}: {}", s[27]);
         }
         // Three ticks: every sample but the last clamps to the first pose (no motion).
-        let w = window_features(&hist[..3], 5, 20, 50.0);
+        let w = window_features(&hist[..3], 5, 20, 5, 50.0);
         assert_eq!(w[27], 0.0);
         let last = &w[19 * SAMPLE_DIM..];
         assert!((last[27] - 0.04 * 2.0 / 0.1).abs() < 1e-4, "{}", last[27]);
