@@ -90,8 +90,11 @@ pub struct SwitchGuards {
     /// A switch is refused when the incoming policy's first PD targets are further than
     /// this from the outgoing one's in some joint (rad); the dwell then starts again.
     pub max_first_jump_rad: f64,
-    /// Fall risk: the base tilted this much beyond the reference's (rad) ...
+    /// Fall risk: the base tilted this much beyond the reference's (rad), or this much in
+    /// all (a reference that leans far can take the twin down with it) ...
     pub fall_risk_tilt_rad: f64,
+    #[serde(default = "default_abs_tilt")]
+    pub fall_risk_abs_tilt_rad: f64,
     /// ... or the mean joint tracking error above this (rad) ...
     pub fall_risk_error_rad: f64,
     /// ... for this many ticks in a row, under a specialist: the generalist takes over at
@@ -100,15 +103,20 @@ pub struct SwitchGuards {
     pub fall_risk_hold_secs: f64,
 }
 
+fn default_abs_tilt() -> f64 {
+    f64::INFINITY
+}
+
 impl Default for SwitchGuards {
     fn default() -> Self {
         Self {
             unsafe_speed_mps: 0.5,
             max_wait_secs: 1.0,
-            max_first_jump_rad: 0.5,
+            max_first_jump_rad: 1.0,
             fall_risk_tilt_rad: 0.35,
-            fall_risk_error_rad: 0.3,
-            fall_risk_ticks: 10,
+            fall_risk_abs_tilt_rad: 0.65,
+            fall_risk_error_rad: 0.5,
+            fall_risk_ticks: 3,
             fall_risk_hold_secs: 2.0,
         }
     }
@@ -1368,11 +1376,15 @@ impl RtLoop {
             return false;
         }
         let tilt = exbody_motion::shaper::tilt_rad;
-        let tilt_excess = tilt(s.base_quat_wxyz) - reference.map_or(0.0, |r| tilt(r.root_quat_wxyz));
+        let robot_tilt = tilt(s.base_quat_wxyz);
+        let tilt_excess = robot_tilt - reference.map_or(0.0, |r| tilt(r.root_quat_wxyz));
         let error = reference.filter(|r| r.joint_pos_rad.len() == ACTION_DIM).map_or(0.0, |r| {
             s.joint_pos_rad.iter().zip(&r.joint_pos_rad).map(|(a, b)| (a - b).abs()).sum::<f64>() / ACTION_DIM as f64
         });
-        if tilt_excess > g.fall_risk_tilt_rad || error > g.fall_risk_error_rad {
+        if tilt_excess > g.fall_risk_tilt_rad
+            || robot_tilt > g.fall_risk_abs_tilt_rad
+            || error > g.fall_risk_error_rad
+        {
             self.book.risk_ticks += 1;
         } else {
             self.book.risk_ticks = 0;
@@ -1385,7 +1397,10 @@ impl RtLoop {
         let Some(i) = self.controllers.iter().position(|c| c.name() == generalist) else {
             return false;
         };
-        let why = format!("fall risk under {} (tilt {tilt_excess:.2} rad beyond the reference, joint error {error:.2} rad)", self.controllers[active].name());
+        let why = format!(
+            "fall risk under {} (tilt {robot_tilt:.2} rad, {tilt_excess:.2} beyond the reference; joint error {error:.2} rad)",
+            self.controllers[active].name()
+        );
         tracing::warn!(tick = self.book.tick, "{why}: {generalist} takes over at once");
         self.book.selection = Some(format!("{generalist}: {why}, handed over at once").into());
         let until = self.book.tick + (g.fall_risk_hold_secs * self.control_hz).round() as u64;

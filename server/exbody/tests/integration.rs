@@ -1,6 +1,8 @@
 //! Integration tests of the server crate (one test binary): the loop under bad input, and the
 //! zenoh round trip of every message type across two processes (Rust ↔ Python).
 
+mod common;
+use common::{needed, repo_root};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::atomic::AtomicBool;
@@ -15,9 +17,6 @@ use exbody_schema::{
 use exbody_twin::{Controller, ReferencePd, Twin, TwinConfig};
 use zenoh::Wait;
 
-fn repo_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 fn python() -> PathBuf {
     std::env::var("EXBODY_PYTHON").map(PathBuf::from).unwrap_or_else(|_| repo_root().join(".venv/bin/python"))
@@ -910,27 +909,6 @@ fn loop_thread_tuning_reports_what_the_os_applied() {
 
 // ---------------------------------------------------------------- mimicry: the tracker in the loop
 
-/// A file or a visible skip (`SKIP: ...` on stderr; with `EXBODY_REQUIRE_SHARED=1` a panic).
-fn needed(rel_to_repo: &str, what: &str) -> Option<PathBuf> {
-    // `$EXBODY_SHARED_DIR` stands in for `../shared` (an empty folder shows every skip).
-    let p = match (rel_to_repo.strip_prefix("../shared/"), std::env::var_os("EXBODY_SHARED_DIR")) {
-        (Some(rest), Some(dir)) => PathBuf::from(dir).join(rest),
-        _ => repo_root().join(rel_to_repo),
-    };
-    if p.exists() {
-        return Some(p);
-    }
-    let msg = format!("SKIP: {} not found ({what})", p.display());
-    assert!(std::env::var("EXBODY_REQUIRE_SHARED").as_deref() != Ok("1"), "EXBODY_REQUIRE_SHARED=1 but {msg}");
-    eprintln!("{msg}");
-    if let Some(log) = std::env::var_os("EXBODY_SKIP_LOG")
-        && let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(log)
-    {
-        use std::io::Write as _;
-        let _ = f.write_all(format!("exbody {}\t{}\n", std::thread::current().name().unwrap_or("?"), msg.trim_start_matches("SKIP: ")).as_bytes()); // one write: tests run in parallel
-    }
-    None
-}
 
 const TWIST2: &str = "policies/twist2_g1_29dof_tracker.toml";
 const TWIST2_ONNX: &str = "policies/third_party/twist2/twist2_1017_20k.onnx";

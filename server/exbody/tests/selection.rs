@@ -5,6 +5,8 @@
 //! to the generalist after its release, cross-faded; the same session with hard switches jumps
 //! more; a recording of it replays with the same decisions, bit for bit.
 
+mod common;
+use common::{needed, repo_root};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -14,9 +16,6 @@ use exbody_motion::BuiltinProgram;
 use exbody_policy::SelectorConfig;
 use exbody_twin::{Twin, TwinConfig};
 
-fn repo_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 const REGISTRY: &str = "policies/registry.toml";
 const DWELL: f64 = 0.5;
@@ -120,10 +119,11 @@ fn guarded_switches_wait_out_single_support_at_speed() {
     let forced = recs[k].selection.as_deref().is_some_and(|r| r.contains("waited the longest"));
     assert!(!unsafe_at(&recs, k) || forced, "the guarded switch at {k} is in single support at speed too");
     assert!(recs[k].selection.as_deref().is_some_and(|r| r.contains("switched after waiting")), "{:?}", recs[k].selection);
-    // Every other switch of the guarded run is in a safe phase too.
+    // Every other switch of the guarded run is in a safe phase too (a fall-risk handover does
+    // not wait, by design).
     for k in switches_of(&recs) {
-        let forced = recs[k].selection.as_deref().is_some_and(|r| r.contains("waited the longest"));
-        assert!(!unsafe_at(&recs, k) || forced, "switch at tick {k} in single support at speed");
+        let forced = recs[k].selection.as_deref().is_some_and(|r| r.contains("waited the longest") || r.contains("fall risk"));
+        assert!(!unsafe_at(&recs, k) || forced, "switch at tick {k} in single support at speed: {:?}", recs[k].selection);
     }
 }
 
@@ -319,13 +319,8 @@ fn the_selector_follows_the_labels_blended_without_a_fall() {
     assert!(cold_at > 1.5 * blend_at, "a cold hard switch jumps no more ({cold_at:.3}) than the blended one ({blend_at:.3})");
 }
 
-#[test]
-fn a_recorded_session_with_automatic_selection_replays_bit_for_bit() {
-    let dir = std::env::temp_dir().join(format!("exbody-selection-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("dir");
-    let path = dir.join("sel.exrec");
-    let q = SinkQueue::new("recorder", 3000);
-    let (mut lp, options) = registry_loop(0.5, vec![q.clone()]);
+/// A recording header for a registry loop with `options` (the controllers of the registry).
+fn replay_header(options: LoopOptions) -> exbody::recording::RecordingHeader {
     let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
     let manifests = exbody::session::load_registry(&repo_root().join(REGISTRY), DWELL, RELEASE).expect("registry").1;
     let controllers = std::iter::once(exbody::recording::ControllerInfo {
@@ -342,7 +337,7 @@ fn a_recorded_session_with_automatic_selection_replays_bit_for_bit() {
         }
     }))
     .collect();
-    let header = exbody::recording::RecordingHeader {
+    exbody::recording::RecordingHeader {
         format_version: exbody::recording::FORMAT_VERSION,
         schema_version: exbody_schema::SCHEMA_VERSION,
         exbody_version: env!("CARGO_PKG_VERSION").to_owned(),
@@ -359,7 +354,17 @@ fn a_recorded_session_with_automatic_selection_replays_bit_for_bit() {
         trimmed_from: None,
         clip_from_tick: None,
         loop_options: options,
-    };
+    }
+}
+
+#[test]
+fn a_recorded_session_with_automatic_selection_replays_bit_for_bit() {
+    let dir = std::env::temp_dir().join(format!("exbody-selection-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("sel.exrec");
+    let q = SinkQueue::new("recorder", 3000);
+    let (mut lp, options) = registry_loop(0.5, vec![q.clone()]);
+    let header = replay_header(options);
     let recorder = exbody::recording::spawn_recorder(&path, &header, q.receiver(), || 0, None).expect("recorder");
     // 32 s: through gesture, dance (a specialist in and out) and squat.
     lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(1600));
@@ -372,6 +377,278 @@ fn a_recorded_session_with_automatic_selection_replays_bit_for_bit() {
     let (outcome, _) = exbody::replay::replay_headless(&rec, None, None, None).expect("replay");
     assert_eq!(outcome.first_divergence, None, "the replay diverged");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---- stitched held-out clips, labelled by the recogniser ---------------------------------
+
+/// The recogniser's class of a clip label (its taxonomy pools the rare ones).
+fn class_of(label: &str) -> &'static str {
+    match label {
+        "walk" => "walk",
+        "run" => "run",
+        "dance" => "dance",
+        "jump" => "jump",
+        "squat" => "squat",
+        _ => "other",
+    }
+}
+
+/// The held-out clips of the recogniser (and of the generalist): name and label.
+fn held_out() -> Vec<(String, String)> {
+    let text = std::fs::read_to_string(repo_root().join("policies/recogniser/clips.txt")).expect("clips.txt");
+    text.lines()
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split('\t').collect();
+            (f.first() == Some(&"held")).then(|| (f[1].to_owned(), f[2].to_owned()))
+        })
+        .collect()
+}
+
+/// A clip's mocap file in `../shared` (CMU AMC or DeepMimic), or a visible skip.
+fn mocap_file(name: &str) -> Option<PathBuf> {
+    let rel = if name.starts_with("humanoid3d_") {
+        format!("../shared/data/mocap/deepmimic/{name}.txt")
+    } else {
+        format!("../shared/data/mocap/cmu/amc/{}/{name}.amc", name.split('_').next().unwrap_or_default())
+    };
+    needed(&rel, "a held-out mocap clip")
+}
+
+/// One stretch of the stitched reference: a clip source selected at `start` for `ticks`.
+#[derive(Clone)]
+struct Segment {
+    source: String,
+    class: &'static str,
+    start: u64,
+    ticks: u64,
+}
+
+type Players = Vec<(String, exbody_motion::player::ClipPlayer)>;
+
+/// The held-out clips as file sources (retargeted through the motion cache, played looping),
+/// and a schedule: a walk or dance clip for `special_secs`, then another class for
+/// `other_secs`, `pairs` times, cycling through the clips of each kind.
+fn stitched(pairs: usize, special_secs: f64, other_secs: f64) -> Option<(Players, Vec<Segment>)> {
+    let model = exbody::motion_cli::robot_model(None).expect("retarget model");
+    let cache = exbody::motion_cli::default_cache_dir();
+    let mut players = Vec::new();
+    let (mut special, mut other) = (Vec::new(), Vec::new());
+    for (name, label) in held_out() {
+        let file = mocap_file(&name)?;
+        let track = exbody::motion_cli::load_track(&file, &model, &cache).expect("clip loads");
+        let options = exbody_motion::player::PlayOptions { looping: true, ..Default::default() };
+        let source = format!("clip:{name}");
+        players.push((source.clone(), exbody_motion::player::ClipPlayer::new(track, options).expect("player")));
+        let class = class_of(&label);
+        if matches!(class, "walk" | "dance") { special.push((source, class)) } else { other.push((source, class)) }
+    }
+    let mut segments = Vec::new();
+    let mut start = 0;
+    for i in 0..pairs {
+        for ((source, class), secs) in [(&special[i % special.len()], special_secs), (&other[i % other.len()], other_secs)] {
+            let ticks = (secs * 50.0) as u64;
+            segments.push(Segment { source: source.clone(), class, start, ticks });
+            start += ticks;
+        }
+    }
+    Some((players, segments))
+}
+
+/// The held-out clips as file sources and a schedule of these (clip, seconds).
+fn stitched_named(plan: &[(&str, f64)]) -> Option<(Players, Vec<Segment>)> {
+    let (players, _) = stitched(0, 0.0, 0.0)?;
+    let labels: std::collections::HashMap<String, String> = held_out().into_iter().collect();
+    let mut start = 0;
+    let segments = plan
+        .iter()
+        .map(|(name, secs)| {
+            let ticks = (secs * 50.0) as u64;
+            let s = Segment { source: format!("clip:{name}"), class: class_of(&labels[*name]), start, ticks };
+            start += ticks;
+            s
+        })
+        .collect();
+    Some((players, segments))
+}
+
+/// The registry loop on the stitched clips: labels from `label_from` (None: no selection, the
+/// generalist alone), default guards; not stepped yet ([`drive`]).
+fn stitched_loop(
+    players: &[(String, exbody_motion::player::ClipPlayer)],
+    segments: &[Segment],
+    label_from: Option<exbody::rt::LabelFrom>,
+    sinks: Vec<SinkQueue>,
+) -> (RtLoop, LoopOptions, Arc<Inputs>) {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let (options, manifests) = exbody::session::load_registry(&repo_root().join(REGISTRY), DWELL, RELEASE).expect("registry");
+    let mut options = options.expect("selection");
+    let manifests: Vec<PathBuf> = manifests.into_iter().map(|m| repo_root().join(m)).collect();
+    let (ctrls, _) = exbody::session::controllers(&cfg, &model, &manifests).expect("controllers");
+    let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+    let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+    let inputs = Arc::new(Inputs::default());
+    let mut live = LiveInputs::new(Arc::clone(&inputs), builtin);
+    for (name, p) in players {
+        live.add_clip(name, p.clone());
+    }
+    let mut lp = RtLoop::new(twin, ctrls, &segments[0].source, Box::new(live), sinks).expect("loop");
+    let manifest_path = repo_root().join(exbody::session::DEFAULT_RECOGNISER);
+    let recogniser = exbody::assets::load_recogniser(&manifest_path).expect("recogniser");
+    options.recogniser = Some(exbody::rt::RecogniserOptions {
+        manifest_path: manifest_path.display().to_string(),
+        onnx_hash: recogniser.content_hash().to_owned(),
+        label_from: label_from.unwrap_or_default(),
+    });
+    lp.set_recogniser(recogniser);
+    let options = LoopOptions {
+        shaper: Some(Default::default()),
+        switch_blend_secs: 0.5,
+        selection: label_from.map(|_| options),
+        warm_switch: true,
+        ..Default::default()
+    };
+    lp.set_options(options.clone()).expect("options");
+    lp.select_controller("exbody2_generalist").expect("generalist");
+    (lp, options, inputs)
+}
+
+/// Steps the schedule: each segment's source selected at its start.
+fn drive(lp: &mut RtLoop, inputs: &Inputs, segments: &[Segment]) {
+    let end = segments.last().map_or(0, |s| s.start + s.ticks);
+    for tick in 0..end {
+        if let Some(s) = segments.iter().find(|s| s.start == tick && tick > 0) {
+            inputs.push_control(exbody_schema::Control {
+                sender: "test".into(),
+                seq: tick,
+                command: exbody_schema::ControlCommand::SelectSource { name: s.source.clone() },
+            });
+        }
+        lp.step_once();
+    }
+}
+
+fn specialist_of(class: &str) -> Option<&'static str> {
+    match class {
+        "walk" => Some("exbody2_walk"),
+        "dance" => Some("exbody2_dance"),
+        _ => None,
+    }
+}
+
+/// Per segment: the tick its specialist (if any) took over, counted from the segment's start.
+fn takeovers(recs: &[Arc<TickRecord>], segments: &[Segment]) -> Vec<(usize, Option<u64>)> {
+    segments
+        .iter()
+        .enumerate()
+        .filter_map(|(i, s)| {
+            let want = specialist_of(s.class)?;
+            let at = (s.start..s.start + s.ticks).find(|&t| &*recs[t as usize].controller == want).map(|t| t - s.start);
+            Some((i, at))
+        })
+        .collect()
+}
+
+fn falls_of(recs: &[Arc<TickRecord>]) -> usize {
+    recs.windows(2).filter(|w| !w[0].sensors.fallen && w[1].sensors.fallen).count()
+}
+
+#[test]
+fn unlabelled_clips_select_their_specialists_through_the_recogniser_and_replay() {
+    // The sources' labels are ignored: a walk, a run, a dance, a squat.
+    let Some((players, all)) = stitched_named(&[("105_13", 6.0), ("16_39", 4.0), ("49_14", 6.0), ("14_20", 5.0)]) else { return };
+    let dir = std::env::temp_dir().join(format!("exbody-recognised-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("recognised.exrec");
+    let q = SinkQueue::new("recorder", 5000);
+    let sink = SinkQueue::new("t", 5000);
+    let rx = sink.receiver();
+    let (mut lp, options, inputs) = stitched_loop(&players, &all, Some(exbody::rt::LabelFrom::Recogniser), vec![q.clone(), sink]);
+    let mut header = replay_header(options);
+    header.initial_source = all[0].source.clone();
+    let recorder = exbody::recording::spawn_recorder(&path, &header, q.receiver(), || 0, None).expect("recorder");
+    drive(&mut lp, &inputs, &all);
+    drop(lp);
+    drop(q);
+    recorder.join().expect("recorder thread").expect("recorder");
+    let recs: Vec<Arc<TickRecord>> = rx.try_iter().collect();
+    let names: Vec<(usize, &str)> = switches_of(&recs).iter().map(|&i| (i, &*recs[i].controller)).collect();
+    let took = takeovers(&recs, &all);
+    eprintln!("segments {:?}\nswitches {names:?}\ntakeovers {took:?}", all.iter().map(|s| (&s.source, s.class, s.start)).collect::<Vec<_>>());
+    eprintln!("decisions {:?}", selections(&recs));
+    assert_eq!(falls_of(&recs), 0, "a fall");
+    // Every walk segment got the walk specialist, within 3 s, by a recognised label.
+    for (i, at) in &took {
+        if all[*i].class == "walk" {
+            let at = at.unwrap_or_else(|| panic!("walk segment {} never got its specialist", all[*i].source));
+            assert!(at <= 150, "walk specialist {at} ticks into {}", all[*i].source);
+            let why = recs[(all[*i].start + at) as usize].selection.as_deref().unwrap_or_default();
+            assert!(why.contains("recognised, p"), "{why}");
+        }
+    }
+    assert!(recs.iter().any(|r| r.recognised.as_ref().is_some_and(|(l, _)| &**l == "dance")), "dance never recognised");
+    assert!(took.iter().all(|(_, at)| at.is_some()), "a walk or dance segment without its specialist: {took:?}");
+    // The other classes hand back to the generalist.
+    for s in all.iter().filter(|s| specialist_of(s.class).is_none()) {
+        assert_eq!(&*recs[(s.start + s.ticks - 1) as usize].controller, "exbody2_generalist", "at the end of {}", s.source);
+    }
+    // The recording replays: the recogniser (loaded again from the header's manifest) makes
+    // the same decisions, bit for bit.
+    let rec = exbody::recording::read_recording(&path).expect("recording");
+    let (outcome, _) = exbody::replay::replay_headless(&rec, None, None, None).expect("replay");
+    assert_eq!(outcome.first_divergence, None, "the replay diverged");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The long switching run on mocap: 60 pairs of held-out clips (a walk or dance for
+/// 6 s, then a jump, run, squat or other for 4 s; 10 min), the sources' labels ignored, against
+/// the sources' own labels and the generalist alone. About 5 minutes: `cargo test --release
+/// -p exbody --test selection -- --ignored --nocapture stitched`.
+#[test]
+#[ignore = "long: 3 x 30 000 ticks; run with --ignored --nocapture"]
+fn a_hundred_switches_on_stitched_held_out_clips() {
+    let Some((players, segments)) = stitched(60, 6.0, 4.0) else { return };
+    let mut rows = Vec::new();
+    for (what, from) in [
+        ("recogniser's labels", Some(exbody::rt::LabelFrom::Recogniser)),
+        ("the clips' own labels", Some(exbody::rt::LabelFrom::Source)),
+        ("generalist only", None),
+    ] {
+        let n = segments.last().map_or(0, |s| s.start + s.ticks) as usize;
+        let sink = SinkQueue::new("t", n + 10);
+        let rx = sink.receiver();
+        let (mut lp, _, inputs) = stitched_loop(&players, &segments, from, vec![sink]);
+        drive(&mut lp, &inputs, &segments);
+        let recs: Vec<Arc<TickRecord>> = rx.try_iter().collect();
+        let switches = switches_of(&recs);
+        let took = takeovers(&recs, &segments);
+        let got: Vec<u64> = took.iter().filter_map(|(_, a)| *a).collect();
+        let mut lat: Vec<f64> = got.iter().map(|t| *t as f64 / 50.0).collect();
+        lat.sort_by(f64::total_cmp);
+        let med = lat.get(lat.len() / 2).copied().unwrap_or(f64::NAN);
+        let (at, away) = jumps(&recs, &switches);
+        let (tat, taway) = torque_jumps(&recs, &switches);
+        let m = paper_metrics(&recs);
+        rows.push(format!(
+            "| {what} | {} | {} | {}/{} | {med:.2} | {at:.3} / {away:.3} | {tat:.1} / {taway:.1} | {:.4} | {:.4} | {:.4} |",
+            switches.len(),
+            falls_of(&recs),
+            got.len(),
+            took.len(),
+            m.mpkpe_m(),
+            m.mpjpe_rad(),
+            m.vel_mps
+        ));
+        if from == Some(exbody::rt::LabelFrom::Recogniser) {
+            assert!(switches.len() >= 100, "{} switches", switches.len());
+        }
+    }
+    eprintln!(
+        "| labels ({} segments, {:.0} s) | switches | falls | specialist segments that got their specialist | median time to it (s) | max one-tick target change after a switch / elsewhere (rad) | torque, same (N m) | MPKPE (m) | MPJPE (rad) | E_vel (m/s) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n{}",
+        segments.len(),
+        segments.last().map_or(0, |s| s.start + s.ticks) as f64 / 50.0,
+        rows.join("\n")
+    );
 }
 
 #[test]
@@ -422,7 +699,8 @@ fn a_hundred_automatic_switches() {
             .collect();
         errs.iter().sum::<f64>() / errs.len() as f64
     };
-    let (auto, auto_falls) = run(0.5, true, ticks);
+    // As serve runs it: cross-faded, warm, with the switch guards.
+    let (auto, auto_falls) = run_guarded(SwitchGuards::default(), ticks, vec![]);
     let switches = switches_of(&auto);
     let (at, away) = jumps(&auto, &switches);
     // The generalist alone: the same loop, automatic selection off.
@@ -453,3 +731,4 @@ fn a_hundred_automatic_switches() {
     assert!(switches.len() >= 100, "{} switches", switches.len());
     assert_eq!(auto_falls, 0, "falls under automatic selection");
 }
+
