@@ -54,9 +54,13 @@ def test_the_hud_follows_automatic_selection(tmp_path):
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         page.save_screenshot(str(ARTIFACTS / "viser_selection_dance.png"))
         # The squat (16 s) has no specialist: back to the generalist after the 1 s release.
-        st = watch.wait_state(lambda s: s.controller == "exbody2_generalist" and s.sim_time_secs > 16.0, 30,
-                              "the generalist again after the dance")
-        assert st.label == "squat", st.label
+        back = lambda s: s.controller == "exbody2_generalist" and s.sim_time_secs > 16.0  # noqa: E731
+        watch.wait_state(back, 30, "the generalist again after the dance")
+        # The first such state (wait_state finds the latest: a test thread slowed by a loaded
+        # machine may look seconds after the hand-back).
+        with watch.lock:
+            st = next(s for s in watch.states if back(s))
+        assert st.label == "squat", (st.label, st.sim_time_secs)
         wait_hud(page, "policy", lambda v: v == "exbody2_generalist", 15, "the HUD shows the generalist again")
         wait_hud(page, "selection", lambda v: v.startswith("exbody2_generalist:") and v != reason, 15,
                  "the HUD shows the hand-back and its reason")

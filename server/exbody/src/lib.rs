@@ -10,6 +10,7 @@ pub mod feasibility;
 pub mod fidelity;
 pub mod motion_cli;
 pub mod recording;
+pub mod recordings_cli;
 pub mod replay;
 pub mod rt;
 pub mod session;
