@@ -448,6 +448,10 @@ class ControlCommand:
         return cls("release")
 
     @classmethod
+    def set_registry(cls, toml: str) -> "ControlCommand":
+        return cls("set_registry", toml=toml)
+
+    @classmethod
     def resume(cls) -> "ControlCommand":
         return cls("resume")
 
@@ -1306,6 +1310,7 @@ def sample_controls() -> list[Control]:
         ControlCommand.set_speed(2.5),
         ControlCommand.estop(),
         ControlCommand.release(),
+        ControlCommand.set_registry('[[policy]]\nname = "g"\nmanifest = "g.toml"\nrole = "generalist"\n'),
     ]
     return [Control(sender="viewer-1", seq=i, command=c) for i, c in enumerate(commands)]
 
@@ -1361,7 +1366,7 @@ def sample_session_info() -> SessionInfo:
 
 
 def sample_messages() -> list[Any]:
-    """One of every message (all twelve controls), in the Rust ``samples::all_encoded`` order."""
+    """One of every message (every control), in the Rust ``samples::all_encoded`` order."""
     return [
         sample_motion_frame(),
         sample_human_pose_frame(),

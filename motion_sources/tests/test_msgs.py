@@ -53,7 +53,7 @@ def test_all_kinds_and_names():
     assert (M.MAX_LOOKAHEAD_FRAMES, M.MAX_LOOKAHEAD_SECS) == (16, 5.0)
     # The Rust `samples::all_encoded` order.
     assert [type(m).KIND for m in M.sample_messages()] == (
-        ["motion_frame", "human_pose_frame", "velocity_command"] + ["control"] * 12
+        ["motion_frame", "human_pose_frame", "velocity_command"] + ["control"] * 13
         + ["twin_state", "session_info"]
     )
     assert M.SCHEMA_VERSION == 1
@@ -662,3 +662,57 @@ def test_keys():
     assert k.source_of("other/motion/cam0") is None
     assert k.source_of("exbodyx/motion/cam0") is None
     assert M.Keys() == M.Keys("exbody")
+
+
+# ---------------------------------------------------------------- the Rust schema, field by field
+
+GOLDEN = __import__("pathlib").Path(__file__).resolve().parents[2] / "tests" / "golden"
+
+
+def _golden(name: str) -> list[tuple[str, bytes]]:
+    return [(k, bytes.fromhex(h)) for k, h in (line.split(" ", 1) for line in (GOLDEN / name).read_text().splitlines())]
+
+
+def _field_names(cls) -> set[str]:
+    return {name for name, _ in cls.FIELDS}
+
+
+def test_golden_rust_samples_decode_to_ours_field_by_field():
+    """`tests/golden/schema_rust.txt` is the Rust samples' encoding (its test keeps it current):
+    every key of each Rust body is a field of the mirror and every mirror field is in the body
+    (nothing added on one side only), recursively for nested structs, and the decoded message
+    equals the mirror's own sample."""
+    import os
+    ours = M.sample_messages()
+    if os.environ.get("EXBODY_WRITE_GOLDEN") == "1":
+        (GOLDEN / "schema_python.txt").write_text("".join(f"{type(m).KIND} {M.encode(m).hex()}\n" for m in ours))
+    rust = _golden("schema_rust.txt")
+    assert [k for k, _ in rust] == [type(m).KIND for m in ours], "the two sides' sample lists differ"
+
+    def same_keys(path: str, body, cls) -> None:
+        assert isinstance(body, dict), path
+        keys = set(body)
+        if cls is M.ControlCommand:
+            return
+        assert keys == _field_names(cls), f"{path}: Rust has {sorted(keys - _field_names(cls))} only, " \
+                                          f"the mirror {sorted(_field_names(cls) - keys)} only"
+        for name, spec in cls.FIELDS:
+            t = spec[0].removeprefix("opt_")
+            if t == "struct" and body[name] is not None:
+                same_keys(f"{path}.{name}", body[name], spec[1])
+            if t == "struct_vec":
+                for i, item in enumerate(body[name]):
+                    same_keys(f"{path}.{name}[{i}]", item, spec[1])
+
+    for (kind, payload), mine in zip(rust, ours):
+        _, k, body = cbor2.loads(payload)
+        assert k == kind
+        same_keys(kind, body, type(mine))
+        assert M.decode(payload, type(mine)) == mine, kind
+
+
+def test_golden_python_samples_are_committed_for_the_rust_side():
+    """The mirror's own encodings, which the Rust test decodes to its samples."""
+    committed = _golden("schema_python.txt")
+    assert [(type(m).KIND, M.encode(m)) for m in M.sample_messages()] == committed, \
+        "regenerate: EXBODY_WRITE_GOLDEN=1 pytest motion_sources/tests/test_msgs.py -k golden"

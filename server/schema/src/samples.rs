@@ -67,6 +67,7 @@ pub fn controls() -> Vec<Control> {
         ControlCommand::SetSpeed { factor: 2.5 },
         ControlCommand::Estop,
         ControlCommand::Release,
+        ControlCommand::SetRegistry { toml: "[[policy]]\nname = \"g\"\nmanifest = \"g.toml\"\nrole = \"generalist\"\n".into() },
     ]
     .into_iter()
     .enumerate()

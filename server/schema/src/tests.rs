@@ -178,3 +178,45 @@ fn session_info_without_the_recording_and_replay_fields_still_decodes() {
     bad.replay.as_mut().expect("replay").speed = f64::NAN;
     assert!(matches!(decode::<SessionInfo>(&encode(&bad)), Err(SchemaError::BadValue { field: "replay.speed", .. })));
 }
+
+/// The Python mirror (`motion_sources/exbody_msgs.py`) cannot drift from this schema unseen:
+/// every sample's encoding is committed as `tests/golden/schema_rust.txt` (kind, hex), which
+/// the Python tests decode field by field (every key of the Rust body must be a field of the
+/// mirror and the other way round, and the values its own samples'); the Python samples'
+/// encodings (`tests/golden/schema_python.txt`, written by the Python side) decode here to
+/// these samples. Regenerate after a schema change: `EXBODY_WRITE_GOLDEN=1 cargo test -p
+/// exbody-schema golden` and `EXBODY_WRITE_GOLDEN=1 pytest motion_sources/tests/test_msgs.py -k golden`.
+#[test]
+fn golden_samples_cross_check_the_python_mirror() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden");
+    let hex = |b: &[u8]| b.iter().map(|x| format!("{x:02x}")).collect::<String>();
+    let unhex = |s: &str| (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).expect("hex")).collect::<Vec<u8>>();
+    let ours: String = samples::all_encoded().iter().map(|(k, b)| format!("{k} {}\n", hex(b))).collect();
+    let rust_file = dir.join("schema_rust.txt");
+    if std::env::var("EXBODY_WRITE_GOLDEN").as_deref() == Ok("1") {
+        std::fs::write(&rust_file, &ours).expect("write golden");
+    }
+    let committed = std::fs::read_to_string(&rust_file).expect("tests/golden/schema_rust.txt");
+    assert_eq!(committed, ours, "the samples' encoding changed: regenerate the golden files (see this test's doc) and update the Python mirror");
+    let python = std::fs::read_to_string(dir.join("schema_python.txt")).expect("tests/golden/schema_python.txt");
+    let lines: Vec<(&str, Vec<u8>)> = python.lines().map(|l| l.split_once(' ').map(|(k, h)| (k, unhex(h))).expect("kind hex")).collect();
+    let rust = samples::all_encoded();
+    assert_eq!(lines.len(), rust.len(), "the Python side has {} samples, this side {}", lines.len(), rust.len());
+    let controls = samples::controls();
+    let mut c = 0;
+    for ((kind, bytes), (rkind, _)) in lines.iter().zip(&rust) {
+        assert_eq!(kind, rkind);
+        match *kind {
+            "motion_frame" => assert_eq!(decode::<MotionFrame>(bytes), Ok(samples::motion_frame())),
+            "human_pose_frame" => assert_eq!(decode::<HumanPoseFrame>(bytes), Ok(samples::human_pose_frame())),
+            "velocity_command" => assert_eq!(decode::<VelocityCommand>(bytes), Ok(samples::velocity_command())),
+            "control" => {
+                assert_eq!(decode::<Control>(bytes), Ok(controls[c].clone()));
+                c += 1;
+            }
+            "twin_state" => assert_eq!(decode::<TwinState>(bytes), Ok(samples::twin_state())),
+            "session_info" => assert_eq!(decode::<SessionInfo>(bytes), Ok(samples::session_info())),
+            other => panic!("unknown kind {other}"),
+        }
+    }
+}
