@@ -17,6 +17,12 @@ use crate::recording;
 use crate::rt::{BUILTIN_SOURCE, Clock, Inputs, LiveInputs, RealClock, RtLoop, SimClock, SinkQueue};
 use crate::viewer::{self, ViewerOptions};
 
+mod setup;
+mod thread;
+
+pub use setup::*;
+pub use thread::*;
+
 #[derive(Debug, Clone, Args)]
 pub struct ServeArgs {
     /// Twin config (TOML). Default: the shipped server/config/g1_twin.toml.
@@ -128,63 +134,6 @@ pub struct ServeArgs {
     pub loop_cpu: Option<usize>,
 }
 
-/// Real-time scheduling and CPU affinity for the calling thread (the control loop). Each
-/// request that the OS refuses is reported and skipped: the loop still runs.
-pub fn tune_loop_thread(rt_priority: Option<i32>, cpu: Option<usize>) -> Vec<String> {
-    let mut notes = Vec::new();
-    #[cfg(target_os = "linux")]
-    {
-        if let Some(cpu) = cpu {
-            // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET writes inside it (the
-            // index is checked against its size), and sched_setaffinity only reads it.
-            let ok = unsafe {
-                let mut set: libc::cpu_set_t = std::mem::zeroed();
-                if cpu < 8 * std::mem::size_of::<libc::cpu_set_t>() {
-                    libc::CPU_SET(cpu, &mut set);
-                    libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
-                } else {
-                    false
-                }
-            };
-            notes.push(if ok {
-                format!("control loop pinned to CPU {cpu}")
-            } else {
-                format!("could not pin the control loop to CPU {cpu}: {}", std::io::Error::last_os_error())
-            });
-        }
-        if let Some(prio) = rt_priority {
-            let param = libc::sched_param { sched_priority: prio };
-            // SAFETY: pid 0 is the calling thread; `param` lives across the call.
-            let ok = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 };
-            notes.push(if ok {
-                format!("control loop at real-time priority SCHED_FIFO {prio}")
-            } else {
-                format!(
-                    "real-time priority refused ({}): the loop runs with normal scheduling (run as root or grant CAP_SYS_NICE)",
-                    std::io::Error::last_os_error()
-                )
-            });
-        }
-    }
-    #[cfg(not(target_os = "linux"))]
-    if rt_priority.is_some() || cpu.is_some() {
-        notes.push("--rt-priority / --loop-cpu are Linux only: ignored".into());
-    }
-    notes
-}
-
-/// The config with the wrist mode asked for on the command line.
-pub fn with_wrists(config: TwinConfig, wrists: Option<exbody_twin::config::WristMode>) -> Result<TwinConfig> {
-    use exbody_twin::config::WristMode;
-    Ok(match wrists {
-        Some(WristMode::Pd) if config.model.wrists != WristMode::Pd => config.with_wrists_pd()?,
-        Some(WristMode::Welded) if config.model.wrists != WristMode::Welded => {
-            anyhow::bail!("--wrists welded: this twin config simulates the wrists; use a config with wrists = \"welded\"")
-        }
-        _ => config,
-    })
-}
-
 fn session_id() -> String {
     let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
     let secs = now.as_secs() as i64;
@@ -206,51 +155,6 @@ fn session_id() -> String {
         rem % 60,
         now.subsec_nanos() >> 16 & 0xffff
     )
-}
-
-pub fn load_twin_config(path: Option<&std::path::Path>) -> Result<TwinConfig> {
-    load_twin_config_text(path).map(|(_, c)| c)
-}
-
-/// The config and its exact text (recordings store the text).
-pub fn load_twin_config_text(path: Option<&std::path::Path>) -> Result<(String, TwinConfig)> {
-    let text = match path {
-        Some(p) => assets::read_text(p)?,
-        None => exbody_twin::DEFAULT_CONFIG_TOML.to_owned(),
-    };
-    let config = TwinConfig::from_toml(&text)?;
-    Ok((text, config))
-}
-
-/// The G1 model, its mesh folder and the URDF's hash.
-pub fn load_model(config: &TwinConfig, urdf: Option<&std::path::Path>) -> Result<(Arc<exbody_twin::G1Model>, PathBuf, String)> {
-    let urdf_path = assets::find_g1_urdf(urdf)?;
-    let urdf_text = assets::read_text(&urdf_path)?;
-    let model = Arc::new(exbody_twin::prepare_model(&urdf_text, config)?);
-    let mesh_dir = urdf_path.parent().map(PathBuf::from).unwrap_or_default();
-    tracing::info!(urdf = %urdf_path.display(), bodies = model.bodies.len(), mass_kg = model.mass_kg, "G1 model ready");
-    Ok((model, mesh_dir, recording::fnv1a64(urdf_text.as_bytes())))
-}
-
-/// The controllers a session offers: the reference PD first (the default and the fallback),
-/// then one ONNX policy per manifest. Also returns each controller's manifest path. Policies
-/// that observe the robot's key bodies get forward kinematics of `model` wired in.
-pub fn controllers(
-    config: &TwinConfig,
-    model: &Arc<exbody_twin::G1Model>,
-    policy_manifests: &[PathBuf],
-) -> Result<(Vec<Box<dyn Controller>>, Vec<Option<String>>)> {
-    let mut out: Vec<Box<dyn Controller>> = vec![Box::new(ReferencePd::from_config(config))];
-    let mut manifests = vec![None];
-    for path in policy_manifests {
-        let mut policy = assets::load_policy(path)?;
-        check_rate(policy.manifest(), config).with_context(|| format!("policy {}", path.display()))?;
-        wire_keypoints(&mut policy, model, config)?;
-        tracing::info!(policy = policy.name(), manifest = %path.display(), "policy loaded");
-        out.push(Box::new(policy));
-        manifests.push(Some(path.display().to_string()));
-    }
-    Ok((out, manifests))
 }
 
 /// How often the registry file is looked at for changes.
@@ -289,64 +193,6 @@ fn watch_registry(path: PathBuf, inputs: Arc<Inputs>) -> Result<()> {
         })
         .context("starting the registry watcher")?;
     Ok(())
-}
-
-/// The recogniser `serve --registry` runs when none is named.
-pub const DEFAULT_RECOGNISER: &str = "policies/recogniser/recogniser.toml";
-
-/// The recogniser a recording's options name, loaded again (None when they name none).
-pub fn recorded_recogniser(options: &crate::rt::LoopOptions) -> Result<Option<exbody_policy::Recogniser>> {
-    match options.selection.as_ref().and_then(|s| s.recogniser.as_ref()) {
-        Some(ro) => Ok(Some(crate::assets::load_recogniser(std::path::Path::new(&ro.manifest_path)).context("the recording's recogniser")?)),
-        None => Ok(None),
-    }
-}
-
-/// A registry file: the selection options (its text, the timing) and its manifests' paths
-/// (relative ones from the repository root, where the registry's own are written).
-pub fn load_registry(path: &std::path::Path, dwell_secs: f64, release_secs: f64) -> Result<(Option<crate::rt::SelectionOptions>, Vec<PathBuf>)> {
-    anyhow::ensure!((0.0..=10.0).contains(&dwell_secs), "--select-dwell-secs {dwell_secs} is not in [0, 10]");
-    anyhow::ensure!((0.0..=10.0).contains(&release_secs), "--select-release-secs {release_secs} is not in [0, 10]");
-    let text = assets::read_text(path)?;
-    let registry = exbody_policy::Registry::parse(&text).with_context(|| format!("registry {}", path.display()))?;
-    let manifests = registry.entries.iter().map(|e| PathBuf::from(&e.manifest)).collect();
-    let selector = exbody_policy::SelectorConfig { dwell_secs, release_secs };
-    Ok((Some(crate::rt::SelectionOptions { registry_toml: text, selector, recogniser: None, guards: Some(Default::default()) }), manifests))
-}
-
-/// Refuses a policy trained at another control rate than the twin's loop runs at: run at the
-/// wrong rate its phase clocks, velocities and actions are wrong without a word.
-pub fn check_rate(manifest: &exbody_policy::Manifest, config: &TwinConfig) -> Result<()> {
-    let (policy, twin) = (manifest.control_rate_hz, config.control_hz());
-    anyhow::ensure!(
-        (policy - twin).abs() <= 1e-6 * twin,
-        "`{}` was trained at {policy} Hz and the twin's loop runs at {twin} Hz (sim.dt_secs x sim.decimation \
-         in the twin config): refused rather than run at the wrong rate (make a twin config with that rate)",
-        manifest.name
-    );
-    Ok(())
-}
-
-/// Gives a policy forward kinematics of `model`: the robot's key bodies when it observes them
-/// (`keybody_diff`), and a reference frame's own key bodies when it reads them
-/// (`ref_keypoints_local`, `keybody_diff`) and the frame has none (the built-in program, live
-/// blends). Other policies are left alone. True when anything was wired.
-pub fn wire_keypoints(policy: &mut exbody_policy::OnnxPolicy, model: &Arc<exbody_twin::G1Model>, config: &TwinConfig) -> Result<bool> {
-    let robot = policy.manifest().obs.iter().any(|t| t.kind == exbody_policy::TermKind::KeybodyDiff);
-    let reference = policy.reads_reference_keypoints();
-    if !robot && !reference {
-        return Ok(false);
-    }
-    let fk = Arc::new(exbody_twin::KeypointFk::new(Arc::clone(model))?);
-    if robot {
-        let fk = Arc::clone(&fk);
-        policy.set_keypoint_provider(Arc::new(move |s, out| fk.compute(s, out)));
-    }
-    if reference {
-        let config = config.clone();
-        policy.set_reference_keypoint_provider(Arc::new(move |f, out| fk.compute(&crate::eval::reference_sensors(f, &config), out)));
-    }
-    Ok(true)
 }
 
 pub fn host_description() -> String {

@@ -1,0 +1,275 @@
+//! Controllers in the loop: pausing, a failing, overrunning, mismatched or wrong-rate policy, the balance takeover, the e-stop, cross-faded switches, the loop thread's tuning.
+
+use super::*;
+
+/// The reference PD under another name, whose `act` stalls for `stall` in `stalls` ticks from
+/// tick `slow_from` on (a policy that overruns its tick).
+struct Stalling {
+    inner: exbody_twin::ReferencePd,
+    ticks: u64,
+    slow_from: u64,
+    stall: Duration,
+    /// How many slow ticks.
+    stalls: u64,
+}
+
+impl exbody_twin::Controller for Stalling {
+    fn name(&self) -> &str {
+        "stalling"
+    }
+    fn gains(&self) -> exbody_twin::Gains {
+        self.inner.gains()
+    }
+    fn act(&mut self, input: &exbody_twin::ControlInput<'_>) -> [f64; exbody_schema::ACTION_DIM] {
+        self.ticks += 1;
+        if self.ticks > self.slow_from && self.ticks <= self.slow_from.saturating_add(self.stalls) {
+            std::thread::sleep(self.stall);
+        }
+        self.inner.act(input)
+    }
+}
+
+/// A `select_policy` from reference_pd to the TWIST2 tracker on the built-in program, hard
+/// (instant) and cross-faded over 0.5 s: the largest one-tick change of a PD target and the
+/// largest |torque| in the second after the switch, both measured on the twin. The blend must
+/// cut the target jump; neither run falls.
+#[test]
+fn a_cross_faded_policy_switch_jumps_less_than_a_hard_one() {
+    let Some(_) = needed(TWIST2_ONNX, "the TWIST2 tracker: ./dev setup links or downloads it") else { return };
+    let run = |blend_secs: f64| -> (f64, f64, u64) {
+        let inputs = Arc::new(Inputs::default());
+        let sink = SinkQueue::new("t", 400);
+        let rx = sink.receiver();
+        let mut lp = tracker_loop_with(vec![sink], Arc::clone(&inputs), &[], "builtin", false);
+        lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), switch_blend_secs: blend_secs, ..Default::default() })
+            .expect("options");
+        lp.select_controller("reference_pd").expect("pd");
+        let mut clock = SimClock::default();
+        let stop = AtomicBool::new(false);
+        let mut falls = lp.run(&mut clock, &stop, Some(100)).falls;
+        inputs.push_control(control(1, ControlCommand::SelectPolicy { name: "twist2_g1_29dof_tracker".into() }));
+        falls += lp.run(&mut clock, &stop, Some(100)).falls;
+        let recs: Vec<_> = rx.try_iter().collect();
+        let switch = recs.iter().position(|r| &*r.controller == "twist2_g1_29dof_tracker").expect("switched");
+        let window = &recs[switch.saturating_sub(2)..(switch + 50).min(recs.len())];
+        let jump = window
+            .windows(2)
+            .map(|w| w[0].targets_rad.iter().zip(&w[1].targets_rad).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max))
+            .fold(0.0, f64::max);
+        let torque = window.iter().flat_map(|r| r.sensors.joint_torque_nm).map(f64::abs).fold(0.0, f64::max);
+        (jump, torque, falls)
+    };
+    let (hard_jump, hard_tau, hard_falls) = run(0.0);
+    let (blend_jump, blend_tau, blend_falls) = run(0.5);
+    eprintln!(
+        "policy switch reference_pd -> twist2: max one-tick target change {hard_jump:.3} rad hard, {blend_jump:.3} rad blended; \
+         peak |torque| {hard_tau:.1} N m hard, {blend_tau:.1} N m blended"
+    );
+    assert_eq!((hard_falls, blend_falls), (0, 0));
+    assert!(blend_jump < 0.5 * hard_jump, "the blend did not cut the jump: {blend_jump:.3} vs {hard_jump:.3} rad");
+}
+
+/// A policy trained at another control rate is refused by name, with both rates, instead of
+/// running silently at the twin's 50 Hz.
+#[test]
+fn a_policy_trained_at_another_rate_is_refused() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let text = std::fs::read_to_string(repo_root().join("policies/exbody2_student.toml")).expect("manifest");
+    let mut m = exbody_policy::Manifest::from_toml(&text).expect("parses");
+    exbody::session::check_rate(&m, &cfg).expect("50 Hz is the twin's rate");
+    m.control_rate_hz = 100.0;
+    let e = exbody::session::check_rate(&m, &cfg).expect_err("100 Hz refused").to_string();
+    assert!(e.contains("100 Hz") && e.contains("50 Hz") && e.contains(&m.name), "{e}");
+}
+
+#[test]
+fn a_balance_controller_takes_over_before_a_fall_and_hands_back() {
+    // The random-weight ExBody2 student cannot stand: it tips the twin over within seconds.
+    let run = |balance: Option<&str>| {
+        let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+        let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+        let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+        let (ctrls, _) =
+            exbody::session::controllers(&cfg, &model, &[repo_root().join("policies/exbody2_student.toml")]).expect("controllers");
+        let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+        let sink = SinkQueue::new("t", 1600);
+        let rx = sink.receiver();
+        let live = LiveInputs::new(Arc::new(Inputs::default()), builtin);
+        let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(live), vec![sink]).expect("loop");
+        lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: balance.map(str::to_owned), ..Default::default() })
+            .expect("options");
+        lp.select_controller("exbody2_student").expect("student");
+        let summary = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(1500));
+        (summary, rx.try_iter().collect::<Vec<_>>())
+    };
+    let (alone, recs_alone) = run(None);
+    assert!(alone.falls > 0, "the random student stood for 30 s: the test needs a policy that falls");
+    assert!(recs_alone.iter().all(|r| &*r.controller == "exbody2_student"));
+
+    let (_, recs) = run(Some("reference_pd"));
+    let first_fall = recs.iter().position(|r| r.sensors.fallen);
+    let takeover = recs.iter().position(|r| &*r.controller == "reference_pd").expect("no balance takeover");
+    assert!(first_fall.is_none_or(|f| takeover < f), "the takeover (tick {takeover}) came after the fall ({first_fall:?})");
+    assert!(recs[takeover].info_changed, "the handover is not announced to viewers");
+    let back = recs[takeover..].iter().position(|r| &*r.controller == "exbody2_student").expect("never handed back");
+    assert!(back >= 50, "handed back after {back} ticks: sooner than a second upright");
+}
+
+#[test]
+fn an_estop_stands_the_twin_whatever_the_inputs_until_a_release() {
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("t", 800);
+    let rx = sink.receiver();
+    let mut lp = make_loop(Arc::clone(&inputs), vec![sink]);
+    lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), ..Default::default() }).expect("options");
+    let (clock, stop) = (&mut SimClock::default(), AtomicBool::new(false));
+    let control = |command| Control { sender: "operator".into(), seq: 0, command };
+    lp.run(clock, &stop, Some(300)); // into the wave
+    inputs.push_control(control(ControlCommand::Estop));
+    let cmd = VelocityCommand { source: "joy".into(), seq: 1, vx_mps: 0.5, vy_mps: 0.0, wz_radps: 0.0 };
+    for _ in 0..100 {
+        inputs.offer_velocity("exbody/cmd_vel/joy", &encode(&cmd));
+        lp.run(clock, &stop, Some(1));
+    }
+    inputs.push_control(control(ControlCommand::Release));
+    lp.run(clock, &stop, Some(100));
+    let recs: Vec<_> = rx.try_iter().collect();
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let during: Vec<_> = recs.iter().filter(|r| (300..400).contains(&r.tick)).collect();
+    assert!(during.iter().all(|r| r.reference_mode == Some("e-stop (standing)")));
+    assert!(during.iter().all(|r| r.velocity_cmd == [0.0; 3]), "the e-stop let a velocity command through");
+    // Standing by the end of the blend.
+    let last = during.last().expect("e-stop ticks");
+    let standing = last.tracked.as_ref().expect("tracked");
+    let off = standing.joint_pos_rad.iter().zip(cfg.default_pose()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    assert!(off < 1e-9, "not the standing pose after 2 s of e-stop: {off}");
+    let after: Vec<_> = recs.iter().filter(|r| r.tick >= 400).collect();
+    assert_eq!(after[0].reference_mode, Some("blending"), "no blend back after the release");
+    assert_eq!(after.last().expect("after").reference_mode, Some("tracking"));
+    assert_eq!(recs.iter().filter(|r| r.sensors.fallen).count(), 0);
+}
+
+/// `--rt-priority` / `--loop-cpu`: what the loop thread reports is what the OS applied; a CPU
+/// that does not exist is refused with a note, never a crash.
+#[cfg(target_os = "linux")]
+#[test]
+fn loop_thread_tuning_reports_what_the_os_applied() {
+    let notes = std::thread::spawn(|| {
+        let notes = exbody::session::tune_loop_thread(Some(10), Some(100_000));
+        // SAFETY: pid 0 = this thread; the call only reads its scheduling policy.
+        let policy = unsafe { libc::sched_getscheduler(0) };
+        (notes, policy)
+    })
+    .join()
+    .expect("thread");
+    let (notes, policy) = notes;
+    assert_eq!(notes.len(), 2, "{notes:?}");
+    assert!(notes[0].starts_with("could not pin the control loop to CPU 100000"), "{notes:?}");
+    if policy == libc::SCHED_FIFO {
+        assert_eq!(notes[1], "control loop at real-time priority SCHED_FIFO 10");
+    } else {
+        assert!(notes[1].starts_with("real-time priority refused"), "{notes:?}");
+    }
+    let pinned = std::thread::spawn(|| exbody::session::tune_loop_thread(None, Some(0))).join().expect("thread");
+    assert_eq!(pinned, vec!["control loop pinned to CPU 0".to_owned()]);
+}
+
+#[test]
+fn paused_twin_holds_still() {
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("t", 100);
+    let rx = sink.receiver();
+    let mut lp = make_loop(Arc::clone(&inputs), vec![sink]);
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(5));
+    inputs.push_control(Control { sender: "t".into(), seq: 0, command: ControlCommand::Pause });
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(5));
+    let recs: Vec<_> = rx.try_iter().collect();
+    assert!(recs[5].paused);
+    assert_eq!(recs[5].sensors.joint_pos_rad, recs[9].sensors.joint_pos_rad);
+}
+
+/// A policy that returns NaN is clamped, counted, and replaced by the standing controller
+/// without a fall.
+#[test]
+fn failing_policy_falls_back_to_the_standing_controller() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+    let (controllers, manifests) =
+        exbody::session::controllers(&cfg, &model, &[repo_root().join("policies/test_models/nan_policy.toml")]).expect("controllers");
+    assert_eq!(manifests.len(), 2);
+    let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("t", 500);
+    let rx = sink.receiver();
+    let mut lp = RtLoop::new(twin, controllers, "builtin", Box::new(LiveInputs::new(inputs, builtin)), vec![sink]).expect("loop");
+    lp.select_controller("broken_nan").expect("select");
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(250));
+    let recs: Vec<_> = rx.try_iter().collect();
+    assert_eq!(&*recs[0].controller, "broken_nan");
+    let switch = recs.iter().position(|r| &*r.controller == "reference_pd").expect("fell back");
+    assert!(switch <= 4, "fallback after {switch} ticks");
+    assert!(recs[switch].info_changed, "the switch is announced");
+    assert!(recs.iter().all(|r| r.targets_rad.iter().all(|t| t.is_finite())), "no NaN ever reaches the twin");
+    assert!(recs.iter().all(|r| !r.sensors.fallen), "no fall");
+    assert!(recs[switch..].iter().all(|r| &*r.controller == "reference_pd"));
+}
+
+/// The inference watchdog: a controller that takes 40 ms a tick (budget 15 ms) is replaced by
+/// the standing controller after its third overrun in a row, through a recorded
+/// `select_policy` from "watchdog"; a lone 40 ms tick is forgiven, a 400 ms one is not;
+/// without the watchdog (a replay) nothing is replaced.
+#[test]
+fn a_policy_that_overruns_its_tick_is_replaced_by_the_standing_controller() {
+    let run = |budget: Option<Duration>, stall: Duration, stalls: u64| {
+        let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+        let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+        let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+        let stalling = Stalling { inner: exbody_twin::ReferencePd::from_config(&cfg), ticks: 0, slow_from: 50, stall, stalls };
+        let controllers: Vec<Box<dyn exbody_twin::Controller>> = vec![Box::new(exbody_twin::ReferencePd::from_config(&cfg)), Box::new(stalling)];
+        let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+        let sink = SinkQueue::new("t", 500);
+        let rx = sink.receiver();
+        let mut lp = RtLoop::new(twin, controllers, "builtin", Box::new(LiveInputs::new(Arc::new(Inputs::default()), builtin)), vec![sink]).expect("loop");
+        lp.select_controller("stalling").expect("select");
+        lp.set_policy_budget(budget);
+        lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(60));
+        rx.try_iter().collect::<Vec<_>>()
+    };
+    let budget = Some(Duration::from_millis(15));
+    let recs = run(budget, Duration::from_millis(40), u64::MAX);
+    // Ticks 50, 51, 52 are slow; from tick 53 the standing controller acts.
+    assert!(recs[..53].iter().all(|r| &*r.controller == "stalling"), "replaced before three overruns");
+    assert!(recs[53..].iter().all(|r| &*r.controller == "reference_pd"), "not replaced after the overruns");
+    let c = &recs[53].controls;
+    assert!(
+        c.len() == 1 && c[0].sender == "watchdog" && c[0].command == ControlCommand::SelectPolicy { name: "reference_pd".into() },
+        "{c:?}"
+    );
+    assert!(recs[50].compute_us > 30_000.0, "the slow tick took {} µs", recs[50].compute_us);
+    // One slow tick (a preempted thread looks the same): forgiven.
+    let recs = run(budget, Duration::from_millis(40), 1);
+    assert!(recs.iter().all(|r| &*r.controller == "stalling" && r.controls.is_empty()));
+    // One stall of 400 ms: replaced at once.
+    let recs = run(budget, Duration::from_millis(400), 1);
+    assert!(recs[51..].iter().all(|r| &*r.controller == "reference_pd") && &*recs[50].controller == "stalling");
+    // No watchdog: the slow controller stays.
+    let recs = run(None, Duration::from_millis(40), u64::MAX);
+    assert!(recs.iter().all(|r| &*r.controller == "stalling" && r.controls.is_empty()));
+}
+
+#[test]
+fn a_policy_that_does_not_match_its_manifest_is_refused_by_name() {
+    let dir = std::env::temp_dir().join(format!("exbody-bad-manifest-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("policies")).expect("dir");
+    std::fs::write(dir.join("Cargo.toml"), "").expect("a repository root marker");
+    let text = std::fs::read_to_string(repo_root().join("policies/test_models/nan_policy.toml"))
+        .expect("fixture")
+        .replace("input_size = 6", "input_size = 9")
+        .replace("[[obs]]\nterm = \"projected_gravity\"", "[[obs]]\nterm = \"projected_gravity\"\n\n[[obs]]\nterm = \"base_ang_vel\"")
+        .replace("path = \"policies/test_models/", &format!("path = \"{}/policies/test_models/", repo_root().display()));
+    let path = dir.join("policies/bad.toml");
+    std::fs::write(&path, text).expect("write");
+    let err = exbody::assets::load_policy(&path).err().expect("refused").to_string();
+    assert!(err.contains("9") && err.contains("6"), "{err}");
+}
