@@ -322,3 +322,17 @@ def test_held_out_accuracy_recomputed_from_the_committed_model(recomputed):
 ])
 def test_held_out_accuracy_meets_the_issue_s_target_on_the_specialist_labels(recomputed, label):
     assert recomputed["per_class"][label]["window_accuracy"] >= 0.8, (label, recomputed["per_class"][label])
+
+
+def test_the_readme_s_summary_is_the_committed_evaluation():
+    """The README's recogniser figures are made again here from eval.json (the table EVAL.md is
+    generated from), so the summary cannot drift from the evaluation it quotes."""
+    d = json.loads((MODEL / "eval.json").read_text())
+    pc, lat = d["held_out"]["per_class"], d["latency"]["all"]
+    want = (f"held out, walk {100 * pc['walk']['window_accuracy']:.1f} %, dance "
+            f"{100 * pc['dance']['window_accuracy']:.1f} % of its 10 Hz decisions")
+    readme = " ".join((REPO / "README.md").read_text().split())
+    assert want in readme, want
+    assert f"{100 * d['held_out']['window_accuracy']:.1f} % over all classes" in readme
+    assert (f"median {lat['median_secs']:.2f} s, p90 {lat['p90_secs']:.2f} s over {lat['pairs']} stitched pairs"
+            in readme)

@@ -93,7 +93,6 @@ pub struct SwitchGuards {
     /// Fall risk: the base tilted this much beyond the reference's (rad), or this much in
     /// all (a reference that leans far can take the twin down with it) ...
     pub fall_risk_tilt_rad: f64,
-    #[serde(default = "default_abs_tilt")]
     pub fall_risk_abs_tilt_rad: f64,
     /// ... or the mean joint tracking error above this (rad) ...
     pub fall_risk_error_rad: f64,
@@ -101,10 +100,6 @@ pub struct SwitchGuards {
     /// once and holds for `fall_risk_hold_secs` whatever the label says.
     pub fall_risk_ticks: u32,
     pub fall_risk_hold_secs: f64,
-}
-
-fn default_abs_tilt() -> f64 {
-    f64::INFINITY
 }
 
 impl Default for SwitchGuards {

@@ -300,8 +300,9 @@ impl RecogniserState {
         if !due {
             return Ok(None);
         }
-        let hist: Vec<Pose> = self.history.iter().copied().collect();
-        let window = window_features(&hist, self.stride, self.samples, self.lag, self.control_hz);
+        // The ring in one slice, in place: no copy of the history in the tick.
+        let hist = self.history.make_contiguous();
+        let window = window_features(hist, self.stride, self.samples, self.lag, self.control_hz);
         let probs = model.classify(&window)?;
         let (best, p) = probs
             .iter()

@@ -186,6 +186,9 @@ pub struct ReplaySetup {
     pub controller_names: Vec<String>,
     /// With a counterfactual controller: the tick it takes over at (0: from the start).
     pub switch_at: u64,
+    /// The action recogniser the recording's selection ran, loaded once (shared by every
+    /// loop the scrubber builds).
+    pub recogniser: Option<exbody_policy::Recogniser>,
 }
 
 impl ReplaySetup {
@@ -211,7 +214,8 @@ impl ReplaySetup {
             }
         }
         let controller_names = ctrls.iter().map(|c| c.name().to_owned()).collect();
-        Ok(Self { config, model, mesh_dir, recorded_policies, controller_names, switch_at: 0 })
+        let recogniser = crate::session::recorded_recogniser(&rec.header.loop_options)?;
+        Ok(Self { config, model, mesh_dir, recorded_policies, controller_names, switch_at: 0, recogniser })
     }
 
     /// A scrubber over `rec` whose shown records go to `sinks` (`controller`: counterfactual).
@@ -229,8 +233,8 @@ impl ReplaySetup {
                 }
             }
             let mut rt = RtLoop::new(twin, ctrls, &rec.header.initial_source, Box::new(inputs), sinks.clone())?;
-            if let Some(r) = crate::session::recorded_recogniser(&rec.header.loop_options)? {
-                rt.set_recogniser(r);
+            if let Some(r) = &self.recogniser {
+                rt.set_recogniser(r.clone());
             }
             rt.set_options(rec.header.loop_options.clone())?;
             // The counterfactual controller (from the start), else the one the session started with.
