@@ -108,6 +108,10 @@ HUMAN_POSE_JOINT_NAMES: tuple[str, ...] = (
 )
 
 MAX_ABS_HUMAN_JOINT_M = 3.0
+#: Farthest a tracked VR device may be from its reference space's origin, metres.
+MAX_ABS_XR_POS_M = 50.0
+#: Longest ``state`` or ``detail`` text of a SourceHealth (UTF-8 bytes).
+MAX_HEALTH_TEXT = 200
 """Largest absolute pelvis-relative coordinate of a :class:`HumanPoseFrame` joint."""
 
 U64_MAX = (1 << 64) - 1
@@ -366,6 +370,95 @@ class HumanPoseFrame:
 
 
 @dataclass(kw_only=True)
+class XrPose:
+    """A tracked pose in a WebXR reference space: metres and a unit quaternion."""
+
+    FIELDS: ClassVar[tuple] = (
+        ("pos_m", ("farr", 3)),
+        ("quat_wxyz", ("farr", 4)),
+    )
+
+    pos_m: list[float]
+    quat_wxyz: list[float]
+
+
+@dataclass(kw_only=True)
+class VrPoseFrame:
+    """One frame of a VR headset and its controllers (source -> server, ``<prefix>/vr/<source>``).
+
+    Poses in the page's WebXR ``local-floor`` space (metres, +Y up, -Z forward, floor at
+    y = 0); sticks are the ``xr-standard`` thumbstick axes (x right, y towards the user), in
+    [-1, 1]: the left stick drives the root velocity, the right stick's x turns.
+    """
+
+    KIND: ClassVar[str] = "vr_pose_frame"
+    FIELDS: ClassVar[tuple] = (
+        ("source", ("str",)),
+        ("seq", ("u64",)),
+        ("capture_stamp_secs", ("f64",)),
+        ("label", ("opt_str",)),
+        ("head", ("struct", XrPose)),
+        ("left_hand", ("opt_struct", XrPose)),
+        ("right_hand", ("opt_struct", XrPose)),
+        ("left_stick", ("farr", 2)),
+        ("right_stick", ("farr", 2)),
+    )
+
+    source: str
+    seq: int
+    #: Capture time of the XR frame, Unix time, seconds.
+    capture_stamp_secs: float
+    label: str | None = None
+    head: XrPose
+    left_hand: XrPose | None = None
+    right_hand: XrPose | None = None
+    left_stick: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    right_stick: list[float] = field(default_factory=lambda: [0.0, 0.0])
+
+
+@dataclass(kw_only=True)
+class SourceHealth:
+    """A source's report on itself, about 1 Hz (``<prefix>/health/<source>``)."""
+
+    KIND: ClassVar[str] = "source_health"
+    FIELDS: ClassVar[tuple] = (
+        ("source", ("str",)),
+        ("seq", ("u64",)),
+        ("stamp_secs", ("f64",)),
+        ("state", ("str",)),
+        ("fps", ("f64",)),
+        ("latency_ms", ("opt_f64",)),
+        ("drops", ("u64",)),
+        ("detail", ("opt_str",)),
+    )
+
+    source: str
+    seq: int
+    #: Unix time of the report, seconds.
+    stamp_secs: float
+    #: One word: running, no_person, several_people, frozen, camera_lost, no_session, ended, ...
+    state: str
+    fps: float
+    #: Median capture-to-publish latency over the period, ms.
+    latency_ms: float | None = None
+    drops: int
+    detail: str | None = None
+
+
+@dataclass(kw_only=True)
+class SourceHealthSeen:
+    """A source's latest health report and its age when the server sent this."""
+
+    FIELDS: ClassVar[tuple] = (
+        ("health", ("struct", SourceHealth)),
+        ("age_secs", ("f64",)),
+    )
+
+    health: SourceHealth
+    age_secs: float
+
+
+@dataclass(kw_only=True)
 class VelocityCommand:
     """A base velocity command in the robot's heading frame (source -> server)."""
 
@@ -597,8 +690,9 @@ class SessionInfo:
         ("clips", ("svec",)),
         ("replay", ("opt_struct", ReplayStatus)),
         ("selection", ("opt_str",)),
+        ("source_health", ("struct_vec", SourceHealthSeen)),
     )
-    DEFAULTS: ClassVar[dict] = {"clips": list}
+    DEFAULTS: ClassVar[dict] = {"clips": list, "source_health": list}
 
     session_id: str
     started_unix_secs: float
@@ -617,10 +711,11 @@ class SessionInfo:
     clips: list[str] = field(default_factory=list)
     replay: ReplayStatus | None = None
     selection: str | None = None
+    source_health: list[SourceHealthSeen] = field(default_factory=list)
 
 
 MESSAGE_TYPES: tuple[type, ...] = (
-    MotionFrame, HumanPoseFrame, VelocityCommand, Control, TwinState, SessionInfo
+    MotionFrame, HumanPoseFrame, VelocityCommand, VrPoseFrame, SourceHealth, Control, TwinState, SessionInfo
 )
 ALL_KINDS: tuple[str, ...] = tuple(t.KIND for t in MESSAGE_TYPES)
 TYPE_BY_KIND: dict[str, type] = {t.KIND: t for t in MESSAGE_TYPES}
@@ -714,6 +809,46 @@ def _validate_velocity_command(v: VelocityCommand) -> None:
             raise SchemaError.bad_value("velocity", i, c)
 
 
+def _check_xr_pose(p: XrPose, pos: str, quat: str) -> None:
+    check_values(pos, p.pos_m)
+    for i, v in enumerate(p.pos_m):
+        if abs(v) > MAX_ABS_XR_POS_M:
+            raise SchemaError.bad_value(pos, i, v)
+    check_quat(quat, p.quat_wxyz)
+
+
+def _validate_vr_pose_frame(f: VrPoseFrame) -> None:
+    if not f.source:
+        raise SchemaError.invalid("source", "empty")
+    if not math.isfinite(f.capture_stamp_secs):
+        raise SchemaError.bad_value("capture_stamp_secs", 0, f.capture_stamp_secs)
+    _check_xr_pose(f.head, "head.pos_m", "head.quat_wxyz")
+    if f.left_hand is not None:
+        _check_xr_pose(f.left_hand, "left_hand.pos_m", "left_hand.quat_wxyz")
+    if f.right_hand is not None:
+        _check_xr_pose(f.right_hand, "right_hand.pos_m", "right_hand.quat_wxyz")
+    for name, stick in (("left_stick", f.left_stick), ("right_stick", f.right_stick)):
+        check_values(name, stick)
+        for i, v in enumerate(stick):
+            if abs(v) > 1.0 + 1e-6:
+                raise SchemaError.bad_value(name, i, v)
+
+
+def _validate_source_health(h: SourceHealth) -> None:
+    if not h.source:
+        raise SchemaError.invalid("source", "empty")
+    if not math.isfinite(h.stamp_secs):
+        raise SchemaError.bad_value("stamp_secs", 0, h.stamp_secs)
+    if not h.state or len(h.state.encode()) > MAX_HEALTH_TEXT:
+        raise SchemaError.invalid("state", "empty or too long")
+    if h.detail is not None and len(h.detail.encode()) > MAX_HEALTH_TEXT:
+        raise SchemaError.invalid("detail", "too long")
+    if not (math.isfinite(h.fps) and 0.0 <= h.fps <= 10_000.0):
+        raise SchemaError.bad_value("fps", 0, h.fps)
+    if h.latency_ms is not None and not (math.isfinite(h.latency_ms) and 0.0 <= h.latency_ms <= 3.6e6):
+        raise SchemaError.bad_value("latency_ms", 0, h.latency_ms)
+
+
 def _validate_control(c: Control) -> None:
     if c.command.op == "select_source" and not c.command.name:
         raise SchemaError.invalid("command.name", "empty source")
@@ -750,12 +885,17 @@ def _validate_session_info(s: SessionInfo) -> None:
     check_values("rates", [s.control_hz, s.physics_hz])
     if s.replay is not None:
         check_values("replay.speed", [s.replay.speed])
+    for h in s.source_health:
+        _validate_source_health(h.health)
+        check_values("source_health.age_secs", [h.age_secs])
 
 
 _VALIDATORS = {
     MotionFrame: _validate_motion_frame,
     HumanPoseFrame: _validate_human_pose_frame,
     VelocityCommand: _validate_velocity_command,
+    VrPoseFrame: _validate_vr_pose_frame,
+    SourceHealth: _validate_source_health,
     Control: _validate_control,
     TwinState: _validate_twin_state,
     SessionInfo: _validate_session_info,
@@ -1216,6 +1356,20 @@ class Keys:
     def cmd_vel_all(self) -> str:
         return f"{self.prefix}/cmd_vel/*"
 
+    def vr(self, source: str) -> str:
+        """VR headset frames from the named source (turned into a reference in the server)."""
+        return f"{self.prefix}/vr/{source}"
+
+    def vr_all(self) -> str:
+        return f"{self.prefix}/vr/*"
+
+    def health(self, source: str) -> str:
+        """Health reports of the named source (about 1 Hz)."""
+        return f"{self.prefix}/health/{source}"
+
+    def health_all(self) -> str:
+        return f"{self.prefix}/health/*"
+
     def control(self) -> str:
         return f"{self.prefix}/control"
 
@@ -1292,6 +1446,33 @@ def sample_human_pose_frame() -> HumanPoseFrame:
     )
 
 
+def sample_vr_pose_frame() -> VrPoseFrame:
+    return VrPoseFrame(
+        source="quest",
+        seq=9,
+        capture_stamp_secs=1_797_090_361.25,
+        label=None,
+        head=XrPose(pos_m=[0.02, 1.62, -0.05], quat_wxyz=[1.0, 0.0, 0.0, 0.0]),
+        left_hand=XrPose(pos_m=[-0.25, 1.0, -0.2], quat_wxyz=[0.0, 0.0, 1.0, 0.0]),
+        right_hand=None,
+        left_stick=[0.0, -0.75],
+        right_stick=[0.5, 0.0],
+    )
+
+
+def sample_source_health() -> SourceHealth:
+    return SourceHealth(
+        source="webcam",
+        seq=4,
+        stamp_secs=1_797_090_362.0,
+        state="no_person",
+        fps=24.5,
+        latency_ms=31.25,
+        drops=17,
+        detail="no person in view for 3.2 s",
+    )
+
+
 def sample_velocity_command() -> VelocityCommand:
     return VelocityCommand(source="joystick", seq=7, vx_mps=0.5, vy_mps=-0.1, wz_radps=0.25)
 
@@ -1362,6 +1543,7 @@ def sample_session_info() -> SessionInfo:
         clips=["recordings/20261212-154600-abcd-clip1.exrec"],
         replay=ReplayStatus(tick=450, first_tick=100, total_ticks=600, speed=0.5, paused=True, seeking_to=520),
         selection="exbody2_walk: label `walk` held 0.50 s (dwell 0.50 s)",
+        source_health=[SourceHealthSeen(health=sample_source_health(), age_secs=0.5)],
     )
 
 
@@ -1371,6 +1553,8 @@ def sample_messages() -> list[Any]:
         sample_motion_frame(),
         sample_human_pose_frame(),
         sample_velocity_command(),
+        sample_vr_pose_frame(),
+        sample_source_health(),
         *sample_controls(),
         sample_twin_state(),
         sample_session_info(),

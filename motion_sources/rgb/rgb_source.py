@@ -93,7 +93,8 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 from exbody_msgs import (  # noqa: E402
-    DEFAULT_PREFIX, HUMAN_POSE_JOINT_NAMES, HUMAN_POSE_JOINTS, HumanPoseFrame, Keys, SchemaError, encode, validate,
+    DEFAULT_PREFIX, HUMAN_POSE_JOINT_NAMES, HUMAN_POSE_JOINTS, HumanPoseFrame, Keys, SchemaError, SourceHealth, encode,
+    validate,
 )
 from human_pose_source import PELVIS_HEIGHT_M, REST_REL  # noqa: E402
 from one_euro import OneEuroFilter  # noqa: E402
@@ -289,6 +290,9 @@ class Pipeline:
         self._last_key: bytes | None = None
         self._last_person_mono: float | None = None
         self._repeats = 0
+        #: The last health report (``health()`` makes it), published on ``<prefix>/health/<source>``.
+        self.last_health: SourceHealth | None = None
+        self.health_seq = 0
 
     def _set_state(self, state: str, why: str = "") -> None:
         if state != self.state:
@@ -386,6 +390,13 @@ class Pipeline:
                     f"latency_ms(p50={_percentile(lat, 50):.0f} p95={_percentile(lat, 95):.0f}) "
                     f"estimator_ms(p50={_percentile(est, 50):.0f}) frames={st.frames} published={st.published} "
                     f"drops({' '.join(f'{k}={v}' for k, v in st.drops.items())})")
+            drops = sum(st.drops.values())
+            detail = ", ".join(f"{k} {v}" for k, v in st.drops.items() if v) or None
+            self.last_health = SourceHealth(
+                source=self.source, seq=self.health_seq, stamp_secs=time.time(), state=self.state,
+                fps=min(max(fps, 0.0), 10_000.0), latency_ms=_percentile(lat, 50) if lat else None, drops=drops,
+                detail=None if detail is None else f"dropped: {detail}"[:200])
+            self.health_seq += 1
             st.latency_ms, st.estimator_ms = [], []
             st.published_at_last_health, st.last_health_mono = st.published, now
             return line
@@ -606,13 +617,23 @@ def run(args: argparse.Namespace, *, estimator=None) -> int:
     key = Keys(args.prefix).human(args.source)
     session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting, args.zenoh_config))
     pub = session.declare_publisher(key)
+    health_pub = session.declare_publisher(Keys(args.prefix).health(args.source))
+
+    def publish_health(line: str) -> None:
+        log(line)
+        if pipeline.last_health is not None:
+            try:
+                health_pub.put(encode(pipeline.last_health, check=True))
+            except (SchemaError, zenoh.ZError) as e:
+                log(f"health report not sent: {e}")
+
     pipeline = Pipeline(source=args.source, label=args.label, estimator=estimator, publish=pub.put,
                         filter_joints=not args.no_filter)
     log(f"publishing `{key}` (mode {args.mode}, connect {args.connect or '-'}, listen {args.listen or '-'})")
 
     def health_loop():
         while not stop.wait(args.health_every):
-            log(pipeline.health())
+            publish_health(pipeline.health())
 
     if args.health_every > 0:
         threading.Thread(target=health_loop, daemon=True).start()
@@ -649,13 +670,13 @@ def run(args: argparse.Namespace, *, estimator=None) -> int:
         if cap is not None:
             cap.release()
         try:
+            publish_health(pipeline.health())  # the last report says `ended`
             time.sleep(0.1)  # let the last frames leave before the transport closes
             pub.undeclare()
         finally:
             session.close()
         if hasattr(estimator, "close"):
             estimator.close()
-    log(pipeline.health())
     st = pipeline.stats
     log(f"stopped after {st.frames} frames, {st.published} published; capture-to-publish latency "
         f"p50 {_percentile(st.all_latency_ms, 50):.0f} ms, p95 {_percentile(st.all_latency_ms, 95):.0f} ms; "

@@ -43,8 +43,8 @@ def test_every_sample_round_trips(msg):
 
 def test_all_kinds_and_names():
     assert M.ALL_KINDS == (
-        "motion_frame", "human_pose_frame", "velocity_command", "control", "twin_state",
-        "session_info",
+        "motion_frame", "human_pose_frame", "velocity_command", "vr_pose_frame", "source_health", "control",
+        "twin_state", "session_info",
     )
     assert len(M.EXBODY2_JOINTS) == 23 and len(set(M.EXBODY2_JOINTS)) == 23
     assert len(M.KEY_BODIES) == 12
@@ -53,7 +53,7 @@ def test_all_kinds_and_names():
     assert (M.MAX_LOOKAHEAD_FRAMES, M.MAX_LOOKAHEAD_SECS) == (16, 5.0)
     # The Rust `samples::all_encoded` order.
     assert [type(m).KIND for m in M.sample_messages()] == (
-        ["motion_frame", "human_pose_frame", "velocity_command"] + ["control"] * 13
+        ["motion_frame", "human_pose_frame", "velocity_command", "vr_pose_frame", "source_health"] + ["control"] * 13
         + ["twin_state", "session_info"]
     )
     assert M.SCHEMA_VERSION == 1
@@ -716,3 +716,25 @@ def test_golden_python_samples_are_committed_for_the_rust_side():
     committed = _golden("schema_python.txt")
     assert [(type(m).KIND, M.encode(m)) for m in M.sample_messages()] == committed, \
         "regenerate: EXBODY_WRITE_GOLDEN=1 pytest motion_sources/tests/test_msgs.py -k golden"
+
+
+def test_vr_frames_and_health_reports_are_checked_like_the_rust_side():
+    ok = M.sample_vr_pose_frame()
+    assert M.decode(M.encode(ok, check=True), M.VrPoseFrame) == ok
+    bad_frames = [
+        M.replace(ok, head=M.XrPose(pos_m=[0.0, math.nan, 0.0], quat_wxyz=[1.0, 0.0, 0.0, 0.0])),
+        M.replace(ok, left_hand=M.XrPose(pos_m=[0.0, 1.0, -80.0], quat_wxyz=[1.0, 0.0, 0.0, 0.0])),
+        M.replace(ok, right_hand=M.XrPose(pos_m=[0.0, 1.0, 0.0], quat_wxyz=[0.0, 0.0, 0.0, 0.0])),
+        M.replace(ok, left_stick=[0.0, -1.5]),
+        M.replace(ok, source=""),
+    ]
+    for bad in bad_frames:
+        with pytest.raises(M.SchemaError):
+            M.validate(bad)
+    h = M.sample_source_health()
+    assert M.decode(M.encode(h, check=True), M.SourceHealth) == h
+    for bad in [M.replace(h, state=""), M.replace(h, detail="x" * 500), M.replace(h, fps=-1.0),
+                M.replace(h, latency_ms=math.nan), M.replace(h, stamp_secs=math.inf)]:
+        with pytest.raises(M.SchemaError):
+            M.validate(bad)
+    assert M.Keys().vr("quest") == "exbody/vr/quest" and M.Keys().health("cam0") == "exbody/health/cam0"

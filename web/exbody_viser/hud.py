@@ -81,6 +81,29 @@ def tracking_error(state) -> tuple[float, float, str]:
     return sum(errs) / n, errs[worst], name.removesuffix("_joint")
 
 
+#: A source whose last health report is older than this (s) is shown as silent.
+HEALTH_STALE_S = 3.0
+
+
+def source_health(info, source: str) -> tuple[str, str]:
+    """The active source's own report (``SessionInfo.source_health``): state, fps, latency,
+    drops; "no reports" for sources that send none (files, the built-in program)."""
+    seen = [h for h in (getattr(info, "source_health", None) or []) if h.health.source == source]
+    if not seen:
+        return "no reports", "idle"
+    h, age = seen[0].health, seen[0].age_secs
+    text = f"{h.state}, {h.fps:.0f} fps"
+    if h.latency_ms is not None:
+        text += f", {h.latency_ms:.0f} ms"
+    if h.drops:
+        text += f", {h.drops} dropped"
+    if h.detail:
+        text += f": {h.detail}"
+    if age > HEALTH_STALE_S:
+        return f"{text} (no report for {age:.0f} s)", "bad"
+    return text, "ok" if h.state == "running" else "warn"
+
+
 def connection_status(snap: Snapshot) -> tuple[str, str]:
     if snap.state is None:
         return "waiting for server", "idle"
@@ -95,7 +118,7 @@ def rows(snap: Snapshot, sender: str | None = None) -> list[Row]:
     info, st = snap.info, snap.state
     out.append(Row("session", "Session", info.session_id if info else "-", "ok" if info else "idle"))
     if st is None:
-        for key, label in (("source", "Source"), ("policy", "Policy"), ("reference", "Reference"),
+        for key, label in (("source", "Source"), ("source_health", "Source health"), ("policy", "Policy"), ("reference", "Reference"),
                            ("label", "Action"), ("recognised", "Recognised"), ("selection", "Selection"),
                            ("run", "State"),
                            ("error", "Tracking error"), ("worst", "Worst joint"), ("loop", "Loop"),
@@ -104,6 +127,7 @@ def rows(snap: Snapshot, sender: str | None = None) -> list[Row]:
     else:
         live = level == "ok"
         out.append(Row("source", "Source", st.source))
+        out.append(Row("source_health", "Source health", *source_health(info, st.source)))
         blend = getattr(st, "switch_blend", None)
         if blend is None:
             out.append(Row("policy", "Policy", st.controller))

@@ -23,6 +23,8 @@ pub fn open_session(config: zenoh::Config) -> Result<zenoh::Session> {
 pub struct DynamicInfo {
     pub clips: Vec<String>,
     pub replay: Option<ReplayStatus>,
+    /// Each source's latest health report and when it arrived.
+    pub health: std::collections::BTreeMap<String, (exbody_schema::SourceHealth, Instant)>,
     pub changed: bool,
 }
 
@@ -50,9 +52,15 @@ impl SessionMeta {
     pub fn info(&self, inputs: &Inputs, rec: Option<&TickRecord>) -> SessionInfo {
         let mut sources = vec![BUILTIN_SOURCE.to_owned()];
         sources.extend(inputs.source_names().into_iter().filter(|s| s != BUILTIN_SOURCE));
-        let (clips, replay) = {
+        let (clips, replay, source_health) = {
             let d = lock_info(&self.dynamic);
-            (d.clips.clone(), d.replay.clone())
+            let now = Instant::now();
+            let health = d
+                .health
+                .values()
+                .map(|(h, at)| exbody_schema::SourceHealthSeen { health: h.clone(), age_secs: now.duration_since(*at).as_secs_f64() })
+                .collect();
+            (d.clips.clone(), d.replay.clone(), health)
         };
         SessionInfo {
             session_id: self.session_id.clone(),
@@ -75,6 +83,7 @@ impl SessionMeta {
             clips,
             replay,
             selection: rec.and_then(|r| r.selection.as_deref().map(str::to_owned)),
+            source_health,
         }
     }
 }
@@ -84,26 +93,67 @@ pub struct Subscriptions {
     _subs: Vec<zenoh::pubsub::Subscriber<()>>,
 }
 
-/// Subscribes to motion, velocity and control keys; payloads go straight into `inputs`.
-/// Human pose frames waiting for the retargeting thread (a full queue drops new frames: the
-/// retargeter is behind, and a stale pose is worth less than the next).
+/// Human pose and VR frames waiting for the retargeting thread (a full queue drops new frames:
+/// the retargeter is behind, and a stale pose is worth less than the next).
 pub const HUMAN_QUEUE: usize = 32;
 
-/// Retargets human pose frames ([`exbody_schema::HumanPoseFrame`]) on a thread of its own,
-/// one causal live retargeter per source, and leaves the robot frames in `inputs` like any
-/// motion source's. `fps`: the nominal rate of the streams.
+/// Rate at which a VR source's bodies reach the retargeter: a headset's 72-90 Hz becomes the
+/// loop's 50 Hz (every frame still moves the body's stick locomotion).
+pub const VR_RETARGET_HZ: f64 = 50.0;
+
+/// A live frame for the retargeting thread.
+#[derive(Debug, Clone)]
+pub enum LiveFrame {
+    Human(exbody_schema::HumanPoseFrame),
+    Vr(exbody_schema::VrPoseFrame),
+}
+
+/// The queue into the retargeting thread: `(key, frame)`.
+pub type LiveQueue = crossbeam_channel::Sender<(String, LiveFrame)>;
+
+/// One VR source on the retargeting thread: its body model, and the stamp of the last body
+/// handed to the retargeter.
+struct VrSource {
+    body: exbody_motion::vr::VrBody,
+    last_retargeted: Option<f64>,
+}
+
+/// Retargets human pose frames ([`exbody_schema::HumanPoseFrame`]) and VR frames
+/// ([`exbody_schema::VrPoseFrame`], made into human poses by [`exbody_motion::vr::VrBody`]) on a
+/// thread of its own, one causal live retargeter per source, and leaves the robot frames in
+/// `inputs` like any motion source's. `fps`: the nominal rate of the human streams.
 pub fn spawn_human_retargeter(
     inputs: Arc<Inputs>,
     model: exbody_motion::RobotModel,
     fps: f64,
-) -> Result<(crossbeam_channel::Sender<(String, exbody_schema::HumanPoseFrame)>, JoinHandle<()>)> {
-    let (tx, rx) = crossbeam_channel::bounded::<(String, exbody_schema::HumanPoseFrame)>(HUMAN_QUEUE);
+) -> Result<(LiveQueue, JoinHandle<()>)> {
+    let (tx, rx) = crossbeam_channel::bounded::<(String, LiveFrame)>(HUMAN_QUEUE);
     let handle = std::thread::Builder::new().name("human-retarget".into()).spawn(move || {
         let mut live: std::collections::BTreeMap<String, exbody_motion::live_pose::LivePose> = Default::default();
-        for (key, h) in rx {
+        let mut vr: std::collections::BTreeMap<String, VrSource> = Default::default();
+        for (key, frame) in rx {
+            let (h, rate) = match frame {
+                LiveFrame::Human(h) => (h, fps),
+                LiveFrame::Vr(f) => {
+                    let src = vr.entry(f.source.clone()).or_insert_with(|| VrSource {
+                        body: exbody_motion::vr::VrBody::new(exbody_motion::vr::VrConfig::default()),
+                        last_retargeted: None,
+                    });
+                    let h = src.body.push(&f);
+                    let due = src.last_retargeted.is_none_or(|t| {
+                        let dt = f.capture_stamp_secs - t;
+                        !(0.0..0.9 / VR_RETARGET_HZ).contains(&dt)
+                    });
+                    if !due {
+                        continue;
+                    }
+                    src.last_retargeted = Some(f.capture_stamp_secs);
+                    (h, VR_RETARGET_HZ)
+                }
+            };
             let pose = match live.get_mut(&h.source) {
                 Some(p) => p,
-                None => match exbody_motion::live_pose::LivePose::new(&model, fps) {
+                None => match exbody_motion::live_pose::LivePose::new(&model, rate) {
                     Ok(p) => live.entry(h.source.clone()).or_insert(p),
                     Err(e) => {
                         tracing::error!(source = h.source, "cannot retarget this source: {e}");
@@ -123,12 +173,12 @@ pub fn spawn_human_retargeter(
 }
 
 /// Decodes a human pose payload and queues it for the retargeter (refusals counted).
-pub fn offer_human(inputs: &Inputs, queue: &crossbeam_channel::Sender<(String, exbody_schema::HumanPoseFrame)>, key: &str, payload: &[u8]) {
+pub fn offer_human(inputs: &Inputs, queue: &LiveQueue, key: &str, payload: &[u8]) {
     let decoded = exbody_schema::decode::<exbody_schema::HumanPoseFrame>(payload)
         .and_then(|h| inputs.check_source(key, &h.source).map(|()| h));
     match decoded {
         Ok(h) => {
-            if queue.try_send((key.to_owned(), h)).is_err() {
+            if queue.try_send((key.to_owned(), LiveFrame::Human(h))).is_err() {
                 tracing::debug!(key, "human pose queue full: frame dropped");
             }
         }
@@ -136,20 +186,77 @@ pub fn offer_human(inputs: &Inputs, queue: &crossbeam_channel::Sender<(String, e
     }
 }
 
-/// The subscription to human pose frames, feeding the retargeting thread.
-pub fn subscribe_human(
-    session: &zenoh::Session,
-    keys: &Keys,
-    inputs: &Arc<Inputs>,
-    queue: crossbeam_channel::Sender<(String, exbody_schema::HumanPoseFrame)>,
-) -> Result<zenoh::pubsub::Subscriber<()>> {
+/// Decodes a VR frame and queues it for the retargeter (refusals counted).
+pub fn offer_vr(inputs: &Inputs, queue: &LiveQueue, key: &str, payload: &[u8]) {
+    let decoded = exbody_schema::decode::<exbody_schema::VrPoseFrame>(payload)
+        .and_then(|f| inputs.check_source(key, &f.source).map(|()| f));
+    match decoded {
+        Ok(f) => {
+            if queue.try_send((key.to_owned(), LiveFrame::Vr(f))).is_err() {
+                tracing::debug!(key, "live frame queue full: VR frame dropped");
+            }
+        }
+        Err(e) => inputs.reject(key, &e),
+    }
+}
+
+/// The subscriptions to human pose and VR frames, feeding the retargeting thread.
+pub fn subscribe_human(session: &zenoh::Session, keys: &Keys, inputs: &Arc<Inputs>, queue: LiveQueue) -> Result<Subscriptions> {
+    type Offer = fn(&Inputs, &LiveQueue, &str, &[u8]);
+    let routes: [(String, Offer); 2] = [(keys.human_all(), offer_human), (keys.vr_all(), offer_vr)];
+    let mut subs = Vec::new();
+    for (key, offer) in routes {
+        let inputs = Arc::clone(inputs);
+        let queue = queue.clone();
+        let sub = session
+            .declare_subscriber(key.as_str())
+            .callback(move |sample| {
+                let payload = sample.payload().to_bytes();
+                offer(&inputs, &queue, sample.key_expr().as_str(), &payload);
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))?;
+        subs.push(sub);
+    }
+    Ok(Subscriptions { _subs: subs })
+}
+
+/// Most sources whose health is kept (a flood of made-up names cannot grow the table).
+pub const MAX_HEALTH_SOURCES: usize = 32;
+/// A source whose last report is older than this is dropped from `SessionInfo`, seconds.
+pub const HEALTH_FORGET_SECS: f64 = 60.0;
+
+/// Keeps each source's latest health report ([`exbody_schema::SourceHealth`]) for
+/// `SessionInfo.source_health`.
+pub fn subscribe_health(session: &zenoh::Session, keys: &Keys, inputs: &Arc<Inputs>, info: &SharedInfo) -> Result<zenoh::pubsub::Subscriber<()>> {
     let inputs = Arc::clone(inputs);
-    let key = keys.human_all();
+    let info = Arc::clone(info);
+    let key = keys.health_all();
     session
         .declare_subscriber(key.as_str())
         .callback(move |sample| {
+            let key = sample.key_expr().as_str();
             let payload = sample.payload().to_bytes();
-            offer_human(&inputs, &queue, sample.key_expr().as_str(), &payload);
+            match exbody_schema::decode::<exbody_schema::SourceHealth>(&payload).and_then(|h| {
+                let from_key = key.rsplit('/').next().unwrap_or_default();
+                if h.source == from_key {
+                    Ok(h)
+                } else {
+                    Err(exbody_schema::SchemaError::Invalid { field: "source", reason: format!("`{}` does not match its key `{key}`", h.source) })
+                }
+            }) {
+                Ok(h) => {
+                    let mut d = lock_info(&info);
+                    let now = Instant::now();
+                    d.health.retain(|_, (_, at)| now.duration_since(*at).as_secs_f64() < HEALTH_FORGET_SECS);
+                    if d.health.contains_key(&h.source) || d.health.len() < MAX_HEALTH_SOURCES {
+                        let changed = d.health.get(&h.source).is_none_or(|(old, _)| old.state != h.state);
+                        d.health.insert(h.source.clone(), (h, now));
+                        d.changed |= changed;
+                    }
+                }
+                Err(e) => inputs.reject(key, &e),
+            }
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("subscribing to {key}: {e}"))

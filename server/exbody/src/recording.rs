@@ -85,6 +85,10 @@ pub struct TickEntry {
     pub velocity_cmd: [f64; 3],
     pub state: TwinState,
     pub compute_us: f64,
+    /// Age of the reference at this tick: the server's Unix time less the frame's capture
+    /// stamp, ms, for live bus sources (camera or headset to the loop; `None` otherwise).
+    #[serde(default)]
+    pub reference_age_ms: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -149,6 +153,7 @@ impl TickEntry {
             velocity_cmd: r.velocity_cmd,
             state: r.twin_state(),
             compute_us: r.compute_us,
+            reference_age_ms: r.reference_age_ms,
         }
     }
 }
@@ -443,6 +448,10 @@ impl InputSource for ReplayInputs {
 
     fn rejected(&self) -> u64 {
         self.ticks.get(self.current).map_or(0, |e| e.state.rejected_msgs)
+    }
+
+    fn reference_age_ms(&self, _frame: &MotionFrame) -> Option<f64> {
+        self.ticks.get(self.current).and_then(|e| e.reference_age_ms)
     }
 
     fn finished(&self, tick: u64) -> bool {

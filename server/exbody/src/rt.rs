@@ -369,6 +369,11 @@ pub trait InputSource: Send {
     fn velocity_cmd(&mut self, tick: u64) -> [f64; 3];
     /// Refused payloads so far.
     fn rejected(&self) -> u64;
+    /// How old `frame` (this tick's reference) is, capture to now, ms, where that is known
+    /// (live bus sources, whose stamps are Unix time; a replay gives the recorded value).
+    fn reference_age_ms(&self, _frame: &MotionFrame) -> Option<f64> {
+        None
+    }
     /// A replay ends when its recording does.
     fn finished(&self, _tick: u64) -> bool {
         false
@@ -533,6 +538,16 @@ impl InputSource for LiveInputs {
         self.inputs.rejected()
     }
 
+    fn reference_age_ms(&self, frame: &MotionFrame) -> Option<f64> {
+        if frame.source == BUILTIN_SOURCE || frame.source.starts_with(CLIP_PREFIX) {
+            return None;
+        }
+        // Only a stamp that reads as Unix time near now is an age (a source may use its own
+        // clock: a mocap player's seconds since start).
+        let age = crate::session::unix_now_secs() - frame.stamp_secs;
+        (-1.0..=60.0).contains(&age).then_some(age * 1e3)
+    }
+
     fn inject_control(&mut self, c: Control) {
         self.inputs.push_control(c);
     }
@@ -607,6 +622,8 @@ pub struct TickRecord {
     pub rejected_msgs: u64,
     /// Wall time spent computing this tick (µs).
     pub compute_us: f64,
+    /// Age of the reference, capture to this tick, ms ([`InputSource::reference_age_ms`]).
+    pub reference_age_ms: Option<f64>,
     /// Controls applied before this tick.
     pub controls: Vec<Control>,
     /// Set when the session metadata changed (source, controller, pause, clip).
@@ -1668,6 +1685,7 @@ impl RtLoop {
             paused: self.book.paused,
             rejected_msgs: self.inputs.rejected(),
             compute_us: t0.elapsed().as_secs_f64() * 1e6,
+            reference_age_ms: self.book.last_reference.as_deref().and_then(|r| self.inputs.reference_age_ms(r)),
             controls,
             info_changed,
             clip_from_tick: self.book.clip_from,

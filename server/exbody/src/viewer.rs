@@ -328,7 +328,16 @@ impl TickLogger {
     }
 
     /// Logs one tick (every `control_hz / view_hz`-th; the others are skipped).
-    pub fn push(&mut self, rec: &rerun::RecordingStream, kin: &mut Kinematics<'_>, s: &TwinState, compute_us: Option<f64>) -> Result<()> {
+    /// `compute_us` and `reference_age_ms`: the tick's loop time and its reference's age, when
+    /// known (a live tick; recorded states have neither).
+    pub fn push(
+        &mut self,
+        rec: &rerun::RecordingStream,
+        kin: &mut Kinematics<'_>,
+        s: &TwinState,
+        compute_us: Option<f64>,
+        reference_age_ms: Option<f64>,
+    ) -> Result<()> {
         if !self.statics_sent {
             self.send_statics(rec)?;
         }
@@ -375,6 +384,10 @@ impl TickLogger {
         rec.log("plots/base/height_m", &rerun::Scalars::single(s.base_pos_m[2]))?;
         rec.log("plots/contacts", &rerun::Scalars::new(s.foot_contact.map(|c| if c { 1.0 } else { 0.0 })))?;
         rec.log("plots/loop", &rerun::Scalars::new([compute_us.unwrap_or(f64::NAN), s.rejected_msgs as f64]))?;
+        if let Some(age) = reference_age_ms {
+            // Camera or headset frame to this tick: the live sources' end-to-end latency.
+            rec.log("plots/latency/reference_age_ms", &rerun::Scalars::single(age))?;
+        }
         if s.recognised_confidence.is_some() || s.switch_blend.is_some() {
             rec.log("plots/selection", &rerun::Scalars::new([s.recognised_confidence.unwrap_or(f64::NAN), s.switch_blend.unwrap_or(f64::NAN)]))?;
         }
@@ -413,7 +426,7 @@ pub fn log_states<'a>(
     let mut kin = Kinematics::new(model);
     let mut logger = TickLogger::new(Arc::clone(model), control_hz, FILE_VIEW_HZ);
     for s in states {
-        logger.push(rec, &mut kin, s, None)?;
+        logger.push(rec, &mut kin, s, None, None)?;
     }
     Ok(())
 }
@@ -436,7 +449,7 @@ pub fn spawn_logger(
         for r in rx.iter() {
             let state = r.twin_state();
             for (rec, logger) in streams.iter().zip(&mut loggers) {
-                if let Err(e) = logger.push(rec, &mut kin, &state, Some(r.compute_us)) {
+                if let Err(e) = logger.push(rec, &mut kin, &state, Some(r.compute_us), r.reference_age_ms) {
                     if !failed {
                         tracing::error!("rerun logging failed (further errors not shown): {e}");
                         failed = true;

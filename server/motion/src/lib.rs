@@ -30,6 +30,7 @@ pub mod live_pose;
 pub mod retarget;
 pub mod robot;
 pub mod rot;
+pub mod vr;
 
 #[cfg(test)]
 mod test_support;

@@ -94,6 +94,12 @@ pub fn world_from_camera() -> UnitQuaternion<f64> {
     from_rows([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 }
 
+/// WebXR's "X right, Y up, Z backward" (a `local-floor` reference space, the devices' own
+/// axes) → world: `(x, y, z) ↦ (−z, −x, y)`.
+pub fn world_from_webxr() -> UnitQuaternion<f64> {
+    from_rows([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+}
+
 /// `frame * q * frame⁻¹`: a rotation expressed in another frame.
 pub fn conjugate(frame: &UnitQuaternion<f64>, q: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
     frame * q * frame.inverse()

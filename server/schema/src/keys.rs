@@ -5,6 +5,8 @@
 //! | `<prefix>/motion/<source>` | source → server | [`crate::MotionFrame`] |
 //! | `<prefix>/human/<source>` | source → server | [`crate::HumanPoseFrame`], retargeted in the server |
 //! | `<prefix>/cmd_vel/<source>` | source → server | [`crate::VelocityCommand`] |
+//! | `<prefix>/vr/<source>` | source → server | [`crate::VrPoseFrame`], turned into a whole-body reference in the server |
+//! | `<prefix>/health/<source>` | source → server, viewers | [`crate::SourceHealth`], about 1 Hz |
 //! | `<prefix>/control` | viewer → server | [`crate::Control`] |
 //! | `<prefix>/twin/state` | server → viewer | [`crate::TwinState`], every tick |
 //! | `<prefix>/session/info` | server → viewer | [`crate::SessionInfo`], on change and at 1 Hz; also answered as a query |
@@ -42,6 +44,20 @@ impl Keys {
     }
     pub fn cmd_vel_all(&self) -> String {
         format!("{}/cmd_vel/*", self.prefix)
+    }
+    /// VR headset frames from the named source.
+    pub fn vr(&self, source: &str) -> String {
+        format!("{}/vr/{source}", self.prefix)
+    }
+    pub fn vr_all(&self) -> String {
+        format!("{}/vr/*", self.prefix)
+    }
+    /// Health reports of the named source.
+    pub fn health(&self, source: &str) -> String {
+        format!("{}/health/{source}", self.prefix)
+    }
+    pub fn health_all(&self) -> String {
+        format!("{}/health/*", self.prefix)
     }
     pub fn control(&self) -> String {
         format!("{}/control", self.prefix)

@@ -19,8 +19,11 @@ pub mod viewer_to_server;
 use serde::{Serialize, de::DeserializeOwned};
 
 pub use joints::{ACTION_DIM, EXBODY2_JOINTS, G1_JOINTS_29, G1_WRIST_JOINTS, KEY_BODIES, NUM_KEY_BODIES, NUM_WRISTS};
-pub use server_to_viewer::{ReplayStatus, SessionInfo, TwinState};
-pub use source_to_server::{HUMAN_POSE_JOINTS, HumanPoseFrame, LookaheadFrame, MAX_LOOKAHEAD_FRAMES, MAX_LOOKAHEAD_SECS, MotionFrame, VelocityCommand};
+pub use server_to_viewer::{ReplayStatus, SessionInfo, SourceHealthSeen, TwinState};
+pub use source_to_server::{
+    HUMAN_POSE_JOINTS, HumanPoseFrame, LookaheadFrame, MAX_LOOKAHEAD_FRAMES, MAX_LOOKAHEAD_SECS, MotionFrame, SourceHealth, VelocityCommand,
+    VrPoseFrame, XrPose,
+};
 pub use viewer_to_server::{Control, ControlCommand, MAX_REPLAY_SPEED};
 
 /// The schema version written by this build. Decoders refuse any other.
@@ -57,10 +60,12 @@ pub trait Message: Serialize + DeserializeOwned {
 }
 
 /// Every kind this schema defines, for tools that list or route messages.
-pub const ALL_KINDS: [&str; 6] = [
+pub const ALL_KINDS: [&str; 8] = [
     MotionFrame::KIND,
     HumanPoseFrame::KIND,
     VelocityCommand::KIND,
+    VrPoseFrame::KIND,
+    SourceHealth::KIND,
     Control::KIND,
     TwinState::KIND,
     SessionInfo::KIND,

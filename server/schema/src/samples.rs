@@ -2,7 +2,7 @@
 
 use crate::{
     ACTION_DIM, Control, ControlCommand, EXBODY2_JOINTS, HUMAN_POSE_JOINTS, HumanPoseFrame, LookaheadFrame, MotionFrame, NUM_KEY_BODIES, NUM_WRISTS, SessionInfo,
-    TwinState, VelocityCommand,
+    SourceHealth, TwinState, VelocityCommand, VrPoseFrame, XrPose,
 };
 
 fn ramp(n: usize, scale: f64) -> Vec<f64> {
@@ -46,6 +46,33 @@ pub fn human_pose_frame() -> HumanPoseFrame {
         joint_rot_wxyz: None,
         confidence: Some(vec![0.9; HUMAN_POSE_JOINTS]),
         camera_frame: true,
+    }
+}
+
+pub fn vr_pose_frame() -> VrPoseFrame {
+    VrPoseFrame {
+        source: "quest".into(),
+        seq: 9,
+        capture_stamp_secs: 1_797_090_361.25,
+        label: None,
+        head: XrPose { pos_m: [0.02, 1.62, -0.05], quat_wxyz: [1.0, 0.0, 0.0, 0.0] },
+        left_hand: Some(XrPose { pos_m: [-0.25, 1.0, -0.2], quat_wxyz: [0.0, 0.0, 1.0, 0.0] }),
+        right_hand: None,
+        left_stick: [0.0, -0.75],
+        right_stick: [0.5, 0.0],
+    }
+}
+
+pub fn source_health() -> SourceHealth {
+    SourceHealth {
+        source: "webcam".into(),
+        seq: 4,
+        stamp_secs: 1_797_090_362.0,
+        state: "no_person".into(),
+        fps: 24.5,
+        latency_ms: Some(31.25),
+        drops: 17,
+        detail: Some("no person in view for 3.2 s".into()),
     }
 }
 
@@ -122,6 +149,7 @@ pub fn session_info() -> SessionInfo {
         clips: vec!["recordings/20261212-154600-abcd-clip1.exrec".into()],
         replay: Some(crate::ReplayStatus { tick: 450, first_tick: 100, total_ticks: 600, speed: 0.5, paused: true, seeking_to: Some(520) }),
         selection: Some("exbody2_walk: label `walk` held 0.50 s (dwell 0.50 s)".into()),
+        source_health: vec![crate::SourceHealthSeen { health: source_health(), age_secs: 0.5 }],
     }
 }
 
@@ -132,6 +160,8 @@ pub fn all_encoded() -> Vec<(&'static str, Vec<u8>)> {
         (MotionFrame::KIND, encode(&motion_frame())),
         (HumanPoseFrame::KIND, encode(&human_pose_frame())),
         (VelocityCommand::KIND, encode(&velocity_command())),
+        (VrPoseFrame::KIND, encode(&vr_pose_frame())),
+        (SourceHealth::KIND, encode(&source_health())),
     ];
     out.extend(controls().iter().map(|c| (Control::KIND, encode(c))));
     out.push((TwinState::KIND, encode(&twin_state())));

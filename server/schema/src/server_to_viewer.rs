@@ -106,6 +106,18 @@ pub struct SessionInfo {
     /// Automatic policy selection's last decision and its reason (`policy: reason`).
     #[serde(default)]
     pub selection: Option<String>,
+    /// The latest health report of each source that sends them ([`crate::SourceHealth`]),
+    /// with its age at the time of this message, by source name.
+    #[serde(default)]
+    pub source_health: Vec<SourceHealthSeen>,
+}
+
+/// A source's latest [`crate::SourceHealth`] and how long ago the server received it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SourceHealthSeen {
+    pub health: crate::SourceHealth,
+    /// Seconds since the report arrived (a source whose reports stop ages here).
+    pub age_secs: f64,
 }
 
 /// Where a replay stands (`SessionInfo.replay`).
@@ -141,6 +153,10 @@ impl Message for SessionInfo {
         check_values("rates", &[self.control_hz, self.physics_hz], None)?;
         if let Some(r) = &self.replay {
             check_values("replay.speed", &[r.speed], None)?;
+        }
+        for h in &self.source_health {
+            crate::Message::validate(&h.health)?;
+            check_values("source_health.age_secs", &[h.age_secs], None)?;
         }
         Ok(())
     }

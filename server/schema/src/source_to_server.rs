@@ -229,3 +229,128 @@ impl Message for HumanPoseFrame {
         Ok(())
     }
 }
+
+/// A tracked pose in a WebXR reference space: metres and a unit quaternion.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct XrPose {
+    pub pos_m: [f64; 3],
+    pub quat_wxyz: [f64; 4],
+}
+
+impl XrPose {
+    fn check(&self, pos: &'static str, quat: &'static str) -> Result<(), SchemaError> {
+        check_values(pos, &self.pos_m, None)?;
+        // A tracked device is in the room: tens of metres at most.
+        if let Some((i, v)) = self.pos_m.iter().enumerate().find(|(_, v)| v.abs() > MAX_ABS_XR_POS_M) {
+            return Err(SchemaError::BadValue { field: pos, index: i, value: *v });
+        }
+        check_quat(quat, &self.quat_wxyz)
+    }
+}
+
+/// Farthest a tracked VR device may be from the reference space's origin, metres.
+pub const MAX_ABS_XR_POS_M: f64 = 50.0;
+
+/// One frame of a VR headset and its two controllers (or tracked hands), to be turned into a
+/// whole-body reference in the server ([`crate::keys::Keys::vr`]).
+///
+/// Poses are in the page's WebXR `local-floor` reference space, as `XRFrame.getViewerPose`
+/// and `getPose(inputSource.gripSpace)` give them: metres, +Y up, −Z forward at the session's
+/// start, the floor at y = 0. The sticks are the `xr-standard` gamepad's thumbstick axes
+/// (axes 2 and 3: x to the right, y towards the user, so pushing forward is negative), in
+/// [−1, 1]: the left stick drives the root velocity, the right stick's x turns.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct VrPoseFrame {
+    /// Name of the publishing source (must match the last segment of its key).
+    pub source: String,
+    pub seq: u64,
+    /// Capture time of the XR frame, source clock (Unix time), seconds.
+    pub capture_stamp_secs: f64,
+    pub label: Option<String>,
+    pub head: XrPose,
+    /// Grip pose of the left controller (or hand); `None` while it is not tracked.
+    pub left_hand: Option<XrPose>,
+    pub right_hand: Option<XrPose>,
+    pub left_stick: [f64; 2],
+    pub right_stick: [f64; 2],
+}
+
+impl Message for VrPoseFrame {
+    const KIND: &'static str = "vr_pose_frame";
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        if self.source.is_empty() {
+            return Err(SchemaError::Invalid { field: "source", reason: "empty".into() });
+        }
+        if !self.capture_stamp_secs.is_finite() {
+            return Err(SchemaError::BadValue { field: "capture_stamp_secs", index: 0, value: self.capture_stamp_secs });
+        }
+        self.head.check("head.pos_m", "head.quat_wxyz")?;
+        if let Some(h) = &self.left_hand {
+            h.check("left_hand.pos_m", "left_hand.quat_wxyz")?;
+        }
+        if let Some(h) = &self.right_hand {
+            h.check("right_hand.pos_m", "right_hand.quat_wxyz")?;
+        }
+        for (field, stick) in [("left_stick", &self.left_stick), ("right_stick", &self.right_stick)] {
+            check_values(field, stick, None)?;
+            if let Some((i, v)) = stick.iter().enumerate().find(|(_, v)| v.abs() > 1.0 + 1e-6) {
+                return Err(SchemaError::BadValue { field, index: i, value: *v });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Longest `state` or `detail` text of a [`SourceHealth`].
+pub const MAX_HEALTH_TEXT: usize = 200;
+
+/// A motion source's report on itself, about once a second ([`crate::keys::Keys::health`]):
+/// what the viewers show beside the source, and what tells a stalled source from a dead one.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct SourceHealth {
+    pub source: String,
+    pub seq: u64,
+    /// When the report was made, source clock (Unix time), seconds.
+    pub stamp_secs: f64,
+    /// One word: `running`, `no_person`, `several_people`, `frozen`, `camera_lost`,
+    /// `no_session`, `ended`, ... (sources name their own states).
+    pub state: String,
+    /// Frames published per second over the last report period.
+    pub fps: f64,
+    /// Median capture-to-publish latency over the period, ms (`None`: nothing published).
+    pub latency_ms: Option<f64>,
+    /// Frames dropped since the source started (camera frames skipped, poses not found, ...).
+    pub drops: u64,
+    /// A human-readable line (`no person in view for 3.2 s`).
+    #[serde(default)]
+    pub detail: Option<String>,
+}
+
+impl Message for SourceHealth {
+    const KIND: &'static str = "source_health";
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        if self.source.is_empty() {
+            return Err(SchemaError::Invalid { field: "source", reason: "empty".into() });
+        }
+        if !self.stamp_secs.is_finite() {
+            return Err(SchemaError::BadValue { field: "stamp_secs", index: 0, value: self.stamp_secs });
+        }
+        if self.state.is_empty() || self.state.len() > MAX_HEALTH_TEXT {
+            return Err(SchemaError::Invalid { field: "state", reason: "empty or too long".into() });
+        }
+        if self.detail.as_ref().is_some_and(|d| d.len() > MAX_HEALTH_TEXT) {
+            return Err(SchemaError::Invalid { field: "detail", reason: "too long".into() });
+        }
+        if !(self.fps.is_finite() && (0.0..=10_000.0).contains(&self.fps)) {
+            return Err(SchemaError::BadValue { field: "fps", index: 0, value: self.fps });
+        }
+        if let Some(l) = self.latency_ms {
+            if !(l.is_finite() && (0.0..=3.6e6).contains(&l)) {
+                return Err(SchemaError::BadValue { field: "latency_ms", index: 0, value: l });
+            }
+        }
+        Ok(())
+    }
+}

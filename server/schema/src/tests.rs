@@ -210,6 +210,8 @@ fn golden_samples_cross_check_the_python_mirror() {
             "motion_frame" => assert_eq!(decode::<MotionFrame>(bytes), Ok(samples::motion_frame())),
             "human_pose_frame" => assert_eq!(decode::<HumanPoseFrame>(bytes), Ok(samples::human_pose_frame())),
             "velocity_command" => assert_eq!(decode::<VelocityCommand>(bytes), Ok(samples::velocity_command())),
+            "vr_pose_frame" => assert_eq!(decode::<crate::VrPoseFrame>(bytes), Ok(samples::vr_pose_frame())),
+            "source_health" => assert_eq!(decode::<crate::SourceHealth>(bytes), Ok(samples::source_health())),
             "control" => {
                 assert_eq!(decode::<Control>(bytes), Ok(controls[c].clone()));
                 c += 1;
@@ -219,4 +221,44 @@ fn golden_samples_cross_check_the_python_mirror() {
             other => panic!("unknown kind {other}"),
         }
     }
+}
+
+#[test]
+fn vr_frames_are_checked() {
+    let ok = samples::vr_pose_frame();
+    assert_eq!(decode::<crate::VrPoseFrame>(&encode(&ok)), Ok(ok.clone()));
+    let mut bad = ok.clone();
+    bad.head.pos_m[1] = f64::NAN;
+    assert!(matches!(decode::<crate::VrPoseFrame>(&encode(&bad)), Err(SchemaError::BadValue { field: "head.pos_m", index: 1, .. })));
+    let mut bad = ok.clone();
+    bad.left_hand = Some(crate::XrPose { pos_m: [0.0, 1.0, -80.0], quat_wxyz: [1.0, 0.0, 0.0, 0.0] });
+    assert!(matches!(decode::<crate::VrPoseFrame>(&encode(&bad)), Err(SchemaError::BadValue { field: "left_hand.pos_m", index: 2, .. })));
+    let mut bad = ok.clone();
+    bad.right_hand = Some(crate::XrPose { pos_m: [0.0, 1.0, 0.0], quat_wxyz: [0.0, 0.0, 0.0, 0.0] });
+    assert!(decode::<crate::VrPoseFrame>(&encode(&bad)).is_err(), "a zero quaternion is refused");
+    let mut bad = ok.clone();
+    bad.left_stick = [0.0, -1.5];
+    assert!(matches!(decode::<crate::VrPoseFrame>(&encode(&bad)), Err(SchemaError::BadValue { field: "left_stick", index: 1, .. })));
+    let mut bad = ok;
+    bad.source.clear();
+    assert!(matches!(decode::<crate::VrPoseFrame>(&encode(&bad)), Err(SchemaError::Invalid { field: "source", .. })));
+}
+
+#[test]
+fn health_reports_are_checked() {
+    let ok = samples::source_health();
+    assert_eq!(decode::<crate::SourceHealth>(&encode(&ok)), Ok(ok.clone()));
+    for (what, change) in [
+        ("empty state", Box::new(|h: &mut crate::SourceHealth| h.state.clear()) as Box<dyn Fn(&mut crate::SourceHealth)>),
+        ("long detail", Box::new(|h| h.detail = Some("x".repeat(500)))),
+        ("negative fps", Box::new(|h| h.fps = -1.0)),
+        ("NaN latency", Box::new(|h| h.latency_ms = Some(f64::NAN))),
+        ("infinite stamp", Box::new(|h| h.stamp_secs = f64::INFINITY)),
+    ] {
+        let mut bad = ok.clone();
+        change(&mut bad);
+        assert!(decode::<crate::SourceHealth>(&encode(&bad)).is_err(), "{what} is refused");
+    }
+    assert_eq!(crate::keys::Keys::default().health("cam0"), "exbody/health/cam0");
+    assert_eq!(crate::keys::Keys::default().source_of("exbody/vr/quest"), Some("quest"));
 }

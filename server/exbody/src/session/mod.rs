@@ -374,7 +374,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let _subs = bus::subscribe(&zsession, &keys, &inputs)?;
     // Human pose frames (RGB pose estimation, VR) are retargeted live, off the loop's thread.
     let (human_q, _human_thread) = bus::spawn_human_retargeter(Arc::clone(&inputs), retarget_model.clone(), 30.0)?;
-    let _human_sub = bus::subscribe_human(&zsession, &keys, &inputs, human_q)?;
+    let _human_subs = bus::subscribe_human(&zsession, &keys, &inputs, human_q)?;
     if let Some(path) = &args.registry {
         watch_registry(path.clone(), Arc::clone(&inputs))?;
     }
@@ -407,6 +407,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         viewer_url: viewer.url.clone(),
         dynamic: SharedInfo::default(),
     };
+    let _health_sub = bus::subscribe_health(&zsession, &keys, &inputs, &meta.dynamic)?;
     let header = recording::RecordingHeader {
         format_version: recording::FORMAT_VERSION,
         schema_version: exbody_schema::SCHEMA_VERSION,
