@@ -43,6 +43,12 @@ pub trait Controller: Send {
     fn needs_fallback(&self) -> bool {
         false
     }
+    /// True when a controller with an end (a phase-based skill whose clock reached 1) is
+    /// done: the loop then hands over (to the generalist under automatic selection, else to
+    /// the standing controller) rather than run it past its phase.
+    fn finished(&self) -> bool {
+        false
+    }
     /// Wrist targets and gains after [`Controller::act`], for a controller that drives or
     /// holds the wrists (29-DoF policies); `None`: the twin holds them at its own default.
     fn wrist_command(&self) -> Option<WristCommand> {

@@ -430,7 +430,8 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let mut policy = assets::load_policy(&args.policy)?;
     let manifest = policy.manifest().clone();
     // A 29-DoF policy that drives its wrists runs on a twin that simulates them.
-    let wrists = (manifest.joints.len() == 29).then_some(WristMode::Pd);
+    // A policy that acts on the wrists (29-DoF, 27-DoF) runs on a twin that simulates them.
+    let wrists = manifest.joints.iter().any(|j| exbody_schema::G1_WRIST_JOINTS.contains(&j.name.as_str())).then_some(WristMode::Pd);
     let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, wrists)?;
     crate::session::check_rate(&manifest, &cfg)?;
     let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;

@@ -1425,6 +1425,34 @@ impl RtLoop {
         true
     }
 
+    /// A skill at the end of its phase ([`Controller::finished`]) hands over, cross-faded: to
+    /// the generalist when automatic selection runs (held there for the fall-risk hold, so
+    /// the label does not restart the skill at once), else to the standing controller. True
+    /// when it did.
+    fn skill_handover(&mut self) -> bool {
+        let active = self.book.active_controller;
+        if !self.controllers[active].finished() || self.book.switch_blend.is_some() {
+            return false;
+        }
+        let generalist = self.book.selector.as_ref().map(|s| s.registry().generalist().name.clone());
+        let to = generalist.clone().unwrap_or_else(|| FALLBACK_CONTROLLER.to_owned());
+        let Some(i) = self.controllers.iter().position(|c| c.name() == to).filter(|i| *i != active) else {
+            return false;
+        };
+        tracing::info!(tick = self.book.tick, skill = self.controllers[active].name(), to = to.as_str(), "skill finished: handing over");
+        if let Some(g) = &generalist {
+            let hold = self.guards().map_or(2.0, |g| g.fall_risk_hold_secs);
+            let until = self.book.tick + (hold * self.control_hz).round() as u64;
+            self.book.selection = Some(format!("{g}: {} finished its phase, handed over", self.controllers[active].name()).into());
+            if let Some(sel) = self.book.selector.as_mut() {
+                sel.force(g, until);
+            }
+        }
+        self.book.pending_switch = None;
+        self.switch_controller(i);
+        true
+    }
+
     /// A switch made this tick under guards: refused when the incoming controller's first
     /// targets jump too far from the outgoing one's (`old`, computed this tick); the loop is
     /// then back on the outgoing controller as if nothing happened. True when refused.
@@ -1587,6 +1615,7 @@ impl RtLoop {
         }
         info_changed |= self.balance_handover(&sensors_before, tracked.as_deref());
         info_changed |= self.fall_risk_handover(&sensors_before, tracked.as_deref());
+        info_changed |= self.skill_handover();
         self.recognise(stale);
         info_changed |= self.select_by_label(stale, &sensors_before);
         let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };

@@ -23,7 +23,7 @@ pub mod selection;
 pub use joints::{G1_JOINTS_29, G1_WRIST_JOINTS, JointMap};
 pub use manifest::{
     ActionSpec, AnchorSpec, HistoryInit, HistoryOrder, JointSpec, Manifest, ModelLocation, ModelSpec, ObsTerm,
-    PhaseEncoding, PhaseSpec, PolicyKind, ReferenceSource, TermKind, WristHandling, YawAlignment,
+    OtherJoints, OtherJointsMode, PhaseEncoding, PhaseSpec, PolicyKind, ReferenceSource, TermKind, WristHandling, YawAlignment,
 };
 pub use observation::{ModelReference, ObservationBuilder, ObservationInput, ObservationStats, ReferenceInput};
 pub use policy::{FailReason, HealthMonitor, KeypointProvider, OnnxPolicy, PolicyHealth, PolicyStatus, ReferenceKeypointProvider};

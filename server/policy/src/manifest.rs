@@ -93,6 +93,27 @@ pub struct JointSpec {
     pub default_rad: f64,
 }
 
+/// What drives the twin joints a subset policy does not act on ([`OtherJoints`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OtherJointsMode {
+    /// Held by PD at their `default_rad`.
+    Hold,
+    /// Follow the source's reference joint positions (the decoupled lower-body locomotion
+    /// layout: the policy walks, the reference moves the upper body); `default_rad` while no
+    /// reference has arrived.
+    Reference,
+}
+
+/// The twin joints a policy does not list in `joints` (a 12-leg locomotion policy, a 27-DoF
+/// policy without waist roll and pitch): each named with its gains and pose, none left limp.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OtherJoints {
+    pub mode: OtherJointsMode,
+    pub joints: Vec<JointSpec>,
+}
+
 /// `target = default + scale · clip(action)`, per joint in the policy's order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ActionSpec {
@@ -154,9 +175,20 @@ pub enum TermKind {
     KeybodyDiff,
     /// Privileged: base linear velocity in the base frame, m/s.
     BaseLinVel,
+    /// Fixed values (the term's `values`): a command a policy was trained with at one value.
+    Constant,
+    /// The base height command ([`CommandSpec`]), m: absolute, or an offset from a nominal.
+    BaseHeightCommand,
+    /// 1 while the velocity command is below [`CommandSpec::stand_below`], else 0.
+    StandFlag,
+    /// 1 while the velocity command is above [`CommandSpec::stand_below`], else 0.
+    WalkFlag,
+    /// A skill's clock: ticks since the reset over the skill's length ([`SkillSpec`]), capped
+    /// at 1.
+    SkillPhase,
 }
 
-const ALL_TERMS: [TermKind; 26] = [
+const ALL_TERMS: [TermKind; 31] = [
     TermKind::BaseAngVel,
     TermKind::ProjectedGravity,
     TermKind::VelocityCommand,
@@ -183,6 +215,11 @@ const ALL_TERMS: [TermKind; 26] = [
     TermKind::DofDiff,
     TermKind::KeybodyDiff,
     TermKind::BaseLinVel,
+    TermKind::Constant,
+    TermKind::BaseHeightCommand,
+    TermKind::StandFlag,
+    TermKind::WalkFlag,
+    TermKind::SkillPhase,
 ];
 
 impl TermKind {
@@ -214,6 +251,11 @@ impl TermKind {
             Self::DofDiff => "dof_diff",
             Self::KeybodyDiff => "keybody_diff",
             Self::BaseLinVel => "base_lin_vel",
+            Self::Constant => "constant",
+            Self::BaseHeightCommand => "base_height_command",
+            Self::StandFlag => "stand_flag",
+            Self::WalkFlag => "walk_flag",
+            Self::SkillPhase => "skill_phase",
         }
     }
 
@@ -239,7 +281,17 @@ impl TermKind {
             | Self::RefRootAngVelRoot
             | Self::RefRollPitchYaw
             | Self::BaseLinVel => 3,
-            Self::Roll | Self::Pitch | Self::Yaw | Self::RefHeight | Self::TimeStep => 1,
+            Self::Roll
+            | Self::Pitch
+            | Self::Yaw
+            | Self::RefHeight
+            | Self::TimeStep
+            | Self::BaseHeightCommand
+            | Self::StandFlag
+            | Self::WalkFlag
+            | Self::SkillPhase => 1,
+            // Sized by its `values` (resolved in `resolve_term`).
+            Self::Constant => 0,
             Self::JointPos
             | Self::JointPosRel
             | Self::JointVel
@@ -306,6 +358,8 @@ pub struct ObsTerm {
     /// Reference terms: read the reference this far ahead (the source's look-ahead frame;
     /// the current frame, counted, when the source has none). 0: the current reference.
     pub lead_secs: f64,
+    /// The values of a `constant` term (empty for every other term).
+    pub values: Vec<f64>,
     /// Positions (after `indices`) forced to 0 (a per-joint mask, from `zero_joints`).
     pub zeroed: Vec<usize>,
 }
@@ -344,6 +398,42 @@ pub struct PhaseSpec {
 
 fn default_stand_phase() -> f64 {
     std::f64::consts::PI
+}
+
+/// Commands beyond planar velocity (`[commands]`), read by `base_height_command`,
+/// `stand_flag` and `walk_flag`. The velocity command message carries planar velocity only;
+/// these come from here.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommandSpec {
+    /// The base height command, m (needed by `base_height_command`).
+    #[serde(default)]
+    pub base_height_m: Option<f64>,
+    /// When set, `base_height_command` emits `base_height_m` minus this (an offset command
+    /// about a nominal height) instead of the absolute height.
+    #[serde(default)]
+    pub height_offset_from_m: Option<f64>,
+    /// Standing while |(vx, vy)| and |wz| of the command are both below this.
+    #[serde(default = "default_stand_below")]
+    pub stand_below: f64,
+}
+
+fn default_stand_below() -> f64 {
+    0.05
+}
+
+impl Default for CommandSpec {
+    fn default() -> Self {
+        Self { base_height_m: None, height_offset_from_m: None, stand_below: default_stand_below() }
+    }
+}
+
+/// A phase-based skill (`[skill]`): `skill_phase` = ticks since the reset / (rate · duration),
+/// capped at 1. At 1 the skill is over ([`crate::OnnxPolicy::skill_finished`]).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SkillSpec {
+    pub duration_secs: f64,
 }
 
 /// Whether anchor orientations are compared with their yaw at the reset removed.
@@ -402,9 +492,13 @@ pub struct Manifest {
     pub history_init: HistoryInit,
     pub model: ModelSpec,
     pub joints: Vec<JointSpec>,
+    /// Twin joints the policy does not act on, and what drives them (`[other_joints]`).
+    pub other_joints: Option<OtherJoints>,
     pub action: ActionSpec,
     pub obs: Vec<ObsTerm>,
     pub phase: Option<PhaseSpec>,
+    pub commands: CommandSpec,
+    pub skill: Option<SkillSpec>,
     pub anchor: Option<AnchorSpec>,
     pub reference: ReferenceSource,
     /// Root height of the neutral reference used while no reference has arrived, m.
@@ -434,9 +528,15 @@ struct ManifestToml {
     history_init: HistoryInit,
     model: ModelToml,
     joints: Vec<JointSpec>,
+    #[serde(default)]
+    other_joints: Option<OtherJoints>,
     action: ActionToml,
     #[serde(default)]
     phase: Option<PhaseSpec>,
+    #[serde(default)]
+    commands: Option<CommandSpec>,
+    #[serde(default)]
+    skill: Option<SkillSpec>,
     #[serde(default)]
     anchor: Option<AnchorSpec>,
     #[serde(default)]
@@ -528,6 +628,8 @@ struct TermToml {
     lead_secs: f64,
     #[serde(default)]
     zero_joints: Vec<String>,
+    #[serde(default)]
+    values: Option<Vec<f64>>,
 }
 
 fn yes() -> bool {
@@ -564,7 +666,7 @@ impl Manifest {
             }
         };
 
-        validate_joints(&raw.joints, raw.wrists).map_err(&fail)?;
+        validate_joints(&raw.joints, raw.other_joints.as_ref(), raw.wrists).map_err(&fail)?;
         let n = raw.joints.len();
         let joint_names: Vec<&str> = raw.joints.iter().map(|j| j.name.as_str()).collect();
 
@@ -597,10 +699,33 @@ impl Manifest {
             }
         }
 
+        let commands = raw.commands.clone().unwrap_or_default();
+        for (what, v) in [("base_height_m", commands.base_height_m), ("height_offset_from_m", commands.height_offset_from_m)] {
+            if let Some(v) = v
+                && !(v.is_finite() && (-2.0..=2.0).contains(&v))
+            {
+                return Err(fail(format!("commands.{what} = {v} is not a height in metres")));
+            }
+        }
+        if !(commands.stand_below.is_finite() && commands.stand_below >= 0.0) {
+            return Err(fail(format!("commands.stand_below = {} must be finite and >= 0", commands.stand_below)));
+        }
+        if let Some(k) = &raw.skill
+            && !(k.duration_secs.is_finite() && k.duration_secs > 0.0)
+        {
+            return Err(fail(format!("skill.duration_secs = {} must be positive", k.duration_secs)));
+        }
         let phase_values = raw.phase.as_ref().map_or(0, |p| p.offsets_rad.len());
         let mut obs = Vec::with_capacity(raw.obs.len());
         for (i, t) in raw.obs.iter().enumerate() {
             let term = resolve_term(t, &joint_names, phase_values, raw.phase.is_some(), raw.anchor.is_some())
+                .and_then(|term| match term.kind {
+                    TermKind::BaseHeightCommand if commands.base_height_m.is_none() => {
+                        Err("`base_height_command` needs `base_height_m` in a [commands] table".into())
+                    }
+                    TermKind::SkillPhase if raw.skill.is_none() => Err("`skill_phase` needs a [skill] table".into()),
+                    _ => Ok(term),
+                })
                 .map_err(|e| fail(format!("obs[{i}] (`{}`): {e}", t.term)))?;
             obs.push(term);
         }
@@ -652,9 +777,12 @@ impl Manifest {
             history_init: raw.history_init,
             model,
             joints: raw.joints,
+            other_joints: raw.other_joints,
             action,
             obs,
             phase: raw.phase,
+            commands,
+            skill: raw.skill,
             anchor: raw.anchor,
             reference,
             neutral_height_m,
@@ -676,33 +804,56 @@ impl Manifest {
     }
 }
 
-fn validate_joints(joints: &[JointSpec], wrists: Option<WristHandling>) -> Result<(), String> {
+fn check_joint(what: &str, i: usize, j: &JointSpec) -> Result<(), String> {
+    if !G1_JOINTS_29.contains(&j.name.as_str()) {
+        return Err(format!("{what}[{i}]: unknown joint name `{}` (not a G1 URDF joint)", j.name));
+    }
+    for (gain, v) in [("kp", j.kp), ("kd", j.kd)] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(format!("{what}[{i}] `{}`: {gain} = {v} must be finite and >= 0", j.name));
+        }
+    }
+    if !j.default_rad.is_finite() {
+        return Err(format!("{what}[{i}] `{}`: default_rad is not finite", j.name));
+    }
+    Ok(())
+}
+
+/// The policy's joints (its action order) and the other joints together name each of the
+/// twin's 23 exactly once; the wrists are all listed or none.
+fn validate_joints(joints: &[JointSpec], other: Option<&OtherJoints>, wrists: Option<WristHandling>) -> Result<(), String> {
     let n = joints.len();
-    if n != 23 && n != 29 {
-        return Err(format!("{n} joints listed; a G1 policy has 23 (wrists locked) or 29"));
+    if n == 0 || n > G1_JOINTS_29.len() {
+        return Err(format!("{n} joints listed; a G1 policy acts on 1 to 29"));
     }
     let mut seen = HashSet::new();
     for (i, j) in joints.iter().enumerate() {
-        if !G1_JOINTS_29.contains(&j.name.as_str()) {
-            return Err(format!("joints[{i}]: unknown joint name `{}` (not a G1 URDF joint)", j.name));
-        }
+        check_joint("joints", i, j)?;
         if !seen.insert(j.name.as_str()) {
             return Err(format!("joints[{i}]: `{}` is listed twice", j.name));
         }
-        for (what, v) in [("kp", j.kp), ("kd", j.kd)] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("joints[{i}] `{}`: {what} = {v} must be finite and >= 0", j.name));
+    }
+    if let Some(o) = other {
+        for (i, j) in o.joints.iter().enumerate() {
+            check_joint("other_joints.joints", i, j)?;
+            if G1_WRIST_JOINTS.contains(&j.name.as_str()) {
+                return Err(format!("other_joints.joints[{i}]: `{}` is a wrist: wrists are handled by `wrists`", j.name));
+            }
+            if !seen.insert(j.name.as_str()) {
+                return Err(format!("other_joints.joints[{i}]: `{}` is also listed elsewhere", j.name));
             }
         }
-        if !j.default_rad.is_finite() {
-            return Err(format!("joints[{i}] `{}`: default_rad is not finite", j.name));
-        }
     }
-    if let Some(missing) = EXBODY2_JOINTS.iter().find(|t| !seen.contains(**t)) {
-        return Err(format!("twin joint `{missing}` is missing from the joint list"));
+    let missing: Vec<&str> = EXBODY2_JOINTS.iter().copied().filter(|t| !seen.contains(*t)).collect();
+    if !missing.is_empty() {
+        let hint = if other.is_some() { "add them to [other_joints]" } else { "list them, or name them in [other_joints] with a mode" };
+        return Err(format!("twin joints {} are neither acted on nor in [other_joints]: {hint}", missing.join(", ")));
     }
-    let has_wrists = joints.iter().any(|j| G1_WRIST_JOINTS.contains(&j.name.as_str()));
-    if has_wrists && wrists.is_none() {
+    let listed_wrists = joints.iter().filter(|j| G1_WRIST_JOINTS.contains(&j.name.as_str())).count();
+    if listed_wrists != 0 && listed_wrists != G1_WRIST_JOINTS.len() {
+        return Err(format!("{listed_wrists} of the 6 wrist joints are listed: all six or none"));
+    }
+    if listed_wrists > 0 && wrists.is_none() {
         return Err("the policy drives wrist joints: say how the twin handles them (wrists = \"locked\", \"held\" or \"actuated\")".into());
     }
     Ok(())
@@ -745,8 +896,14 @@ fn resolve_term(
         (_, Some(_)) => return Err("`encoding` applies to `phase` only".into()),
         (_, None) => None,
     };
+    let values = match (kind, &t.values) {
+        (TermKind::Constant, Some(v)) if !v.is_empty() && v.iter().all(|x| x.is_finite()) => v.clone(),
+        (TermKind::Constant, _) => return Err("`constant` needs `values`: one or more finite numbers".into()),
+        (_, Some(_)) => return Err("`values` applies to `constant` only".into()),
+        (_, None) => Vec::new(),
+    };
     let num_joints = joint_names.len();
-    let mut raw_size = kind.raw_size(num_joints, phase_values);
+    let mut raw_size = if kind == TermKind::Constant { values.len() } else { kind.raw_size(num_joints, phase_values) };
     if encoding == Some(PhaseEncoding::SinCos) {
         raw_size *= 2;
     }
@@ -816,6 +973,7 @@ fn resolve_term(
         encoding,
         size,
         lead_secs: t.lead_secs,
+        values,
         zeroed,
     })
 }

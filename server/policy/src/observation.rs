@@ -181,6 +181,9 @@ pub struct ObservationBuilder {
     neutral_height_m: f64,
     needs_reference: bool,
     ticks: u64,
+    commands: crate::manifest::CommandSpec,
+    /// A skill's length in ticks (`skill_phase`).
+    skill_ticks: Option<f64>,
     frame: Vec<f32>,
     reference: RefScratch,
     /// The reference `lead_secs` ahead, for terms that read it.
@@ -248,6 +251,8 @@ impl ObservationBuilder {
             neutral_height_m: manifest.neutral_height_m,
             needs_reference: manifest.obs.iter().any(|t| t.kind.uses_reference()),
             ticks: 0,
+            commands: manifest.commands.clone(),
+            skill_ticks: manifest.skill.as_ref().map(|k| k.duration_secs * manifest.control_rate_hz),
             frame: Vec::with_capacity(max_size),
             reference: RefScratch::new(n),
             reference_lead: RefScratch::new(n),
@@ -292,6 +297,12 @@ impl ObservationBuilder {
 
     pub fn stats(&self) -> ObservationStats {
         self.stats
+    }
+
+    /// The skill clock the next build's `skill_phase` term reads: ticks since the reset over
+    /// the skill's length in ticks, capped at 1 (0 without a `[skill]`).
+    pub fn skill_phase(&self) -> f64 {
+        self.skill_ticks.map_or(0.0, |n| (self.ticks as f64 / n).min(1.0))
     }
 
     /// Ticks since the last reset (the value the next build's `time_step` term reads).
@@ -573,6 +584,18 @@ impl ObservationBuilder {
                 }
             }
             TermKind::TimeStep => raw.push(self.ticks as f64),
+            TermKind::Constant => raw.extend_from_slice(&term.values),
+            TermKind::BaseHeightCommand => {
+                let c = &self.commands;
+                raw.push(c.base_height_m.unwrap_or(self.neutral_height_m) - c.height_offset_from_m.unwrap_or(0.0));
+            }
+            TermKind::StandFlag | TermKind::WalkFlag => {
+                let [vx, vy, wz] = input.velocity_cmd;
+                let below = self.commands.stand_below;
+                let standing = vx.hypot(vy) < below && wz.abs() < below;
+                raw.push(if standing == (term.kind == TermKind::StandFlag) { 1.0 } else { 0.0 });
+            }
+            TermKind::SkillPhase => raw.push(self.skill_phase()),
             TermKind::DofDiff => raw.extend(r.joint_pos.iter().zip(&self.q).map(|(r, q)| r - q)),
             TermKind::KeybodyDiff => {
                 let robot = input.robot_keypoints_local_m.filter(|k| k.len() == KEYPOINT_VALUES);

@@ -15,7 +15,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
 
-use exbody_schema::{ACTION_DIM, G1_WRIST_JOINTS, MotionFrame, NUM_KEY_BODIES, NUM_WRISTS};
+use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS, G1_WRIST_JOINTS, MotionFrame, NUM_KEY_BODIES, NUM_WRISTS};
 use exbody_control::{ControlInput, Controller, Gains, Sensors, WristCommand};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::{bail, format_err};
@@ -175,6 +175,8 @@ pub struct OnnxPolicy {
     last_action: Vec<f32>,
     action: Vec<f32>,
     fallback_targets: [f64; ACTION_DIM],
+    /// Twin joints the policy does not act on ([`crate::OtherJoints`]): twin index and spec.
+    other_joints: Vec<(usize, crate::JointSpec)>,
     /// Policy index of each G1 wrist joint, when the manifest drives or holds the wrists
     /// (`held` / `actuated`) and lists all six.
     wrist_joints: Option<[usize; NUM_WRISTS]>,
@@ -319,9 +321,13 @@ impl OnnxPolicy {
 
         let map = JointMap::new(&manifest.joint_names());
         let mut fallback_targets = [0.0; ACTION_DIM];
+        let mut other_joints = Vec::new();
         for (t, target) in fallback_targets.iter_mut().enumerate() {
             if let Some(p) = map.policy_of(t) {
                 *target = manifest.joints[p].default_rad;
+            } else if let Some(j) = manifest.other_joints.as_ref().and_then(|o| o.joints.iter().find(|j| j.name == EXBODY2_JOINTS[t])) {
+                *target = j.default_rad;
+                other_joints.push((t, j.clone()));
             }
         }
         let wrist_joints = match manifest.wrists {
@@ -345,6 +351,7 @@ impl OnnxPolicy {
             last_action: vec![0.0; n],
             action: vec![0.0; n],
             fallback_targets,
+            other_joints,
             wrist_joints,
             model_ref: None,
             motion_step,
@@ -417,6 +424,7 @@ impl OnnxPolicy {
             last_action: self.last_action.clone(),
             action: self.action.clone(),
             fallback_targets: self.fallback_targets,
+            other_joints: self.other_joints.clone(),
             wrist_joints: self.wrist_joints,
             model_ref: self.model_ref.clone(),
             motion_step: self.motion_step,
@@ -513,6 +521,22 @@ impl OnnxPolicy {
         Ok(())
     }
 
+    /// The joints the policy does not act on: held, or following the reference
+    /// ([`crate::OtherJointsMode`]). Their targets are not actions: a failed policy's fallback
+    /// holds them at their pose like the rest.
+    fn drive_other_joints(&self, input: &ControlInput<'_>, targets: &mut [f64; ACTION_DIM]) {
+        let Some(o) = &self.manifest.other_joints else {
+            return;
+        };
+        if o.mode == crate::OtherJointsMode::Reference
+            && let Some(r) = input.reference
+        {
+            for (t, _) in &self.other_joints {
+                targets[*t] = r.joint_pos_rad[*t];
+            }
+        }
+    }
+
     fn inference_failed(&mut self, e: &TractError) {
         self.health.inference_errors.fetch_add(1, Ordering::Relaxed);
         self.last_error = Some(format!("{e:#}"));
@@ -533,6 +557,10 @@ impl Controller for OnnxPolicy {
                 g.kp[t] = self.manifest.joints[p].kp;
                 g.kd[t] = self.manifest.joints[p].kd;
             }
+        }
+        for (t, j) in &self.other_joints {
+            g.kp[*t] = j.kp;
+            g.kd[*t] = j.kd;
         }
         g
     }
@@ -653,6 +681,7 @@ impl Controller for OnnxPolicy {
                 *target = j.default_rad + self.manifest.action.scale[p] * f64::from(self.action[p]);
             }
         }
+        self.drive_other_joints(input, &mut targets);
         targets
     }
 
@@ -675,6 +704,11 @@ impl Controller for OnnxPolicy {
     /// Identifies the weights and the manifest (gains, layout) in recordings.
     fn needs_fallback(&self) -> bool {
         self.health_monitor().needs_fallback()
+    }
+
+    /// A `[skill]` whose clock has reached 1.
+    fn finished(&self) -> bool {
+        self.manifest.skill.is_some() && self.builder.skill_phase() >= 1.0
     }
 
     /// The copy has its own health (the counters as they are now): a [`HealthMonitor`] taken

@@ -195,7 +195,7 @@ fn manifest_errors_name_the_problem() {
     assert!(e.contains("output_size is 29 but the manifest lists 23 joints"), "{e}");
 
     let e = manifest_err(&good.replace("  { name = \"right_elbow_joint\", kp = 100.0, kd = 2.0, default_rad = 0.22 },\n", ""));
-    assert!(e.contains("22 joints listed"), "{e}");
+    assert!(e.contains("twin joints right_elbow_joint are neither acted on nor in [other_joints]"), "{e}");
 
     let e = manifest_err(&good.replace("\"left_knee_joint\"", "\"left_knee\""));
     assert!(e.contains("unknown joint name `left_knee`"), "{e}");
@@ -204,7 +204,7 @@ fn manifest_errors_name_the_problem() {
     assert!(e.contains("`left_hip_pitch_joint` is listed twice"), "{e}");
 
     let e = manifest_err(&good.replace("\"left_knee_joint\"", "\"left_wrist_roll_joint\""));
-    assert!(e.contains("twin joint `left_knee_joint` is missing"), "{e}");
+    assert!(e.contains("twin joints left_knee_joint are neither acted on nor in [other_joints]"), "{e}");
 
     let e = manifest_err(&good.replace("term = \"base_ang_vel\"", "term = \"base_ang_vel\"\nscale = [1.0, 2.0]"));
     assert!(e.contains("obs[0] (`base_ang_vel`): scale: 2 values where 1 or 3 are expected"), "{e}");
@@ -982,4 +982,177 @@ fn readme_manifest_example_parses() {
     assert_eq!((m.obs_size(), m.num_joints(), m.max_nonfinite_ticks), (19, 29, 3));
     assert_eq!(m.obs[1].clip, Some(vec![(-0.5, 1.0), (-0.3, 0.3)]));
     assert!(matches!(m.reference, ReferenceSource::MotionFrame));
+}
+
+// ---- subset policies ([other_joints]) -------------------------------------------------------
+
+/// A manifest acting on `acted` (in that order: the action order) with `other` in
+/// `[other_joints]` under `mode`; `model_rel` a const model of `acted.len()` outputs.
+fn subset_manifest(model_rel: &str, acted: &[&str], mode: &str, other: &[&str], extra: &str) -> String {
+    let joint = |name: &str, kp: f64, d: f64| format!("  {{ name = \"{name}\", kp = {kp}, kd = 2.0, default_rad = {d} }},\n");
+    let joints: String = acted.iter().enumerate().map(|(i, j)| joint(j, 100.0, 0.01 * i as f64)).collect();
+    let others: String = other.iter().enumerate().map(|(i, j)| joint(j, 300.0, -0.03 * (i as f64 + 1.0))).collect();
+    format!(
+        "name = \"subset\"\nkind = \"custom\"\nsource = \"test\"\nlicense = \"Apache-2.0\"\n\
+         control_rate_hz = 50.0\nhistory_order = \"term_major\"\n{extra}\njoints = [\n{joints}]\n\
+         [other_joints]\nmode = \"{mode}\"\njoints = [\n{others}]\n\n\
+         [model]\npath = \"{model_rel}\"\ninput = \"obs\"\ninput_size = 6\noutput = \"actions\"\n\
+         output_size = {}\n\n[action]\nscale = 0.5\nclip = 10.0\n\n{GYRO_GRAVITY}",
+        acted.len()
+    )
+}
+
+/// The twelve legs, right leg first: an order that is not the twin's.
+fn legs_right_first() -> Vec<&'static str> {
+    EXBODY2_JOINTS[6..12].iter().chain(&EXBODY2_JOINTS[..6]).copied().collect()
+}
+
+#[test]
+fn a_leg_policy_acts_on_its_joints_in_its_order_and_the_others_follow_the_reference() {
+    let rel = "policies/test_models/const_legs12.onnx";
+    let bytes = read_bytes(&repo_root().join(rel));
+    let legs = legs_right_first();
+    let upper: Vec<&str> = EXBODY2_JOINTS[12..].to_vec();
+    for mode in ["reference", "hold"] {
+        let text = subset_manifest(rel, &legs, mode, &upper, "");
+        let mut p = OnnxPolicy::from_manifest_text(&bytes, &text).unwrap_or_else(|e| panic!("{mode}: {e}"));
+        let s = sensors(1.0);
+        let f = frame();
+        let t = p.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3] });
+        // Action k (the model's constant 0.1 (k + 1)) drives the k-th listed joint.
+        for (k, name) in legs.iter().enumerate() {
+            let tw = twin_index(name).expect("a twin joint");
+            let want = 0.01 * k as f64 + 0.5 * 0.1 * (k as f64 + 1.0);
+            assert!((t[tw] - want).abs() < 1e-6, "{mode}: {name} target {} want {want}", t[tw]);
+        }
+        for (i, name) in upper.iter().enumerate() {
+            let tw = twin_index(name).expect("a twin joint");
+            let want = if mode == "reference" { f.joint_pos_rad[tw] } else { -0.03 * (i as f64 + 1.0) };
+            assert!((t[tw] - want).abs() < 1e-12, "{mode}: {name} target {} want {want}", t[tw]);
+        }
+        let g = p.gains();
+        assert!(legs.iter().all(|n| g.kp[twin_index(n).unwrap()] == 100.0));
+        assert!(upper.iter().all(|n| g.kp[twin_index(n).unwrap()] == 300.0), "no joint left limp");
+        // No reference yet: the other joints hold their pose in either mode.
+        p.reset();
+        let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.0; 3] });
+        assert!((t[twin_index(upper[0]).unwrap()] + 0.03).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn a_27_dof_policy_holds_the_waist_joints_it_does_not_have() {
+    let rel = "policies/test_models/const_27dof.onnx";
+    let bytes = read_bytes(&repo_root().join(rel));
+    let held = ["waist_roll_joint", "waist_pitch_joint"];
+    let acted: Vec<&str> = G1_JOINTS_29.iter().copied().filter(|j| !held.contains(j)).collect();
+    assert_eq!(acted.len(), 27);
+    let text = subset_manifest(rel, &acted, "hold", &held, "wrists = \"actuated\"");
+    let mut p = OnnxPolicy::from_manifest_text(&bytes, &text).expect("loads");
+    let s = sensors(1.0);
+    let f = frame();
+    let t = p.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3] });
+    for (i, name) in held.iter().enumerate() {
+        assert!((t[twin_index(name).unwrap()] + 0.03 * (i as f64 + 1.0)).abs() < 1e-12, "{name} held at its pose");
+    }
+    for (k, name) in acted.iter().enumerate() {
+        let want = 0.01 * k as f64 + 0.5 * 0.05 * (k as f64 + 1.0);
+        match twin_index(name) {
+            Some(tw) => assert!((t[tw] - want).abs() < 1e-6, "{name}: {} want {want}", t[tw]),
+            None => {
+                // A wrist: driven through the wrist command, in the G1's wrist order.
+                let w = G1_WRIST_JOINTS.iter().position(|x| x == name).expect("a wrist");
+                let cmd = p.wrist_command().expect("actuated wrists");
+                assert!((cmd.targets_rad[w] - want).abs() < 1e-6, "{name}: {} want {want}", cmd.targets_rad[w]);
+            }
+        }
+    }
+}
+
+#[test]
+fn subset_manifests_must_account_for_every_twin_joint() {
+    let rel = "policies/test_models/const_legs12.onnx";
+    let legs = legs_right_first();
+    let upper: Vec<&str> = EXBODY2_JOINTS[12..].to_vec();
+    // A forgotten joint is named.
+    let err = manifest_err(&subset_manifest(rel, &legs, "hold", &upper[1..], ""));
+    assert!(err.contains("waist_yaw_joint") && err.contains("[other_joints]"), "{err}");
+    // Listed twice.
+    let mut twice = upper.clone();
+    twice.push(legs[0]);
+    let err = manifest_err(&subset_manifest(rel, &legs, "hold", &twice, ""));
+    assert!(err.contains("also listed"), "{err}");
+    // An unknown mode, a wrist among the others, and half the wrists.
+    let err = manifest_err(&subset_manifest(rel, &legs, "follow", &upper, ""));
+    assert!(err.contains("follow") || err.contains("mode"), "{err}");
+    let mut with_wrist = upper.clone();
+    with_wrist.push("left_wrist_roll_joint");
+    let err = manifest_err(&subset_manifest(rel, &legs, "hold", &with_wrist, ""));
+    assert!(err.contains("wrist"), "{err}");
+    let mut acted = legs.clone();
+    acted.push("left_wrist_roll_joint");
+    let err = manifest_err(&subset_manifest(rel, &acted, "hold", &upper, "wrists = \"held\""));
+    assert!(err.contains("all six or none"), "{err}");
+    // Without [other_joints] a 12-joint policy says what is missing.
+    let legs_only = tiny_manifest(rel, 6, GYRO_GRAVITY, "").replace("output_size = 23", "output_size = 12");
+    let legs_only = legs_only
+        .lines()
+        .filter(|l| !EXBODY2_JOINTS[12..].iter().any(|j| l.contains(&format!("\"{j}\""))))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let err = manifest_err(&legs_only);
+    assert!(err.contains("neither acted on nor in [other_joints]"), "{err}");
+}
+
+// ---- commands beyond planar velocity, skill clocks ------------------------------------------
+
+const COMMAND_TERMS: &str = "[[obs]]\nterm = \"constant\"\nvalues = [1.0, -0.5]\n\n\
+    [[obs]]\nterm = \"base_height_command\"\n\n[[obs]]\nterm = \"stand_flag\"\n\n\
+    [[obs]]\nterm = \"walk_flag\"\n\n[[obs]]\nterm = \"skill_phase\"\n";
+
+#[test]
+fn command_terms_and_the_skill_clock_read_the_manifest_and_the_command() {
+    let rel = "policies/test_models/const_out_of_range.onnx";
+    let bytes = read_bytes(&repo_root().join(rel));
+    let tables = "\n[commands]\nbase_height_m = 0.7\nstand_below = 0.1\n\n[skill]\nduration_secs = 0.1\n";
+    let text = tiny_manifest(rel, 6, COMMAND_TERMS, "") + tables;
+    let mut p = OnnxPolicy::from_manifest_text(&bytes, &text).expect("loads");
+    let s = sensors(1.0);
+    let step = |p: &mut OnnxPolicy, cmd: [f64; 3]| -> Vec<f32> {
+        p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: cmd });
+        p.last_observation().to_vec()
+    };
+    // Standing (below 0.1 m/s and rad/s): stand 1, walk 0; the skill clock starts at 0 and
+    // advances 1 / (50 Hz x 0.1 s) a tick.
+    assert_eq!(step(&mut p, [0.05, 0.0, 0.05]), vec![1.0, -0.5, 0.7, 1.0, 0.0, 0.0]);
+    assert!(!p.finished());
+    let o = step(&mut p, [0.3, 0.0, 0.0]);
+    assert_eq!(&o[3..5], &[0.0, 1.0], "walking");
+    assert!((o[5] - 0.2).abs() < 1e-6, "skill phase {}", o[5]);
+    assert_eq!(step(&mut p, [0.0, 0.0, 0.2])[3..5], [0.0, 1.0], "turning in place is not standing");
+    for _ in 0..10 {
+        step(&mut p, [0.0; 3]);
+    }
+    assert_eq!(step(&mut p, [0.0; 3])[5], 1.0, "capped at 1");
+    assert!(p.finished(), "a skill at the end of its phase says so");
+    p.reset();
+    assert!(!p.finished());
+    assert_eq!(step(&mut p, [0.0; 3])[5], 0.0, "the clock restarts at the reset");
+
+    // An offset height command.
+    let offset = tiny_manifest(rel, 6, COMMAND_TERMS, "") + &tables.replace("base_height_m = 0.7", "base_height_m = 0.7\nheight_offset_from_m = 0.75");
+    let mut p = OnnxPolicy::from_manifest_text(&bytes, &offset).expect("loads");
+    assert!((step(&mut p, [0.0; 3])[2] + 0.05).abs() < 1e-6);
+
+    // Each term says what it needs.
+    let no_height = tiny_manifest(rel, 6, COMMAND_TERMS, "") + "\n[skill]\nduration_secs = 0.1\n";
+    assert!(manifest_err(&no_height).contains("`base_height_command` needs `base_height_m`"));
+    let no_skill = tiny_manifest(rel, 6, COMMAND_TERMS, "") + "\n[commands]\nbase_height_m = 0.7\n";
+    assert!(manifest_err(&no_skill).contains("`skill_phase` needs a [skill] table"));
+    let empty = tiny_manifest(rel, 6, &COMMAND_TERMS.replace("values = [1.0, -0.5]", "values = []"), "") + tables;
+    assert!(manifest_err(&empty).contains("`constant` needs `values`"));
+    let stray = tiny_manifest(rel, 6, &COMMAND_TERMS.replace("term = \"walk_flag\"", "term = \"walk_flag\"\nvalues = [1.0]"), "") + tables;
+    assert!(manifest_err(&stray).contains("`values` applies to `constant` only"));
+    let bad = tiny_manifest(rel, 6, COMMAND_TERMS, "") + &tables.replace("duration_secs = 0.1", "duration_secs = 0.0");
+    assert!(manifest_err(&bad).contains("skill.duration_secs"));
 }

@@ -29,6 +29,57 @@ impl exbody_twin::Controller for Stalling {
     }
 }
 
+/// A skill that is over after `length` ticks since its reset (a phase clock at 1).
+struct Skill {
+    inner: exbody_twin::ReferencePd,
+    ticks: u64,
+    length: u64,
+}
+
+impl exbody_twin::Controller for Skill {
+    fn name(&self) -> &str {
+        "skill"
+    }
+    fn gains(&self) -> exbody_twin::Gains {
+        self.inner.gains()
+    }
+    fn reset(&mut self) {
+        self.ticks = 0;
+    }
+    fn act(&mut self, input: &exbody_twin::ControlInput<'_>) -> [f64; exbody_schema::ACTION_DIM] {
+        self.ticks += 1;
+        self.inner.act(input)
+    }
+    fn finished(&self) -> bool {
+        self.ticks >= self.length
+    }
+}
+
+/// A skill at the end of its phase hands over to the standing controller (no registry),
+/// cross-faded, and is not run past it.
+#[test]
+fn a_skill_at_the_end_of_its_phase_hands_over() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+    let skill = Skill { inner: exbody_twin::ReferencePd::from_config(&cfg), ticks: 0, length: 40 };
+    let controllers: Vec<Box<dyn exbody_twin::Controller>> = vec![Box::new(exbody_twin::ReferencePd::from_config(&cfg)), Box::new(skill)];
+    let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+    let sink = SinkQueue::new("t", 500);
+    let rx = sink.receiver();
+    let mut lp = RtLoop::new(twin, controllers, "builtin", Box::new(LiveInputs::new(Arc::new(Inputs::default()), builtin)), vec![sink]).expect("loop");
+    lp.set_options(exbody::rt::LoopOptions { switch_blend_secs: 0.2, ..Default::default() }).expect("options");
+    lp.select_controller("skill").expect("select");
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(100));
+    let recs: Vec<_> = rx.try_iter().collect();
+    let handed = recs.iter().position(|r| &*r.controller == "reference_pd").expect("handed over");
+    assert_eq!(handed, 40, "the tick after the skill's 40th");
+    assert!(recs[..handed].iter().all(|r| &*r.controller == "skill"));
+    assert!(recs[handed].info_changed && recs[handed].switch_blend.is_some(), "announced and cross-faded");
+    assert!(recs[handed..].iter().all(|r| &*r.controller == "reference_pd"), "the skill does not restart");
+    assert!(recs.iter().all(|r| !r.sensors.fallen));
+}
+
 /// A `select_policy` from reference_pd to the TWIST2 tracker on the built-in program, hard
 /// (instant) and cross-faded over 0.5 s: the largest one-tick change of a PD target and the
 /// largest |torque| in the second after the switch, both measured on the twin. The blend must
