@@ -232,6 +232,8 @@ fn zenoh_round_trip_of_every_message_type_with_python() {
             "motion_frame" => assert_eq!(decode::<MotionFrame>(bytes).expect("mf"), samples::motion_frame()),
             "human_pose_frame" => assert_eq!(decode::<HumanPoseFrame>(bytes).expect("hp"), samples::human_pose_frame()),
             "velocity_command" => assert_eq!(decode::<VelocityCommand>(bytes).expect("vc"), samples::velocity_command()),
+            "vr_pose_frame" => assert_eq!(decode::<exbody_schema::VrPoseFrame>(bytes).expect("vr"), samples::vr_pose_frame()),
+            "source_health" => assert_eq!(decode::<exbody_schema::SourceHealth>(bytes).expect("sh"), samples::source_health()),
             "twin_state" => assert_eq!(decode::<TwinState>(bytes).expect("ts"), samples::twin_state()),
             "session_info" => assert_eq!(decode::<SessionInfo>(bytes).expect("si"), samples::session_info()),
             "control" => {}
@@ -266,11 +268,16 @@ fn python_schema_mirror_has_the_rust_fields() {
     rust.insert("MotionFrame", keys(serde_json::to_value(&mf).expect("json")));
     rust.insert("HumanPoseFrame", keys(serde_json::to_value(samples::human_pose_frame()).expect("json")));
     rust.insert("VelocityCommand", keys(serde_json::to_value(samples::velocity_command()).expect("json")));
+    let vr = samples::vr_pose_frame();
+    rust.insert("VrPoseFrame", keys(serde_json::to_value(&vr).expect("json")));
+    rust.insert("XrPose", keys(serde_json::to_value(vr.head).expect("json")));
+    rust.insert("SourceHealth", keys(serde_json::to_value(samples::source_health()).expect("json")));
     rust.insert("Control", keys(serde_json::to_value(&samples::controls()[0]).expect("json")));
     rust.insert("TwinState", keys(serde_json::to_value(samples::twin_state()).expect("json")));
     let info = samples::session_info();
     rust.insert("ReplayStatus", keys(serde_json::to_value(info.replay.clone().expect("sample replay")).expect("json")));
     rust.insert("SessionInfo", keys(serde_json::to_value(&info).expect("json")));
+    rust.insert("SourceHealthSeen", keys(serde_json::to_value(&info.source_health[0]).expect("json")));
     let script = format!(
         "import json, sys\nsys.path.insert(0, {dir:?})\nimport exbody_msgs as M\nrust = json.loads(sys.argv[1])\n\
          bad = []\nfor name, fields in rust.items():\n    py = sorted(f[0] for f in getattr(M, name).FIELDS)\n\
