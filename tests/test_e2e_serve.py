@@ -308,3 +308,51 @@ def test_ctrl_c_leaves_a_valid_recording(server):
     assert "tick:" in index and "sim_time:" in index, index
     rows = {k.strip(): v.strip() for k, v in (l.split("=", 1) for l in text.splitlines() if "=" in l)}
     assert float(rows["num_rows_avg"].replace(" ", "")) > 5.0, f"rows per chunk: {rows['num_rows_avg']}\n{text}"
+
+
+def test_source_health_reaches_the_session_info_and_the_hud(server, bus):
+    """A source's SourceHealth reports are kept by the server, with their age, in
+    SessionInfo.source_health; the viser HUD's row says what the report says, and calls a
+    source whose reports stopped silent. A report under another source's key is refused."""
+    sys.path.insert(0, str(REPO))
+    from web.exbody_viser import hud
+
+    s, watch = bus
+
+    def info():
+        replies = list(s.get(server.keys.session_info(), timeout=10.0))
+        return M.decode(bytes(replies[0].ok.payload.to_bytes()), M.SessionInfo)
+
+    def report(state: str, seq: int, source: str = "cam_h", key_source: str | None = None) -> None:
+        h = M.SourceHealth(source=source, seq=seq, stamp_secs=time.time(), state=state, fps=24.5, latency_ms=31.0,
+                           drops=3, detail="dropped: no_person 3")
+        s.put(server.keys.health(key_source or source), M.encode(h, check=True))
+
+    before = watch.wait_for(lambda st: True, 10, "a state")
+    report("running", 0)
+    deadline = time.monotonic() + 10
+    seen = []
+    while time.monotonic() < deadline and not seen:
+        seen = [h for h in info().source_health if h.health.source == "cam_h"]
+        time.sleep(0.2)
+    assert seen, "the report is in SessionInfo.source_health"
+    h = seen[0]
+    assert (h.health.state, h.health.fps, h.health.drops) == ("running", 24.5, 3) and 0 <= h.age_secs < 5
+    text, level = hud.source_health(M.replace(info(), source_health=seen), "cam_h")
+    assert text.startswith("running, 24 fps, 31 ms, 3 dropped") and level == "ok", (text, level)
+    report("no_person", 1)
+    time.sleep(1.5)
+    now = [x for x in info().source_health if x.health.source == "cam_h"][0]
+    assert now.health.state == "no_person"
+    assert hud.source_health(M.replace(info(), source_health=[now]), "cam_h")[1] == "warn"
+    # Reports stop: the age grows, and the HUD says so.
+    time.sleep(3.5)
+    old = [x for x in info().source_health if x.health.source == "cam_h"][0]
+    assert old.age_secs > 3.0
+    text, level = hud.source_health(M.replace(info(), source_health=[old]), "cam_h")
+    assert level == "bad" and "no report for" in text, text
+    # Spoofed: cam_h's report on another source's key.
+    report("running", 2, key_source="other")
+    watch.wait_for(lambda st: st.rejected_msgs > before.rejected_msgs, 10, "the spoofed report refused")
+    assert not [x for x in info().source_health if x.health.source == "other"]
+    assert hud.source_health(info(), "builtin") == ("no reports", "idle")

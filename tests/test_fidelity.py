@@ -123,3 +123,20 @@ def test_the_fidelity_summary_is_made_from_its_sections(tmp_path):
     copy.write_text(changed)
     bad = subprocess.run([sys.executable, str(tool), str(copy), "--check"], capture_output=True, text=True)
     assert bad.returncode == 1, bad.stdout + bad.stderr
+
+
+def test_a_nan_policy_is_reported_as_failed_and_a_zero_length_run_refused():
+    """The harness says what happened: the broken fixture (NaN actions from its first tick in
+    `stand`) is "policy failed: non-finite actions at tick N", not "fell" with 0.000 errors;
+    `--seconds 0` is refused with a message."""
+    p = subprocess.run([str(exbody_bin()), "fidelity", "policies/test_models/nan_policy.toml", "--no-mujoco",
+                        "--seconds", "2", "--settle-secs", "1"],
+                       capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert p.returncode == 0, p.stderr[-3000:]
+    row = next(line for line in p.stdout.splitlines() if line.startswith("| stand"))
+    assert re.search(r"policy failed: non-finite actions at tick \d+", row), p.stdout
+    assert "0.000" not in row, row
+    assert "--seconds 2 --settle-secs 1" in p.stdout and "--no-mujoco" in p.stdout, p.stdout[:400]
+    z = subprocess.run([str(exbody_bin()), "fidelity", "policies/test_models/nan_policy.toml", "--no-mujoco",
+                        "--seconds", "0"], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert z.returncode != 0 and "--seconds 0" in z.stderr, z.stderr[-2000:]

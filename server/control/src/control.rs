@@ -43,6 +43,11 @@ pub trait Controller: Send {
     fn needs_fallback(&self) -> bool {
         false
     }
+    /// Why the controller failed, once [`Controller::needs_fallback`] says it did (`non-finite
+    /// actions`, `inference error: ...`), for reports.
+    fn failure(&self) -> Option<String> {
+        None
+    }
     /// True when a controller with an end (a phase-based skill whose clock reached 1) is
     /// done: the loop then hands over (to the generalist under automatic selection, else to
     /// the standing controller) rather than run it past its phase.

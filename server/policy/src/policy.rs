@@ -706,6 +706,16 @@ impl Controller for OnnxPolicy {
         self.health_monitor().needs_fallback()
     }
 
+    fn failure(&self) -> Option<String> {
+        match self.health().status {
+            PolicyStatus::Healthy => None,
+            PolicyStatus::Failed(FailReason::NonFiniteActions) => Some("non-finite actions".into()),
+            PolicyStatus::Failed(FailReason::InferenceError) => {
+                Some(format!("inference error: {}", self.last_error.as_deref().unwrap_or("unknown")))
+            }
+        }
+    }
+
     /// A `[skill]` whose clock has reached 1.
     fn finished(&self) -> bool {
         self.manifest.skill.is_some() && self.builder.skill_phase() >= 1.0

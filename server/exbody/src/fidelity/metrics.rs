@@ -9,6 +9,9 @@ pub struct RunMetrics {
     /// Time until the fall (the full scenario when it never fell).
     pub survived_secs: f64,
     pub fell: bool,
+    /// The policy declared itself failed (`policy failed: non-finite actions at tick 12`):
+    /// the run stopped there, and its errors mean nothing.
+    pub failure: Option<String>,
     /// Mean ‖(vx, vy) − command‖ in the heading frame, m/s (after the settle time).
     pub lin_vel_err: f64,
     /// Mean |yaw rate − command|, rad/s.
@@ -80,6 +83,12 @@ pub fn verdict(rapier: &RunMetrics, mujoco: &RunMetrics) -> (bool, String) {
         (Some(a), Some(b)) => (a, b, "ref joint err"),
         _ => (rapier.vel_err(), mujoco.vel_err(), "vel err"),
     };
+    if let Some(f) = rapier.failure.as_ref().or(mujoco.failure.as_ref()) {
+        return (false, format!("FAIL: {f}: the run shows nothing about the twin"));
+    }
+    if rapier.samples == 0 || mujoco.samples == 0 {
+        return (false, "FAIL: a run ended before the settle time: no errors to compare".into());
+    }
     match (rapier.fell, mujoco.fell) {
         (true, true) => {
             return (

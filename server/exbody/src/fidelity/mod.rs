@@ -15,7 +15,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use exbody_policy::{PolicyKind, TermKind};
+use exbody_policy::TermKind;
 use exbody_schema::{ACTION_DIM, EXBODY2_JOINTS};
 use exbody_twin::config::WristMode;
 use exbody_twin::{ControlInput, Controller, G1Model, Gains, RawState, Sensors, Twin, TwinConfig, WristCommand, WristState};
@@ -158,6 +158,11 @@ pub fn run_scenario(
     let mut mean_vel = [0.0; 3];
     for tick in 0..ticks {
         let targets = controller.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: command });
+        if let Some(why) = controller.failure() {
+            m.failure = Some(format!("policy failed: {why} at tick {tick}"));
+            m.survived_secs = tick as f64 / control_hz;
+            break;
+        }
         let wrists = controller.wrist_command();
         // The reference the policy was tracking at this tick, compared with where the joints
         // end up after the step.
@@ -198,11 +203,16 @@ pub fn run_scenario(
     Ok(m)
 }
 
-/// The scenarios a policy kind is checked on.
-pub fn default_scenarios(kind: PolicyKind) -> Vec<&'static Scenario> {
-    let names: &[&str] = match kind {
-        PolicyKind::HolosomaWbt => &["track_clip"],
-        _ => &["stand", "walk_forward", "walk_sideways", "turn"],
+/// The scenarios a policy is checked on, by what its manifest declares (not its informational
+/// `kind`): a policy that carries its own clip tracks it; one that reads a velocity command
+/// stands, walks and turns; any other (a reference tracker fed no reference here) stands.
+pub fn default_scenarios(manifest: &exbody_policy::Manifest) -> Vec<&'static Scenario> {
+    let names: &[&str] = if matches!(manifest.reference, exbody_policy::ReferenceSource::Model { .. }) {
+        &["track_clip"]
+    } else if manifest.obs.iter().any(|t| t.kind == TermKind::VelocityCommand) {
+        &["stand", "walk_forward", "walk_sideways", "turn"]
+    } else {
+        &["stand"]
     };
     SCENARIOS.iter().filter(|s| names.contains(&s.name)).collect()
 }
@@ -214,6 +224,18 @@ struct Row {
 }
 
 fn fmt_run(scenario: &str, sim: &str, m: &RunMetrics) -> String {
+    if let Some(f) = &m.failure {
+        return format!("| {scenario} | {sim} | {f} | – | – | – | – | – | – | – | {:.1} |", m.tau_peak);
+    }
+    if m.samples == 0 {
+        // Down (or stopped) before the settle time: there is nothing to average.
+        return format!(
+            "| {scenario} | {sim} | {:.2}{} before the settle time: no errors | – | – | – | – | – | – | – | {:.1} |",
+            m.survived_secs,
+            if m.fell { " (fell)" } else { "" },
+            m.tau_peak
+        );
+    }
     format!(
         "| {scenario} | {sim} | {:.1}{} | {:.3} | {:.3} | {:.3} | ({:+.2}, {:+.2}, {:+.2}) | {:.3} | {} | {:.1} | {:.1} |",
         m.survived_secs,
@@ -232,21 +254,53 @@ fn fmt_run(scenario: &str, sim: &str, m: &RunMetrics) -> String {
 }
 
 
+/// The command line that makes this table again: every flag that was given (defaults too,
+/// where the table depends on them).
+pub fn command_line(args: &FidelityArgs) -> String {
+    let mut c = format!("exbody fidelity {} --seconds {} --settle-secs {}", args.policy.display(), args.seconds, args.settle_secs);
+    for s in &args.scenarios {
+        c += &format!(" --scenario {s}");
+    }
+    for (flag, v) in [("--twin-config", &args.twin_config), ("--g1-urdf", &args.g1_urdf), ("--python", &args.python)] {
+        if let Some(p) = v {
+            c += &format!(" {flag} {}", p.display());
+        }
+    }
+    c += &format!(" --mujoco-integrator {}", args.mujoco_integrator);
+    if let Some(w) = args.wrists {
+        c += if w == WristMode::Pd { " --wrists pd" } else { " --wrists welded" };
+    }
+    for (flag, on) in [("--no-mujoco", args.no_mujoco), ("--raw-commands", args.raw_commands), ("--sweep", args.sweep)] {
+        if on {
+            c += " ";
+            c += flag;
+        }
+    }
+    if let Some(w) = &args.write {
+        c += &format!(" --write {}", w.display());
+    }
+    c
+}
+
+/// Refuses settings that make a table of nothing.
+pub fn check_args(args: &FidelityArgs) -> Result<()> {
+    if !(args.seconds.is_finite() && args.seconds > 0.0) {
+        bail!("--seconds {} must be a positive number of simulated seconds", args.seconds);
+    }
+    if !(args.settle_secs.is_finite() && (0.0..args.seconds).contains(&args.settle_secs)) {
+        bail!("--settle-secs {} must be at least 0 and below --seconds {}", args.settle_secs, args.seconds);
+    }
+    Ok(())
+}
+
 fn table(name: &str, args: &FidelityArgs, rows: &[Row], mujoco: Option<&str>, cfg_label: &str) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "<!-- fidelity:{name} -->");
     let _ = writeln!(out, "### `{name}`\n");
     let _ = writeln!(
         out,
-        "`exbody fidelity {}{}{}{}` ({} s per scenario, errors from {} s on; twin config: {cfg_label}{})\n",
-        args.policy.display(),
-        if args.twin_config.is_some() { format!(" --twin-config {}", args.twin_config.as_ref().map(|p| p.display().to_string()).unwrap_or_default()) } else { String::new() },
-        if args.mujoco_integrator == "implicitfast" { String::new() } else { format!(" --mujoco-integrator {}", args.mujoco_integrator) },
-        format!(
-            "{}{}",
-            if args.raw_commands { " --raw-commands" } else { "" },
-            if args.wrists == Some(WristMode::Pd) { " --wrists pd" } else { "" }
-        ),
+        "`{}` ({} s per scenario, errors from {} s on; twin config: {cfg_label}{})\n",
+        command_line(args),
         args.seconds,
         args.settle_secs,
         mujoco.map(|m| format!("; reference: {m}")).unwrap_or_default()
@@ -298,6 +352,7 @@ pub fn write_section(path: &Path, name: &str, section: &str) -> Result<()> {
 }
 
 pub fn fidelity(args: &FidelityArgs) -> Result<()> {
+    check_args(args)?;
     let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, args.wrists)?;
     let mut policy = if args.raw_commands {
         assets::load_policy_with(&args.policy, |m| {
@@ -313,7 +368,7 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
     let name = manifest.name.clone();
     let initial = policy.fallback_targets();
     let scenarios: Vec<&Scenario> = if args.scenarios.is_empty() {
-        default_scenarios(manifest.kind)
+        default_scenarios(&manifest)
     } else {
         args.scenarios
             .iter()
@@ -398,9 +453,8 @@ fn sweep(
     let _ = writeln!(out, "<!-- fidelity:{key} -->");
     let _ = writeln!(
         out,
-        "`exbody fidelity {} --sweep{}` ({} s per scenario, errors from {} s on; MuJoCo {})\n",
-        args.policy.display(),
-        if args.raw_commands { " --raw-commands" } else { "" },
+        "`{}` ({} s per scenario, errors from {} s on; MuJoCo {})\n",
+        command_line(args),
         args.seconds,
         args.settle_secs,
         args.mujoco_integrator

@@ -17,6 +17,7 @@ fn fidelity_command_clip_section_and_verdict() {
         fell,
         lin_vel_err: lin,
         ref_joint_err: r,
+        samples: 100,
         ..Default::default()
     };
     assert!(fidelity::verdict(&run(false, 0.12, None), &run(false, 0.10, None)).0);
@@ -196,4 +197,65 @@ fn observations_on_a_recorded_state_match_hand_computed_vectors() {
     let obs = b.build(&input);
     assert_eq!(obs.len(), 819);
     close(&obs[..750 + 23], &want, "exbody2 student on the recorded state");
+}
+
+/// A controller with no stiffness: the twin collapses within about a second.
+struct Limp(ReferencePd);
+
+impl exbody_twin::Controller for Limp {
+    fn name(&self) -> &str {
+        "limp"
+    }
+    fn gains(&self) -> exbody_twin::Gains {
+        exbody_twin::Gains { kp: [0.0; exbody_schema::ACTION_DIM], kd: [0.5; exbody_schema::ACTION_DIM] }
+    }
+    fn act(&mut self, input: &exbody_twin::ControlInput<'_>) -> [f64; exbody_schema::ACTION_DIM] {
+        self.0.act(input)
+    }
+}
+
+/// The harness says what happened: a policy that fails (NaN actions) is reported as failed at
+/// its tick, not as a fall; a run that falls before the settle time has no error means; the
+/// verdict fails both; nonsense durations are refused; the printed command has every flag.
+#[test]
+fn fidelity_reports_a_failed_policy_and_an_early_fall_as_such() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let mut nan = exbody::assets::load_policy(&repo_root().join("policies/test_models/nan_policy.toml")).expect("nan policy");
+    let initial = nan.fallback_targets();
+    let mut rapier = RapierSim::new(Arc::clone(&model), cfg.clone());
+    // Its first input is the forward command: 0 in `stand`, so NaN from the first tick.
+    let r = fidelity::run_scenario(&mut rapier, &mut nan, &initial, [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("runs");
+    let f = r.failure.clone().expect("reported as failed");
+    assert!(f.starts_with("policy failed: non-finite actions at tick "), "{f}");
+    assert!(!r.fell && r.samples == 0, "{r:?}");
+    let ok = RunMetrics { survived_secs: 3.0, samples: 100, lin_vel_err: 0.1, ..Default::default() };
+    let (pass, why) = fidelity::verdict(&r, &ok);
+    assert!(!pass && why.contains("policy failed"), "{why}");
+
+    let mut limp = Limp(ReferencePd::from_config(&cfg));
+    let l = fidelity::run_scenario(&mut rapier, &mut limp, &cfg.default_pose(), [0.0; 3], [0.0; 3], 5.0, 3.0, cfg.control_hz()).expect("runs");
+    assert!(l.fell && l.survived_secs < 3.0 && l.samples == 0, "falls before the settle time: {l:?}");
+    let (pass, why) = fidelity::verdict(&l, &ok);
+    assert!(!pass && why.contains("before the settle time"), "{why}");
+
+    let args = |extra: &[&str]| {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            f: fidelity::FidelityArgs,
+        }
+        let mut argv = vec!["fidelity", "p.toml"];
+        argv.extend_from_slice(extra);
+        Cli::try_parse_from(argv).expect("parses").f
+    };
+    assert!(fidelity::check_args(&args(&["--seconds", "0"])).unwrap_err().to_string().contains("--seconds 0"));
+    assert!(fidelity::check_args(&args(&["--seconds", "2", "--settle-secs", "2"])).is_err(), "no samples left");
+    let a = args(&["--seconds", "4", "--scenario", "stand", "--wrists", "pd", "--no-mujoco", "--raw-commands"]);
+    fidelity::check_args(&a).expect("fine");
+    let line = fidelity::command_line(&a);
+    for flag in ["p.toml", "--seconds 4", "--settle-secs 2", "--scenario stand", "--wrists pd", "--no-mujoco", "--raw-commands", "--mujoco-integrator implicitfast"] {
+        assert!(line.contains(flag), "`{flag}` missing from `{line}`");
+    }
 }
