@@ -153,7 +153,8 @@ def publish(args: argparse.Namespace, program: BuiltinProgram) -> int:
         return encode(msg)
 
     publish_on_grid(session, key, args.rate_hz, args.duration_secs, payload, name="builtin_source",
-                    status=lambda _seq, t: f"clip={program.frame_at(t).clip}")
+                    status=lambda _seq, t: f"clip={program.frame_at(t).clip}",
+                    health=(Keys(args.prefix).health(args.source), args.source))
     return 0
 
 

@@ -288,7 +288,8 @@ def publish(args: argparse.Namespace) -> int:
             stalled_logged = True
         return encode(msg)
 
-    publish_on_grid(session, key, args.rate, args.seconds, payload, name="human_pose_source")
+    publish_on_grid(session, key, args.rate, args.seconds, payload, name="human_pose_source",
+                    health=(Keys(args.prefix).health(args.source), args.source))
     return 0
 
 

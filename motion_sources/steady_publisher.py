@@ -16,10 +16,13 @@ from typing import Callable
 
 def publish_on_grid(session, key: str, rate_hz: float, duration_secs: float | None,
                     payload: Callable[[int, int, float], bytes], *, name: str,
-                    status: Callable[[int, float], str] = lambda seq, t: "") -> int:
+                    status: Callable[[int, float], str] = lambda seq, t: "",
+                    health: tuple[str, str] | None = None) -> int:
     """Publishes ``payload(seq, k, t)`` on ``key`` at ``rate_hz`` until ``duration_secs`` of
     grid time (None: until stopped); prints a status line a second (``status(seq, t)`` adds to
-    it). Closes the session. Returns the number of frames published."""
+    it). ``health = (key, source)``: a ``SourceHealth`` a second on that key (frames skipped
+    behind the grid are its drops; latency is how late each frame left after its due time).
+    Closes the session. Returns the number of frames published."""
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -28,6 +31,11 @@ def publish_on_grid(session, key: str, rate_hz: float, duration_secs: float | No
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     pub = session.declare_publisher(key)
+    reporter = None
+    if health is not None:
+        from source_health import HealthReporter
+
+        reporter = HealthReporter(session, health[0], health[1])
     period = 1.0 / rate_hz
     seq = 0
     k = 0  # frame index on the time grid
@@ -48,12 +56,17 @@ def publish_on_grid(session, key: str, rate_hz: float, duration_secs: float | No
             elif now - due > period:
                 k_now = int((now - start) / period)
                 skipped += k_now - k
+                if reporter is not None:
+                    reporter.dropped(k_now - k)
                 k = k_now
                 continue
             pub.put(payload(seq, k, t))
             seq += 1
             k += 1
             now = time.monotonic()
+            if reporter is not None:
+                reporter.published(1e3 * (now - due))
+                reporter.maybe_report()
             if now - last_status >= 1.0:
                 rate = (seq - last_status_seq) / (now - last_status)
                 extra = status(seq, t)
@@ -65,6 +78,8 @@ def publish_on_grid(session, key: str, rate_hz: float, duration_secs: float | No
         pass
     finally:
         try:
+            if reporter is not None:
+                reporter.final()
             time.sleep(0.1)  # let the last frames leave before the transport closes
             pub.undeclare()
         finally:

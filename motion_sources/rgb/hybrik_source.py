@@ -143,6 +143,9 @@ def publish(args, joints: np.ndarray, transl: np.ndarray) -> int:
     key = Keys(args.prefix).human(args.source)
     session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting, args.zenoh_config))
     pub = session.declare_publisher(key)
+    from source_health import HealthReporter
+
+    health = HealthReporter(session, Keys(args.prefix).health(args.source), args.source)
     log(f"publishing `{key}`: {len(joints)} frames at {args.fps:g} fps{' (looping)' if args.loop else ''}")
     period = 1.0 / args.fps
     stamp0, start = time.time(), time.monotonic()
@@ -159,16 +162,20 @@ def publish(args, joints: np.ndarray, transl: np.ndarray) -> int:
                 break
             if not (np.isfinite(joints[i]).all() and np.isfinite(transl[i]).all()):
                 skipped += 1
+                health.dropped()
                 log(f"frame {i}: non-finite values: not sent ({skipped} so far)")
             else:
                 msg = make_frame(joints[i], transl[i], source=args.source, seq=seq, stamp=stamp0 + k * period,
                                  label=args.label)
                 validate(msg)
                 pub.put(encode(msg))
+                health.published(1e3 * (time.monotonic() - due))
                 seq += 1
+            health.maybe_report("running", f"{skipped} frames with non-finite values not sent" if skipped else None)
             k += 1
     finally:
         try:
+            health.final()
             time.sleep(0.1)
             pub.undeclare()
         finally:

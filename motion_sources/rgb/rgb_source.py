@@ -392,9 +392,11 @@ class Pipeline:
                     f"drops({' '.join(f'{k}={v}' for k, v in st.drops.items())})")
             drops = sum(st.drops.values())
             detail = ", ".join(f"{k} {v}" for k, v in st.drops.items() if v) or None
+            lat50 = _percentile(lat, 50) if lat else None
             self.last_health = SourceHealth(
                 source=self.source, seq=self.health_seq, stamp_secs=time.time(), state=self.state,
-                fps=min(max(fps, 0.0), 10_000.0), latency_ms=_percentile(lat, 50) if lat else None, drops=drops,
+                fps=min(max(fps, 0.0), 10_000.0),
+                latency_ms=lat50 if lat50 is not None and 0.0 <= lat50 <= 3.6e6 else None, drops=drops,
                 detail=None if detail is None else f"dropped: {detail}"[:200])
             self.health_seq += 1
             st.latency_ms, st.estimator_ms = [], []

@@ -194,3 +194,7 @@ def test_the_pipeline_publishes_people_only():
     assert len(out) == 3 and p.state == "tracking"
     line = p.health()
     assert "state=tracking" in line and "published=3" in line and "frozen=3" in line, line
+    # The same report as a SourceHealth for the bus (what the viewers show).
+    h = p.last_health
+    M.validate(h)
+    assert (h.source, h.state, h.drops) == ("rgb", "tracking", 5) and "frozen 3" in h.detail

@@ -205,3 +205,32 @@ def test_builtin_source_stops_on_sigterm(listener):
             proc.wait()
     assert proc.returncode == 0, out
     assert "stopped after" in out
+
+
+def test_builtin_source_reports_its_health(listener):
+    """A SourceHealth about once a second while it runs (running, ~50 fps), and a last one
+    that says it ended."""
+    session, endpoint = listener
+    prefix = f"hl{free_port()}"
+    _, q = subscribe(session, M.Keys(prefix).health_all())
+    proc = subprocess.run(
+        [sys.executable, str(BUILTIN_SOURCE), "--connect", endpoint, "--prefix", prefix,
+         "--source", "builtin_py", "--rate-hz", "50", "--duration-secs", "3.2"],
+        capture_output=True, text=True, timeout=30,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    reports = []
+    while True:
+        try:
+            key, payload = q.get_nowait()
+        except queue.Empty:
+            break
+        assert key == f"{prefix}/health/builtin_py"
+        reports.append(M.decode(payload, M.SourceHealth))
+    assert len(reports) >= 3, reports
+    running = [r for r in reports if r.state == "running"]
+    # Frames published since the last report (50 Hz here; a loaded machine skips some, counted as drops).
+    assert running and all(10.0 < r.fps < 60.0 for r in running[1:]), [(r.state, r.fps) for r in reports]
+    assert all(r.latency_ms is not None and r.latency_ms >= 0.0 for r in running)
+    assert reports[-1].state == "ended"
+    assert [r.seq for r in reports] == list(range(reports[0].seq, reports[0].seq + len(reports)))
