@@ -262,54 +262,6 @@ def test_python_source_drives_the_twin_and_its_silence_is_survived(server, bus):
     watch.wait_for(lambda x: x.source == "builtin", 10, "back to the built-in source")
 
 
-def test_browser_viewer_shows_the_robot(server):
-    from browser import count_colour, open_browser
-
-    ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    shot = ARTIFACTS / "rerun_viewer.png"
-    driver = open_browser()
-    try:
-        driver.get(server.url)
-        deadline, best = time.time() + 120, 0
-        while time.time() < deadline:
-            time.sleep(3)
-            driver.save_screenshot(str(shot))
-            best = count_colour(shot, TWIN_RGB)
-            if best > 1500:
-                break
-    finally:
-        driver.quit()
-    assert best > 1500, f"the robot's colour covers only {best} px of {shot}"
-
-
-def test_ctrl_c_leaves_a_valid_recording(server):
-    assert server.proc.poll() is None, server.log()
-    server.proc.send_signal(signal.SIGINT)
-    rc = server.proc.wait(timeout=60)
-    server.reader.join(timeout=5)
-    assert rc == 0, server.log()
-    assert len(list(server.rec_dir.glob("*.exrec"))) == 1, "the session recording is written too"
-    rrds = list(server.rec_dir.glob("*.rrd"))
-    assert len(rrds) == 1, rrds
-    assert rrds[0].stat().st_size > 1_000_000, "meshes and ticks were written"
-    rerun_cli = Path(sys.executable).parent / "rerun"
-    out = subprocess.run([str(rerun_cli), "rrd", "verify", str(rrds[0])], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert any("recording written" in line for line in server.lines)
-    # What the viewer draws is there, on the tick and sim_time timelines, in chunks of many rows
-    # (rows batched per entity; a chunk per row made the file 0.8 MB/s of headers).
-    stats = subprocess.run([str(rerun_cli), "rrd", "stats", str(rrds[0])], capture_output=True, text=True, timeout=300)
-    assert stats.returncode == 0, stats.stdout + stats.stderr
-    text = stats.stdout
-    for entity in ("/world/g1/pelvis", "/plots/legs", "/plots/arms", "/plots/waist", "/plots/base/height_m",
-                   "/plots/contacts", "/world/reference/skeleton", "/status"):
-        assert any(line.startswith(entity + ":") for line in text.splitlines()), f"{entity} missing:\n{text}"
-    index = text.split("Num chunks per index", 1)[1].split("Num chunks per component", 1)[0]
-    assert "tick:" in index and "sim_time:" in index, index
-    rows = {k.strip(): v.strip() for k, v in (l.split("=", 1) for l in text.splitlines() if "=" in l)}
-    assert float(rows["num_rows_avg"].replace(" ", "")) > 5.0, f"rows per chunk: {rows['num_rows_avg']}\n{text}"
-
-
 def test_source_health_reaches_the_session_info_and_the_hud(server, bus):
     """A source's SourceHealth reports are kept by the server, with their age, in
     SessionInfo.source_health; the viser HUD's row says what the report says, and calls a
@@ -356,3 +308,51 @@ def test_source_health_reaches_the_session_info_and_the_hud(server, bus):
     watch.wait_for(lambda st: st.rejected_msgs > before.rejected_msgs, 10, "the spoofed report refused")
     assert not [x for x in info().source_health if x.health.source == "other"]
     assert hud.source_health(info(), "builtin") == ("no reports", "idle")
+
+
+def test_browser_viewer_shows_the_robot(server):
+    from browser import count_colour, open_browser
+
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    shot = ARTIFACTS / "rerun_viewer.png"
+    driver = open_browser()
+    try:
+        driver.get(server.url)
+        deadline, best = time.time() + 120, 0
+        while time.time() < deadline:
+            time.sleep(3)
+            driver.save_screenshot(str(shot))
+            best = count_colour(shot, TWIN_RGB)
+            if best > 1500:
+                break
+    finally:
+        driver.quit()
+    assert best > 1500, f"the robot's colour covers only {best} px of {shot}"
+
+
+def test_ctrl_c_leaves_a_valid_recording(server):
+    assert server.proc.poll() is None, server.log()
+    server.proc.send_signal(signal.SIGINT)
+    rc = server.proc.wait(timeout=60)
+    server.reader.join(timeout=5)
+    assert rc == 0, server.log()
+    assert len(list(server.rec_dir.glob("*.exrec"))) == 1, "the session recording is written too"
+    rrds = list(server.rec_dir.glob("*.rrd"))
+    assert len(rrds) == 1, rrds
+    assert rrds[0].stat().st_size > 1_000_000, "meshes and ticks were written"
+    rerun_cli = Path(sys.executable).parent / "rerun"
+    out = subprocess.run([str(rerun_cli), "rrd", "verify", str(rrds[0])], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert any("recording written" in line for line in server.lines)
+    # What the viewer draws is there, on the tick and sim_time timelines, in chunks of many rows
+    # (rows batched per entity; a chunk per row made the file 0.8 MB/s of headers).
+    stats = subprocess.run([str(rerun_cli), "rrd", "stats", str(rrds[0])], capture_output=True, text=True, timeout=300)
+    assert stats.returncode == 0, stats.stdout + stats.stderr
+    text = stats.stdout
+    for entity in ("/world/g1/pelvis", "/plots/legs", "/plots/arms", "/plots/waist", "/plots/base/height_m",
+                   "/plots/contacts", "/world/reference/skeleton", "/status"):
+        assert any(line.startswith(entity + ":") for line in text.splitlines()), f"{entity} missing:\n{text}"
+    index = text.split("Num chunks per index", 1)[1].split("Num chunks per component", 1)[0]
+    assert "tick:" in index and "sim_time:" in index, index
+    rows = {k.strip(): v.strip() for k, v in (l.split("=", 1) for l in text.splitlines() if "=" in l)}
+    assert float(rows["num_rows_avg"].replace(" ", "")) > 5.0, f"rows per chunk: {rows['num_rows_avg']}\n{text}"

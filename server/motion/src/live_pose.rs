@@ -43,6 +43,7 @@ pub struct LivePose {
     fps: f64,
     frames: u64,
     standing_legs_frames: u64,
+    last_stamp_secs: Option<f64>,
 }
 
 impl LivePose {
@@ -55,6 +56,7 @@ impl LivePose {
             fps,
             frames: 0,
             standing_legs_frames: 0,
+            last_stamp_secs: None,
         })
     }
 
@@ -109,7 +111,17 @@ impl LivePose {
             self.stand_legs(&mut positions, &|j| conf.as_ref().is_none_or(|c| c[j] >= MIN_CONFIDENCE));
             self.standing_legs_frames += 1;
         }
-        let frame = self.retargeter.push(&positions)?;
+        // The stream's own time step, from the capture stamps, when it is plausible (a quarter
+        // to four nominal periods): decimated, dropped or jittered frames keep the filters and
+        // the root velocity right; anything else (a clock jump) is one nominal period.
+        let nominal = 1.0 / self.fps;
+        let dt = self
+            .last_stamp_secs
+            .map(|t| h.capture_stamp_secs - t)
+            .filter(|d| (0.25 * nominal..=4.0 * nominal).contains(d))
+            .unwrap_or(nominal);
+        self.last_stamp_secs = Some(h.capture_stamp_secs);
+        let frame = self.retargeter.push_after(&positions, dt)?;
         self.frames += 1;
         let label = h.label.as_deref().and_then(|l| l.parse::<crate::Label>().ok());
         let mut m = frame.to_motion_frame(&h.source, h.seq, h.capture_stamp_secs, label);
@@ -240,5 +252,38 @@ mod tests {
         let followed = run(true, 0.9);
         let moved = standing.iter().zip(&followed).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
         assert!(moved > 0.3, "the noise should bend trusted legs ({moved:.3} rad)");
+    }
+
+    /// A person gliding forward at 0.6 m/s, sent at 30 fps with every other frame lost: the
+    /// reference's root velocity is the person's (from the capture stamps), not twice it.
+    #[test]
+    fn dropped_frames_keep_the_root_velocity_right() {
+        let rest = rest_joints_m();
+        let run = |keep_every: u64| -> f64 {
+            let mut live = LivePose::new(crate::test_support::g1_model(), 30.0).expect("live pose");
+            let mut v = Vec::new();
+            for k in (0..90).filter(|k| k % keep_every == 0) {
+                let t = k as f64 / 30.0;
+                let h = HumanPoseFrame {
+                    source: "glide".into(),
+                    seq: k,
+                    capture_stamp_secs: 100.0 + t,
+                    label: None,
+                    root_pos_m: [0.6 * t, 0.0, 0.93],
+                    joints_m: rest.clone(),
+                    joint_rot_wxyz: None,
+                    confidence: None,
+                    camera_frame: false,
+                };
+                let m = live.push(&h).expect("retarget");
+                if k >= 45 {
+                    v.push(m.root_lin_vel_mps.expect("a velocity")[0]);
+                }
+            }
+            v.iter().sum::<f64>() / v.len() as f64
+        };
+        let (all, half) = (run(1), run(2));
+        assert!((all - half).abs() < 0.1 * all.abs().max(0.1), "every frame {all:.3} m/s, every other {half:.3} m/s");
+        assert!(all > 0.3, "the glide is seen: {all:.3} m/s");
     }
 }

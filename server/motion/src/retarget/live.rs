@@ -116,10 +116,18 @@ impl Retargeter {
         self.frames
     }
 
-    /// Retargets the next frame (`positions[joint]`, world, Z up, metres).
+    /// Retargets the next frame (`positions[joint]`, world, Z up, metres), one nominal frame
+    /// period after the last.
     pub fn push(&mut self, positions: &[[f64; 3]]) -> Result<RefFrame, RetargetError> {
+        self.push_after(positions, self.dt_secs)
+    }
+
+    /// Retargets the next frame, `dt_secs` after the last (a live stream's own time step:
+    /// frames dropped, decimated or jittered keep the filters and the root velocity right).
+    /// A step that is not positive and finite is taken as the nominal period.
+    pub fn push_after(&mut self, positions: &[[f64; 3]], dt_secs: f64) -> Result<RefFrame, RetargetError> {
         let raw = human::extract(positions, &self.map, self.frames)?;
-        let dt = self.dt_secs;
+        let dt = if dt_secs.is_finite() && dt_secs > 0.0 { dt_secs } else { self.dt_secs };
         let mut pose = raw;
         for (slot, filter) in pose.0.iter_mut().zip(&mut self.filters) {
             if let Some(p) = slot {
@@ -183,7 +191,7 @@ impl Retargeter {
         let mut out = robot_align.state(&state);
         if let Some(p) = &self.prev {
             // The solver's own state stays free; its output moves within the joints' speed limits.
-            let steps = filter::max_joint_steps(&self.model, self.config.ik.joint_speed_limit_scale, self.dt_secs);
+            let steps = filter::max_joint_steps(&self.model, self.config.ik.joint_speed_limit_scale, dt);
             filter::slew_limit(&mut out.q_rad, &p.q_rad, &steps);
         }
         self.reference = free_keys.map(|k| robot_align.point(&k).into());
