@@ -34,7 +34,9 @@ def test_the_hud_follows_automatic_selection(tmp_path):
         viewer = Viewer(zport, prefix, free_port(), "--rate-hz", "5", listen=free_port())
         procs.append(viewer)
         session = zenoh_session(zport, viewer.listen)
-        watch = BusWatch(session, keys)
+        # Every state of the run (60 s): the HUD checks below may take long on a loaded machine,
+        # and the first hand-back state must still be there when the test looks for it.
+        watch = BusWatch(session, keys, keep=3000)
         page = open_browser(960, 700)
         drivers.append(page)
         page.set_page_load_timeout(60)

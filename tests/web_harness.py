@@ -132,8 +132,10 @@ def zenoh_session(*ports: int):
 class BusWatch:
     """The server's TwinState stream and the Control requests on the bus, as the test sees them."""
 
-    def __init__(self, session, keys: M.Keys) -> None:
+    def __init__(self, session, keys: M.Keys, keep: int = 500) -> None:
+        """``keep``: states kept (the last ``keep`` ticks: 500 is 10 s at 50 Hz)."""
         self.lock = threading.Lock()
+        self.keep = keep
         self.states: list = []
         self.controls: list = []
         self.subs = [
@@ -148,7 +150,7 @@ class BusWatch:
             return  # the junk this test sends itself
         with self.lock:
             self.states.append(st)
-            del self.states[:-500]
+            del self.states[:-self.keep]
 
     def _on_control(self, sample) -> None:
         try:
