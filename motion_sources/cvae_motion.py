@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,18 +73,9 @@ EXBODY2_FROM_G1 = list(range(19)) + [22, 23, 24, 25]
 # ---- the frame layout --------------------------------------------------------------------------
 
 
-def wrap_to_pi(a):
-    return np.mod(np.asarray(a) + math.pi, 2.0 * math.pi) - math.pi
-
-
-def yaw_of(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def projected_gravity(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return -np.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
+# The quaternion helpers the recogniser's features use too: one definition, numpy only.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "policies" / "training"))
+from rotations import projected_gravity, wrap_to_pi, yaw_of  # noqa: E402,F401
 
 
 def quat_from_gravity_yaw(g: np.ndarray, yaw: np.ndarray) -> np.ndarray:

@@ -109,19 +109,7 @@ class Reference:
     joints: np.ndarray     # [N, 23]
 
 
-def wrap_to_pi(a: np.ndarray) -> np.ndarray:
-    return np.mod(a + math.pi, 2.0 * math.pi) - math.pi
-
-
-def yaw_of(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def projected_gravity(q: np.ndarray) -> np.ndarray:
-    """R(q)^T (0, 0, -1): minus the third row of R(q)."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return -np.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
+from rotations import projected_gravity, wrap_to_pi, yaw_of  # noqa: E402,F401  (one definition, shared with the CVAE)
 
 
 def tick_features(root_pos: np.ndarray, root_quat: np.ndarray, joints: np.ndarray) -> np.ndarray:

@@ -81,3 +81,19 @@ def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     wb = np.where(small, t, np.sin(t * theta) / np.where(small, 1.0, sin))
     out = wa[..., None] * a + wb[..., None] * b
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def wrap_to_pi(a: np.ndarray) -> np.ndarray:
+    return np.mod(np.asarray(a) + np.pi, 2.0 * np.pi) - np.pi
+
+
+def yaw_of(q: np.ndarray) -> np.ndarray:
+    """Heading of wxyz quaternions (the yaw of R = Rz Ry Rx)."""
+    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def projected_gravity(q: np.ndarray) -> np.ndarray:
+    """R(q)^T (0, 0, -1): minus the third row of R(q)."""
+    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    return -np.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)

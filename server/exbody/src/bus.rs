@@ -237,14 +237,7 @@ pub fn subscribe_health(session: &zenoh::Session, keys: &Keys, inputs: &Arc<Inpu
         .callback(move |sample| {
             let key = sample.key_expr().as_str();
             let payload = sample.payload().to_bytes();
-            match exbody_schema::decode::<exbody_schema::SourceHealth>(&payload).and_then(|h| {
-                let from_key = key.rsplit('/').next().unwrap_or_default();
-                if h.source == from_key {
-                    Ok(h)
-                } else {
-                    Err(exbody_schema::SchemaError::Invalid { field: "source", reason: format!("`{}` does not match its key `{key}`", h.source) })
-                }
-            }) {
+            match exbody_schema::decode::<exbody_schema::SourceHealth>(&payload).and_then(|h| inputs.check_source(key, &h.source).map(|()| h)) {
                 Ok(h) => {
                     let mut d = lock_info(&info);
                     let now = Instant::now();

@@ -403,9 +403,8 @@ impl VrBody {
         let half = 0.5 * amp * sweep;
         let drop = amp * 0.03 * s + (legs_m - (legs_m * legs_m - half * half).max(0.0).sqrt());
         if drop > 0.0 {
-            let legs: Vec<usize> = j::LEG_CHAINS.iter().flat_map(|c| c[1..].to_vec()).collect();
             for (i, q) in p.iter_mut().enumerate() {
-                if !legs.contains(&i) {
+                if !j::LEG_CHAINS.iter().any(|c| c[1..].contains(&i)) {
                     q.z -= drop;
                 }
             }
