@@ -44,7 +44,9 @@ def test_the_hud_follows_automatic_selection(tmp_path):
         wait_hud(page, "server", lambda v: v == "connected", 60, "the viewer connected")
         wait_hud(page, "policy", lambda v: v == "exbody2_generalist", 20, "the session starts on the generalist")
         # The built-in program dances from 10 s; the dance specialist after the 0.5 s dwell.
-        st = watch.wait_state(lambda s: s.controller == "exbody2_dance", 40, "the server hands over to the dance specialist")
+        # The first such state: on a loaded machine the test may look after the squat began.
+        st = watch.wait_first_state(lambda s: s.controller == "exbody2_dance", 40,
+                                    "the server hands over to the dance specialist")
         assert st.label == "dance", st.label
         assert st.sim_time_secs >= 10.5 - 0.05, st.sim_time_secs
         wait_hud(page, "policy", lambda v: v == "exbody2_dance", 15, "the HUD shows the dance specialist")
@@ -57,11 +59,7 @@ def test_the_hud_follows_automatic_selection(tmp_path):
         page.save_screenshot(str(ARTIFACTS / "viser_selection_dance.png"))
         # The squat (16 s) has no specialist: back to the generalist after the 1 s release.
         back = lambda s: s.controller == "exbody2_generalist" and s.sim_time_secs > 16.0  # noqa: E731
-        watch.wait_state(back, 30, "the generalist again after the dance")
-        # The first such state (wait_state finds the latest: a test thread slowed by a loaded
-        # machine may look seconds after the hand-back).
-        with watch.lock:
-            st = next(s for s in watch.states if back(s))
+        st = watch.wait_first_state(back, 30, "the generalist again after the dance")
         assert st.label == "squat", (st.label, st.sim_time_secs)
         wait_hud(page, "policy", lambda v: v == "exbody2_generalist", 15, "the HUD shows the generalist again")
         wait_hud(page, "selection", lambda v: v.startswith("exbody2_generalist:") and v != reason, 15,

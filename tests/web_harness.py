@@ -176,6 +176,15 @@ class BusWatch:
                 return next((s for s in reversed(self.states[-50:]) if pred(s)), None)
         return wait_until(find, timeout, what, detail=lambda: f"last state: {self.latest()}")
 
+    def wait_first_state(self, pred, timeout: float, what: str):
+        """The earliest kept state that satisfies ``pred`` (``wait_state`` gives the latest of the
+        last 50: a test thread slowed by a loaded machine may look seconds after the event, when
+        the latest matching state no longer shows the moment it began)."""
+        def find():
+            with self.lock:
+                return next((s for s in self.states if pred(s)), None)
+        return wait_until(find, timeout, what, detail=lambda: f"last state: {self.latest()}")
+
     def wait_control(self, pred, timeout: float, what: str):
         def find():
             with self.lock:
