@@ -501,6 +501,9 @@ MAX_REGISTRY_BYTES = 64 * 1024
 """Longest registry text a ``set_registry`` may carry (bytes, UTF-8)."""
 
 MAX_REPLAY_SPEED = 16.0
+
+#: Most links a LinkPoses may carry.
+MAX_LINKS = 256
 """Fastest replay speed a viewer may ask for (``set_speed``)."""
 
 
@@ -714,8 +717,37 @@ class SessionInfo:
     source_health: list[SourceHealthSeen] = field(default_factory=list)
 
 
+@dataclass(kw_only=True)
+class LinkPoses:
+    """Where the robot's drawn links are, from the server's forward kinematics, with every twin
+    state on ``<prefix>/twin/links``: a viewer places each URDF link's meshes at these poses and
+    needs no kinematic model of its own. Links: the URDF links with a visual mesh."""
+
+    KIND: ClassVar[str] = "link_poses"
+    FIELDS: ClassVar[tuple] = (
+        ("tick", ("u64",)),
+        ("links", ("svec",)),
+        ("twin", ("fvec",)),
+        ("reference", ("fvec",)),
+    )
+
+    #: The TwinState tick these poses belong to.
+    tick: int
+    #: URDF link names.
+    links: list[str]
+    #: The twin's links in the world: per link x, y, z (m) then w, x, y, z, flattened.
+    twin: list[float]
+    #: The reference pose's links (wrists at 0) at the twin's base pose: the ghost. Same layout.
+    reference: list[float]
+
+    def pose(self, which: str, i: int) -> tuple[list[float], list[float]]:
+        """(position, wxyz) of link ``i`` in ``twin`` or ``reference``."""
+        p = getattr(self, which)[7 * i: 7 * i + 7]
+        return p[:3], p[3:]
+
+
 MESSAGE_TYPES: tuple[type, ...] = (
-    MotionFrame, HumanPoseFrame, VelocityCommand, VrPoseFrame, SourceHealth, Control, TwinState, SessionInfo
+    MotionFrame, HumanPoseFrame, VelocityCommand, VrPoseFrame, SourceHealth, Control, TwinState, LinkPoses, SessionInfo
 )
 ALL_KINDS: tuple[str, ...] = tuple(t.KIND for t in MESSAGE_TYPES)
 TYPE_BY_KIND: dict[str, type] = {t.KIND: t for t in MESSAGE_TYPES}
@@ -879,6 +911,19 @@ def _validate_twin_state(t: TwinState) -> None:
             raise SchemaError.invalid(name, f"{_fmt_float(v)} is not in [0, 1]")
 
 
+def _validate_link_poses(p: LinkPoses) -> None:
+    n = len(p.links)
+    if n > MAX_LINKS:
+        raise SchemaError.invalid("links", f"{n} links (at most {MAX_LINKS})")
+    if any(not name or len(name.encode()) > 128 for name in p.links):
+        raise SchemaError.invalid("links", "a link name is empty or longer than 128 bytes")
+    for name in ("twin", "reference"):
+        poses = getattr(p, name)
+        check_values(name, poses, 7 * n)
+        for i in range(n):
+            check_quat(name, poses[7 * i + 3: 7 * i + 7])
+
+
 def _validate_session_info(s: SessionInfo) -> None:
     if len(s.joint_names) != ACTION_DIM:
         raise SchemaError.wrong_length("joint_names", ACTION_DIM, len(s.joint_names))
@@ -898,6 +943,7 @@ _VALIDATORS = {
     SourceHealth: _validate_source_health,
     Control: _validate_control,
     TwinState: _validate_twin_state,
+    LinkPoses: _validate_link_poses,
     SessionInfo: _validate_session_info,
 }
 
@@ -1376,6 +1422,10 @@ class Keys:
     def twin_state(self) -> str:
         return f"{self.prefix}/twin/state"
 
+    def twin_links(self) -> str:
+        """The twin's and the reference's link poses (LinkPoses)."""
+        return f"{self.prefix}/twin/links"
+
     def session_info(self) -> str:
         return f"{self.prefix}/session/info"
 
@@ -1524,6 +1574,15 @@ def sample_twin_state() -> TwinState:
     )
 
 
+def sample_link_poses() -> LinkPoses:
+    return LinkPoses(
+        tick=1234,
+        links=["pelvis", "left_hip_pitch_link"],
+        twin=[0.1, -0.2, 0.79, 1.0, 0.0, 0.0, 0.0, 0.1, -0.12, 0.7, 0.6, 0.8, 0.0, 0.0],
+        reference=[0.1, -0.2, 0.79, 0.0, 0.0, 0.6, 0.8, 0.11, -0.1, 0.69, 1.0, 0.0, 0.0, 0.0],
+    )
+
+
 def sample_session_info() -> SessionInfo:
     return SessionInfo(
         session_id="20261212-154600-abcd",
@@ -1557,6 +1616,7 @@ def sample_messages() -> list[Any]:
         sample_source_health(),
         *sample_controls(),
         sample_twin_state(),
+        sample_link_poses(),
         sample_session_info(),
     ]
 

@@ -1,16 +1,16 @@
 """Reads exbody session recordings (``.exrec``) from Python, for tests and benchmarks.
 
-The layout is ``server/exbody/src/recording.rs``'s: the magic ``EXREC\\0v1``, then blocks
-``[kind u8][len u32 LE][crc32 u32 LE][CBOR body]`` (1 header, 2 ticks, 3 footer). Tick bodies
-are CBOR arrays of tick entries whose ``state`` is a ``TwinState`` body (the wire's fields).
-Reading stops at the first truncated or corrupt block, as the Rust reader does.
+There is one reader of the block format, the server's (``server/exbody/src/recording.rs``):
+this runs ``exbody recordings dump`` and decodes the one CBOR map it writes (``header``,
+``ticks``, ``footer``, ``truncated``), so the checksums, the cut at a truncated tail and the
+version check are the Rust reader's. Tick entries' ``state`` is a ``TwinState`` body (the
+wire's fields).
 """
 
 from __future__ import annotations
 
-import struct
+import subprocess
 import sys
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,8 +21,7 @@ if str(REPO / "motion_sources") not in sys.path:
     sys.path.insert(0, str(REPO / "motion_sources"))
 
 import exbody_msgs as M  # noqa: E402
-
-MAGIC = b"EXREC\x00v1"
+from builtin_motion import exbody_bin  # noqa: E402  (one definition of where the binary is)
 
 
 @dataclass
@@ -44,28 +43,10 @@ class Exrec:
 
 
 def read(path: Path) -> Exrec:
-    data = Path(path).read_bytes()
-    if not data.startswith(MAGIC):
-        raise ValueError(f"{path}: not an exbody recording")
-    pos, header, ticks, footer, truncated = len(MAGIC), None, [], None, None
-    while pos < len(data):
-        if len(data) - pos < 9:
-            truncated = "incomplete block header"
-            break
-        kind = data[pos]
-        length, crc = struct.unpack_from("<II", data, pos + 1)
-        body = data[pos + 9: pos + 9 + length]
-        if len(body) < length or zlib.crc32(body) != crc:
-            truncated = "truncated or corrupt block"
-            break
-        obj = cbor2.loads(body)
-        if kind == 1:
-            header = obj
-        elif kind == 2:
-            ticks.extend(obj)
-        elif kind == 3:
-            footer = obj
-        pos += 9 + length
-    if header is None:
-        raise ValueError(f"{path}: no header")
-    return Exrec(header=header, ticks=ticks, footer=footer, truncated=truncated)
+    """The recording at ``path`` as the server's reader reads it; ``ValueError`` with the
+    reader's message when it refuses the file (not a recording, no header, another format)."""
+    out = subprocess.run([str(exbody_bin()), "recordings", "dump", str(path)], capture_output=True, timeout=300)
+    if out.returncode != 0:
+        raise ValueError(f"{path}: {out.stderr.decode(errors='replace').strip()}")
+    d = cbor2.loads(out.stdout)
+    return Exrec(header=d["header"], ticks=d["ticks"], footer=d["footer"], truncated=d["truncated"])

@@ -25,17 +25,12 @@ sys.path.insert(0, str(REPO / "tests"))
 
 import exbody_msgs as M  # noqa: E402
 import zenoh  # noqa: E402
+from exrec import exbody_bin  # noqa: E402,F401  (one definition; other tests import it from here)
 
 ARTIFACTS = REPO / "tests" / "artifacts"
 TWIN_RGB = (235, 125, 40)  # server/exbody/src/viewer.rs TWIN_RGBA
 
 
-def exbody_bin() -> Path:
-    env = os.environ.get("EXBODY_BIN")
-    if env:
-        return Path(env)
-    target = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
-    return target / "release" / "exbody"
 
 
 def require(paths: list[Path], what: str) -> None:

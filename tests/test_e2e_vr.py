@@ -151,11 +151,13 @@ class VrBus:
         self.frames: list[tuple[float, M.VrPoseFrame]] = []
         self.healths: list[tuple[float, M.SourceHealth]] = []
         self.states: list = []
+        self.links: dict[int, M.LinkPoses] = {}  # tick -> the server's link poses of that state
         self.refused: list[str] = []
         self.subs = [
             self.session.declare_subscriber(keys.vr(SOURCE), self._on_frame),
             self.session.declare_subscriber(keys.health(SOURCE), self._on_health),
             self.session.declare_subscriber(keys.twin_state(), self._on_state),
+            self.session.declare_subscriber(keys.twin_links(), self._on_links),
         ]
 
     def _decode(self, sample, kind):
@@ -182,8 +184,20 @@ class VrBus:
             with self.lock:
                 if self.states and s.tick < self.states[-1].tick:
                     self.states.clear()  # a new server: its ticks start again
+                    self.links = {t: lp for t, lp in self.links.items() if t <= s.tick + 5}
                 self.states.append(s)
                 del self.states[:-3000]
+
+    def _on_links(self, sample) -> None:
+        if (lp := self._decode(sample, M.LinkPoses)) is not None:
+            with self.lock:
+                self.links[lp.tick] = lp
+                while len(self.links) > 3000:
+                    del self.links[next(iter(self.links))]
+
+    def links_at(self, tick: int) -> M.LinkPoses:
+        with self.lock:
+            return self.links[tick]
 
     def frames_since(self, t0: float) -> list[tuple[float, M.VrPoseFrame]]:
         with self.lock:
@@ -210,8 +224,9 @@ class VrBus:
             return self.states[-1] if self.states else None
 
     def states_since_tick(self, tick: int) -> list:
+        """The states after ``tick`` whose link poses have arrived too."""
         with self.lock:
-            return [s for s in self.states if s.tick > tick]
+            return [s for s in self.states if s.tick > tick and s.tick in self.links]
 
     def wait_state(self, pred, timeout: float, what: str):
         def find():
@@ -526,26 +541,20 @@ MOVE_ROBOT_DIR = np.array([0.3, 0.0, 0.3]) / np.linalg.norm([0.3, 0.0, 0.3])
 HAND_MIN_M = 0.15
 
 
-@pytest.fixture(scope="module")
-def hand_fk():
-    return make_hand_fk()
+@pytest.fixture(scope="class")
+def hand_fk(live):
+    return make_hand_fk(live["bus"])
 
 
-def make_hand_fk():
+def make_hand_fk(bus: VrBus):
     """TwinState -> the right hand's position relative to the base, in its heading frame: the
-    viser app's model of the G1 URDF (the 23 joints and the six wrists), at the rubber hand."""
-    from web.exbody_viser.model import build_model, quat_rotate
-
-    model = build_model(None, M.EXBODY2_JOINTS + M.G1_WRIST_JOINTS,
-                        markers={"right_hand": ("right_rubber_hand", (0.0, 0.0, 0.0))})
-    body = next(b for b in model.bodies if "right_hand" in b.markers)
-    marker = body.markers["right_hand"]
+    server's own link pose of the rubber hand (``LinkPoses``, published with the state)."""
 
     def right_hand_in_heading_frame(st) -> np.ndarray:
         """The twin's right hand relative to its base, in the base's heading frame."""
-        q = list(st.joint_pos_rad) + list(st.wrist_pos_rad or [0.0] * len(M.G1_WRIST_JOINTS))
-        p, rq = model.world_poses(st.base_pos_m, st.base_quat_wxyz, np.asarray(q))[body.name]
-        world = p + quat_rotate(rq, marker) - np.asarray(st.base_pos_m)
+        lp = bus.links_at(st.tick)
+        pos, _ = lp.pose("twin", lp.links.index("right_rubber_hand"))
+        world = np.asarray(pos) - np.asarray(st.base_pos_m)
         yaw = heading_yaw(st.base_quat_wxyz)
         c, s = math.cos(-yaw), math.sin(-yaw)
         return np.array([c * world[0] - s * world[1], s * world[0] + c * world[1], world[2]])

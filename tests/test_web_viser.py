@@ -46,57 +46,47 @@ def model():
 # --------------------------------------------------------------------------------------------
 
 
-def test_welded_model_matches_mujoco_kinematics(model):
-    """Body poses from the viewer's model (23 driven joints in EXBODY2 order, wrists welded at
-    0) equal MuJoCo's forward kinematics of the same URDF."""
-    mujoco = pytest.importorskip("mujoco")
+def test_the_model_draws_each_meshed_link_in_its_own_frame(model):
+    """No kinematics in the viewer: one mesh per URDF link that has one, in that link's frame;
+    markers on mesh-less links are carried up their fixed joints (a constant offset)."""
+    import xml.etree.ElementTree as ET
     from web.exbody_viser.model import holosoma_urdf
 
-    assert model.joint_names == M.EXBODY2_JOINTS
-    assert len(model.bodies) == 24 and model.bodies[0].name == "pelvis"
-    mj = mujoco.MjModel.from_xml_path(str(holosoma_urdf()))  # fixed base: pelvis = world
-    data = mujoco.MjData(mj)
-    rng = np.random.default_rng(7)
-    for _ in range(5):
-        q = rng.uniform(-0.6, 0.6, len(M.EXBODY2_JOINTS))
-        data.qpos[:] = 0.0
-        for name, v in zip(M.EXBODY2_JOINTS, q):
-            data.qpos[mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, name)]] = v
-        mujoco.mj_kinematics(mj, data)
-        poses = model.world_poses([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], q)
-        for body in model.bodies[1:]:
-            bid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, body.name)
-            pos, quat = poses[body.name]
-            np.testing.assert_allclose(pos, data.xpos[bid], atol=1e-6, err_msg=body.name)
-            assert abs(abs(float(np.dot(quat, data.xquat[bid]))) - 1.0) < 1e-6, body.name
-    # The wrists and hands are part of the elbow bodies; the head and logo of the torso.
-    assert model.body("left_elbow_link").faces.shape[0] > model.body("left_shoulder_yaw_link").faces.shape[0]
+    root = ET.parse(holosoma_urdf()).getroot()
+    meshed = [link.get("name") for link in root.findall("link") if link.find("visual/geometry/mesh") is not None]
+    assert [link.name for link in model.links] == meshed
+    assert "left_rubber_hand" in meshed and "LL_FOOT" not in meshed and len(meshed) >= 30
+    # LL_FOOT hangs 0.04 m forward and 0.037 m down from the ankle roll link (URDF LL_FOOT_frame).
+    np.testing.assert_allclose(model.link("left_ankle_roll_link").markers["left_foot"], [0.04, 0.0, -0.037])
+    with pytest.raises(ValueError, match="no fixed joint"):
+        build_model(markers={"x": ("nowhere_link", (0.0, 0.0, 0.0))})
 
 
-def test_model_with_wrists_matches_mujoco_kinematics():
-    """The app's model (23 joints + the 6 wrists, drawn from TwinState.wrist_pos_rad when the
-    twin simulates them) against MuJoCo's forward kinematics, hands included."""
-    mujoco = pytest.importorskip("mujoco")
-    from web.exbody_viser.model import holosoma_urdf
+def mujoco_link_poses(mj, data, state_base_pos, state_base_quat, names, q) -> dict:
+    """MuJoCo's forward kinematics of the URDF (fixed base: the pelvis at the origin) for the
+    23 ExBody2 joints ``q`` (wrists at 0), moved to the state's base pose: link -> (pos, wxyz)."""
+    import mujoco
 
-    names = M.EXBODY2_JOINTS + M.G1_WRIST_JOINTS
-    model = build_model(None, names)
-    assert len(model.bodies) == 30
-    mj = mujoco.MjModel.from_xml_path(str(holosoma_urdf()))
-    data = mujoco.MjData(mj)
-    q = np.random.default_rng(11).uniform(-0.6, 0.6, len(names))
-    for name, v in zip(names, q):
+    data.qpos[:] = 0.0
+    for name, v in zip(M.EXBODY2_JOINTS, q):
         data.qpos[mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, name)]] = v
     mujoco.mj_kinematics(mj, data)
-    poses = model.world_poses([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], q)
-    for hand in ("left_wrist_yaw_link", "right_wrist_yaw_link"):
-        bid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, hand)
-        np.testing.assert_allclose(poses[hand][0], data.xpos[bid], atol=1e-6, err_msg=hand)
-        assert abs(abs(float(np.dot(poses[hand][1], data.xquat[bid]))) - 1.0) < 1e-6, hand
+    base_r = np.zeros(9)
+    mujoco.mju_quat2Mat(base_r, np.asarray(state_base_quat, dtype=np.float64))
+    base_r = base_r.reshape(3, 3)
+    out = {}
+    for name in names:
+        bid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, name)
+        if bid < 0:
+            continue  # merged into its parent by MuJoCo's URDF import (a fixed joint)
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, np.asarray(state_base_quat, dtype=np.float64), data.xquat[bid])
+        out[name] = (np.asarray(state_base_pos) + base_r @ data.xpos[bid], quat)
+    return out
 
 
 def test_mesh_thinning_keeps_the_shape(model):
-    v, f = model.body("torso_link").vertices, model.body("torso_link").faces
+    v, f = model.link("torso_link").vertices, model.link("torso_link").faces
     tv, tf = cluster_decimate(v, f, 0.004)
     assert len(tf) < 0.5 * len(f) and tf.max() < len(tv)
     np.testing.assert_allclose(tv.min(axis=0), v.min(axis=0), atol=0.004)
@@ -105,13 +95,13 @@ def test_mesh_thinning_keeps_the_shape(model):
     n_twin, n_ghost = sum(len(x[1]) for x in twin), sum(len(x[1]) for x in ghost)
     assert n_ghost < n_twin < model.num_faces / 3, (n_ghost, n_twin, model.num_faces)
     assert all(m[0].dtype == np.float32 and m[1].dtype == np.uint32 for m in twin)
-    # Foot markers sit under the ankles, on the ankle-roll bodies.
-    assert "left_foot" in model.body("left_ankle_roll_link").markers
-    assert model.body("right_ankle_roll_link").markers["right_foot"][2] < -0.03
+    # Foot markers sit under the ankles, on the ankle-roll links.
+    assert "left_foot" in model.link("left_ankle_roll_link").markers
+    assert model.link("right_ankle_roll_link").markers["right_foot"][2] < -0.03
 
 
 def _snap(state=None, info=None, age=0.1, **kw) -> Snapshot:
-    return Snapshot(now=0.0, state=state, state_seq=1, state_age_s=None if state is None else age,
+    return Snapshot(now=0.0, state=state, state_seq=1, links=None, state_age_s=None if state is None else age,
                     info=info, info_age_s=0.5, tick_rate_hz=kw.get("tick", 50.0), recv_rate_hz=50.0,
                     stats=kw.get("stats", {}))
 
@@ -294,6 +284,41 @@ def test_pages_wait_for_the_server_then_connect(live):
         wait_hud(d, "source", lambda v: v == "builtin", 10, "the built-in source")
         wait_hud(d, "session", lambda v: v != "-", 10, "the session id")
     live.watch.wait_state(lambda s: s.tick > 0, 10, "the server's states in the test")
+
+
+def test_the_server_places_the_links_where_mujoco_does(live):
+    """The link poses the viewer draws (the server's LinkPoses) against MuJoCo's forward
+    kinematics of the same URDF at the same state's joints and base: the twin, and the ghost
+    (the reference joints at the twin's base)."""
+    mujoco = pytest.importorskip("mujoco")
+    from web.exbody_viser.model import holosoma_urdf
+
+    mj = mujoco.MjModel.from_xml_path(str(holosoma_urdf()))
+    data = mujoco.MjData(mj)
+
+    def pair():
+        with live.watch.lock:
+            for st in reversed(live.watch.states):
+                lp = live.watch.links.get(st.tick)
+                if lp is not None and st.tick > 100:
+                    return st, lp
+        return None
+
+    st, lp = wait_until(pair, 20, "a twin state and its link poses")
+    assert st.wrist_pos_rad is None, "the default twin welds the wrists (at 0, as MuJoCo's q here)"
+    compared = 0
+    for which, q in (("twin", st.joint_pos_rad), ("reference", st.ref_joint_pos_rad)):
+        ref = mujoco_link_poses(mj, data, st.base_pos_m, st.base_quat_wxyz, lp.links, q)
+        for i, name in enumerate(lp.links):
+            if name not in ref:
+                continue
+            pos, quat = lp.pose(which, i)
+            np.testing.assert_allclose(pos, ref[name][0], atol=1e-6, err_msg=f"{which} {name}")
+            assert abs(abs(float(np.dot(quat, ref[name][1]))) - 1.0) < 1e-6, f"{which} {name}"
+            compared += 1
+    assert compared >= 2 * 24, compared
+    # The state is not a standing still one: the two poses differ somewhere.
+    assert max(abs(a - b) for a, b in zip(lp.twin, lp.reference)) > 1e-3
 
 
 def test_two_pages_show_the_twin_and_the_reference(live):

@@ -130,18 +130,38 @@ def zenoh_session(*ports: int):
 
 
 class BusWatch:
-    """The server's TwinState stream and the Control requests on the bus, as the test sees them."""
+    """The server's TwinState and LinkPoses streams and the Control requests on the bus, as the
+    test sees them."""
 
     def __init__(self, session, keys: M.Keys, keep: int = 500) -> None:
-        """``keep``: states kept (the last ``keep`` ticks: 500 is 10 s at 50 Hz)."""
+        """``keep``: states (and link poses) kept (the last ``keep`` ticks: 500 is 10 s at 50 Hz)."""
         self.lock = threading.Lock()
         self.keep = keep
         self.states: list = []
+        self.links: dict[int, object] = {}  # tick -> LinkPoses
         self.controls: list = []
         self.subs = [
             session.declare_subscriber(keys.twin_state(), self._on_state),
+            session.declare_subscriber(keys.twin_links(), self._on_links),
             session.declare_subscriber(keys.control(), self._on_control),
         ]
+
+    def _on_links(self, sample) -> None:
+        try:
+            lp = M.decode(bytes(sample.payload.to_bytes()), M.LinkPoses)
+        except M.SchemaError:
+            return
+        with self.lock:
+            self.links[lp.tick] = lp
+            while len(self.links) > self.keep:
+                del self.links[next(iter(self.links))]
+
+    def links_of(self, st):
+        """The LinkPoses published with state ``st`` (same tick), if it arrived; a new server's
+        ticks start again from 0, so a stale entry of the same tick is possible right after a
+        restart: call ``clear`` then."""
+        with self.lock:
+            return self.links.get(st.tick)
 
     def _on_state(self, sample) -> None:
         try:
@@ -164,6 +184,7 @@ class BusWatch:
         """Forgets what was seen so far: later waits match only what arrives from now on."""
         with self.lock:
             self.states.clear()
+            self.links.clear()
             self.controls.clear()
 
     def latest(self):

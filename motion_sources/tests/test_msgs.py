@@ -44,7 +44,7 @@ def test_every_sample_round_trips(msg):
 def test_all_kinds_and_names():
     assert M.ALL_KINDS == (
         "motion_frame", "human_pose_frame", "velocity_command", "vr_pose_frame", "source_health", "control",
-        "twin_state", "session_info",
+        "twin_state", "link_poses", "session_info",
     )
     assert len(M.EXBODY2_JOINTS) == 23 and len(set(M.EXBODY2_JOINTS)) == 23
     assert len(M.KEY_BODIES) == 12
@@ -54,7 +54,7 @@ def test_all_kinds_and_names():
     # The Rust `samples::all_encoded` order.
     assert [type(m).KIND for m in M.sample_messages()] == (
         ["motion_frame", "human_pose_frame", "velocity_command", "vr_pose_frame", "source_health"] + ["control"] * 13
-        + ["twin_state", "session_info"]
+        + ["twin_state", "link_poses", "session_info"]
     )
     assert M.SCHEMA_VERSION == 1
 
@@ -738,3 +738,20 @@ def test_vr_frames_and_health_reports_are_checked_like_the_rust_side():
         with pytest.raises(M.SchemaError):
             M.validate(bad)
     assert M.Keys().vr("quest") == "exbody/vr/quest" and M.Keys().health("cam0") == "exbody/health/cam0"
+
+
+def test_link_poses_are_checked_like_the_rust_side():
+    ok = M.sample_link_poses()
+    assert M.decode(M.encode(ok, check=True), M.LinkPoses) == ok
+    assert ok.pose("twin", 1) == ([0.1, -0.12, 0.7], [0.6, 0.8, 0.0, 0.0])
+    bad = [
+        M.replace(ok, twin=ok.twin[:-1]),
+        M.replace(ok, reference=ok.reference[:2] + [math.nan] + ok.reference[3:]),
+        M.replace(ok, twin=ok.twin[:10] + [0.0] + ok.twin[11:]),  # a quaternion of norm 0.8
+        M.replace(ok, links=["pelvis", ""]),
+        M.replace(ok, links=["l"] * (M.MAX_LINKS + 1), twin=[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0] * (M.MAX_LINKS + 1),
+                  reference=[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0] * (M.MAX_LINKS + 1)),
+    ]
+    for msg in bad:
+        with pytest.raises(M.SchemaError):
+            M.decode(M.encode(msg))

@@ -166,11 +166,10 @@ def test_builtin_source_publishes(listener):
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     # Stamps are program time on the 50 Hz grid, 0 .. 1.5 s inclusive (a frame is only
     # skipped, never bunched, if the publisher falls behind on a loaded machine).
-    period = 1.0 / 50.0
     stamps = [f.stamp_secs for f in frames]
     assert stamps == sorted(set(stamps))
-    assert all(s == round(s / period) * period for s in stamps)
-    assert stamps[-1] == 75 * period == 1.5
+    assert all(s == round(s * 50.0) / 50.0 for s in stamps)  # k / rate, exactly
+    assert stamps[-1] == 75 / 50.0 == 1.5
     for f in frames:
         assert f.source == "builtin_py" and f.label == "idle"
         assert f.root_quat_wxyz == [1.0, 0.0, 0.0, 0.0]

@@ -739,10 +739,9 @@ def tracker_policy() -> Path:
 
 
 def exbody_bin() -> Path:
-    env = os.environ.get("EXBODY_BIN")
-    if env:
-        return Path(env)
-    return Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "release" / "exbody"
+    from builtin_motion import exbody_bin as where  # one definition of where the binary is
+
+    return where()
 
 
 def generate(m: cm.Manifest, sess, labels: list[str], seconds: float, temperature: float, seed: int, start,

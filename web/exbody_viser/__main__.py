@@ -74,9 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     from .model import build_model
 
     t0 = time.monotonic()
-    model = build_model(Path(args.urdf) if args.urdf else None, M.EXBODY2_JOINTS + M.G1_WRIST_JOINTS, markers=FOOT_MARKERS)
+    model = build_model(Path(args.urdf) if args.urdf else None, markers=FOOT_MARKERS)
     twin_cell, ghost_cell = args.mesh_cell_mm / 1000.0, args.ghost_cell_mm / 1000.0
-    log.info("G1 model: %d bodies; twin %d, ghost %d of %d triangles (%.1f s)", len(model.bodies),
+    log.info("G1 model: %d links; twin %d, ghost %d of %d triangles (%.1f s)", len(model.links),
              sum(len(f) for _, f in model.meshes(twin_cell)), sum(len(f) for _, f in model.meshes(ghost_cell)),
              model.num_faces, time.monotonic() - t0)
     session = zenoh.open(zenoh_config(args.connect, args.listen, args.mode, args.scouting, args.config))

@@ -1,10 +1,11 @@
 """The viser app: one shared 3D scene driven by the server's state, one GUI per browser tab.
 
-Scene (shared by every browser, since the session is): the G1 twin (opaque, orange) from
-``TwinState.joint_pos_rad`` and the base pose, the reference as a translucent ghost G1 from
-``ref_joint_pos_rad`` (at the twin's base pose plus ``ghost_offset``: the state carries no
-reference root), foot contact discs (green in contact), the base velocity arrow, a floor
-grid, and a "waiting for server" label while no state arrives.
+Scene (shared by every browser, since the session is): the G1 twin (opaque, orange) and the
+reference as a translucent ghost G1 (the reference joints at the twin's base pose, shifted by
+``ghost_offset``: the state carries no reference root), each link placed where the server's
+``LinkPoses`` put it (the server's forward kinematics: the viewer has none), foot contact
+discs (green in contact), the base velocity arrow, a floor grid, and a "waiting for server"
+label while no state arrives.
 
 GUI (per browser tab, built in ``on_client_connect``): the HUD, the source and policy
 dropdowns, pause / resume / reset, and a camera reset. A live session also gets start / stop
@@ -56,23 +57,33 @@ SEEK_PERIOD_S = 0.3
 
 @dataclass
 class RobotNodes:
-    root: object
-    joints: list  # frame handles, in the model's joint order
+    root: object  # the robot's group node (shown or hidden as a whole)
+    links: dict  # URDF link name -> its frame handle (a flat child of the root, posed in the world)
 
 
 def _build_robot(scene, prefix: str, model: RobotModel, cell_m: float, rgb, opacity: float | None,
                  shadows: bool) -> RobotNodes:
-    frames: dict[str, object] = {}
-    joints: list = [None] * len(model.joint_names)
-    for body, (vertices, faces) in zip(model.bodies, model.meshes(cell_m)):
-        path = f"/{prefix}/" + model.path(body.name)
-        frames[body.name] = scene.add_frame(path, show_axes=False, position=body.origin_xyz, wxyz=body.origin_wxyz)
+    root = scene.add_frame(f"/{prefix}", show_axes=False)
+    links: dict[str, object] = {}
+    for link, (vertices, faces) in zip(model.links, model.meshes(cell_m)):
+        path = f"/{prefix}/{link.name}"
+        links[link.name] = scene.add_frame(path, show_axes=False)
         if len(faces):
             scene.add_mesh_simple(f"{path}/mesh", vertices, faces, color=rgb, opacity=opacity,
                                   cast_shadow=shadows, receive_shadow=shadows)
-        if body.joint is not None:
-            joints[model.joint_names.index(body.joint)] = frames[body.name]
-    return RobotNodes(root=frames[model.bodies[0].name], joints=joints)
+    return RobotNodes(root=root, links=links)
+
+
+def _place(nodes: RobotNodes, links, poses: list[float], offset: np.ndarray) -> None:
+    """Puts each link of ``nodes`` named in ``links`` (LinkPoses order) at its pose in
+    ``poses`` (7 per link), shifted by ``offset``."""
+    for i, name in enumerate(links):
+        h = nodes.links.get(name)
+        if h is None:
+            continue  # a link this viewer's URDF does not draw
+        p = poses[7 * i: 7 * i + 7]
+        h.position = np.asarray(p[:3], dtype=np.float64) + offset
+        h.wxyz = np.asarray(p[3:], dtype=np.float64)
 
 
 class ClientPanel:
@@ -352,10 +363,10 @@ class ViewerApp:
         self.ghost = _build_robot(scene, "ghost", self.model, self.ghost_cell_m, GHOST_RGB, GHOST_OPACITY, False)
         self.contacts = []
         for name in FOOT_MARKERS:
-            body = next(b for b in self.model.bodies if name in b.markers)
-            point = body.markers[name]
+            link = next(x for x in self.model.links if name in x.markers)
+            point = link.markers[name]
             self.contacts.append(scene.add_cylinder(
-                f"/twin/{self.model.path(body.name)}/{name}_contact", radius=0.06, height=0.004,
+                f"/twin/{link.name}/{name}_contact", radius=0.06, height=0.004,
                 color=CONTACT_OFF_RGB, position=point + np.array([0.0, 0.0, 0.002]), scale=(1.8, 1.0, 1.0),
                 cast_shadow=False, receive_shadow=False))
         self.velocity = scene.add_arrows("/base_velocity", np.zeros((1, 2, 3)), VELOCITY_RGB,
@@ -364,14 +375,6 @@ class ViewerApp:
         self._set_robots_visible(False)
         cam = self.server.initial_camera
         cam.position, cam.look_at = self._camera_pose()
-
-    def _full_q(self, q23: list[float], wrists: list[float] | None) -> list[float]:
-        """The state's 23 joints, plus the wrists when the model draws them (at 0 while the
-        twin welds them)."""
-        extra = len(self.model.joint_names) - len(q23)
-        if extra <= 0:
-            return list(q23)
-        return list(q23) + (list(wrists) if wrists is not None and len(wrists) == extra else [0.0] * extra)
 
     def _camera_pose(self) -> tuple[np.ndarray, np.ndarray]:
         centre = np.array([0.0, 0.0, 0.65]) + 0.5 * np.array([self.ghost_offset[0], self.ghost_offset[1], 0.0])
@@ -406,22 +409,21 @@ class ViewerApp:
                 if self._robots_visible:
                     self._set_robots_visible(False)
                 return
-            self._set_status(None if snap.connected else "server lost: waiting for server")
-            if snap.state_seq == self._drawn_seq:
+            links = snap.links
+            if links is None:
+                # A server too old to publish link poses (or its first one not here yet).
+                self._set_status("waiting for the server's link poses")
                 return
-            self._drawn_seq = snap.state_seq
+            self._set_status(None if snap.connected else "server lost: waiting for server")
+            drawn = (snap.state_seq, links.tick)
+            if drawn == self._drawn_seq:
+                return
+            self._drawn_seq = drawn
             if not self._robots_visible:
                 self._set_robots_visible(True)
             base = np.asarray(st.base_pos_m, dtype=np.float64)
-            quat = np.asarray(st.base_quat_wxyz, dtype=np.float64)
-            self.twin.root.position = base
-            self.twin.root.wxyz = quat
-            for h, q in zip(self.twin.joints, self.model.joint_quats(self._full_q(st.joint_pos_rad, st.wrist_pos_rad))):
-                h.wxyz = q
-            self.ghost.root.position = base + self.ghost_offset
-            self.ghost.root.wxyz = quat
-            for h, q in zip(self.ghost.joints, self.model.joint_quats(self._full_q(st.ref_joint_pos_rad, None))):
-                h.wxyz = q
+            _place(self.twin, links.links, links.twin, np.zeros(3))
+            _place(self.ghost, links.links, links.reference, self.ghost_offset)
             for i, handle in enumerate(self.contacts):
                 on = bool(st.foot_contact[i])
                 if self._contact[i] != on:

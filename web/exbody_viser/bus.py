@@ -1,6 +1,6 @@
 """The viewer's side of the zenoh bus: the server's state in, control requests out.
 
-Callbacks from zenoh only decode and store: the latest ``TwinState`` and ``SessionInfo``
+Callbacks from zenoh only decode and store: the latest ``TwinState``, ``LinkPoses`` and ``SessionInfo``
 sit in single slots (a newer one replaces an older one; nothing queues up), and payloads the
 schema refuses are counted per key with the last error kept. The viewer reads a consistent
 :class:`Snapshot` whenever it draws.
@@ -64,6 +64,7 @@ class Snapshot:
     now: float
     state: Any | None  # M.TwinState
     state_seq: int  # increments with every accepted TwinState
+    links: Any | None  # M.LinkPoses: where the twin's and the ghost's links are (the server's FK)
     state_age_s: float | None
     info: Any | None  # M.SessionInfo
     info_age_s: float | None
@@ -97,16 +98,19 @@ class ViewerBus:
         self._state = None
         self._state_seq = 0
         self._state_at: float | None = None
+        self._links = None
         self._info = None
         self._info_at: float | None = None
         self._ticks: collections.deque[tuple[float, int]] = collections.deque()
         self._restarts = 0
-        self._stats = {self.keys.twin_state(): KeyStats(), self.keys.session_info(): KeyStats()}
+        self._stats = {self.keys.twin_state(): KeyStats(), self.keys.twin_links(): KeyStats(),
+                       self.keys.session_info(): KeyStats()}
         self._seq: dict[str, int] = {}
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._subs = [
             session.declare_subscriber(self.keys.twin_state(), self._on_state),
+            session.declare_subscriber(self.keys.twin_links(), self._on_links),
             session.declare_subscriber(self.keys.session_info(), self._on_info),
         ]
         self._query_thread = threading.Thread(target=self._query_loop, name="exbody-viser-info", daemon=True)
@@ -154,6 +158,17 @@ class ViewerBus:
                 self._ticks.popleft()
         if wake:
             self._wake.set()
+
+    def _on_links(self, sample) -> None:
+        key = self.keys.twin_links()
+        try:
+            links = M.decode(bytes(sample.payload.to_bytes()), M.LinkPoses)
+        except Exception as e:  # noqa: BLE001 - SchemaError, or anything odd; never into zenoh
+            self._refuse(key, e)
+            return
+        with self._lock:
+            self._stats[key].received += 1
+            self._links = links
 
     def _on_info(self, sample) -> None:
         self._accept_info(self.keys.session_info(), bytes(sample.payload.to_bytes()))
@@ -207,6 +222,7 @@ class ViewerBus:
                 now=now,
                 state=self._state,
                 state_seq=self._state_seq,
+                links=self._links,
                 state_age_s=None if self._state_at is None else now - self._state_at,
                 info=self._info,
                 info_age_s=None if self._info_at is None else now - self._info_at,

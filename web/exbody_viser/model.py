@@ -1,15 +1,12 @@
-"""The G1 as the viewer draws it: bodies, joints and meshes from the URDF.
+"""The G1 as the viewer draws it: each URDF link's meshes, from the URDF.
 
-The viewer drives the 23 ExBody2 joints and the six wrists (drawn at 0 while the twin welds
-them, at ``TwinState.wrist_pos_rad`` when it simulates them); every other joint is fixed at
-0, every link hanging off a fixed joint is merged into its parent body, and each body's visual meshes are joined into
-one triangle mesh in the body frame, which :meth:`RobotModel.meshes` thins by vertex
+The viewer has no kinematics: the server publishes where every drawn link is
+(``LinkPoses`` on ``<prefix>/twin/links``, from its forward kinematics, the one the twin and
+the rerun viewer use), for the twin and for the reference. Each link with a visual mesh gets
+one triangle mesh in its own frame, which :meth:`RobotModel.meshes` thins by vertex
 clustering (the full meshes are ~400k triangles: too many for software rendering, and slow
-to send to every browser).
-
-A body's pose relative to its parent body is ``origin(joint) * rot(axis, q)``: the viewer
-builds a scene-graph node per body (nested under its parent) and sends only the joint
-rotations and the base pose per frame.
+to send to every browser); the scene has a flat node per link whose pose is set from the
+message.
 """
 
 from __future__ import annotations
@@ -38,7 +35,7 @@ def holosoma_urdf() -> Path:
 
 
 # --------------------------------------------------------------------------------------------
-# Small rotation helpers (wxyz quaternions, 4x4 transforms)
+# 4x4 transforms
 # --------------------------------------------------------------------------------------------
 
 
@@ -51,50 +48,6 @@ def rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
         [-sp, cp * sr, cp * cr],
     ])
-
-
-def matrix_to_quat(m: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> unit quaternion (w, x, y, z), w >= 0."""
-    m = np.asarray(m, dtype=np.float64)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (..., 4) wxyz quaternions."""
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
-
-
-def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotates the 3-vector ``v`` by the unit quaternion ``q`` (wxyz)."""
-    w, x, y, z = q
-    r = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-    return r @ np.asarray(v, dtype=np.float64)
 
 
 def transform(xyz, rpy) -> np.ndarray:
@@ -231,164 +184,78 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell_m: float) -> 
 
 
 @dataclass
-class Body:
-    """One rigid body of the welded model: the root, or the child of one driven joint."""
+class Link:
+    """One URDF link the viewer draws: its visual meshes joined into one, in the link frame."""
 
     name: str
-    parent: str | None  # parent body (None for the root)
-    joint: str | None  # the driven joint that moves it (None for the root)
-    origin_xyz: np.ndarray = field(default_factory=lambda: np.zeros(3))  # in the parent body frame
-    origin_wxyz: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
-    axis: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))
-    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # body frame
+    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # link frame
     faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.int64))
-    markers: dict[str, np.ndarray] = field(default_factory=dict)  # named points (body frame)
+    markers: dict[str, np.ndarray] = field(default_factory=dict)  # named points (link frame)
 
 
 @dataclass
 class RobotModel:
-    bodies: list[Body]  # parents before children
-    joint_names: tuple[str, ...]  # the driven joints, in the order of the state vector
-    joint_body: list[int]  # body index per joint_names entry
+    links: list[Link]  # the URDF's links with a visual mesh, in file order
     _mesh_cache: dict[float, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict, repr=False)
 
-    def body(self, name: str) -> Body:
-        for b in self.bodies:
-            if b.name == name:
-                return b
+    def link(self, name: str) -> Link:
+        for link in self.links:
+            if link.name == name:
+                return link
         raise KeyError(name)
-
-    def path(self, name: str) -> str:
-        """The scene-graph path of a body: its ancestors' names joined by '/'."""
-        by = {b.name: b for b in self.bodies}
-        parts = []
-        b: Body | None = by[name]
-        while b is not None:
-            parts.append(b.name)
-            b = by[b.parent] if b.parent else None
-        return "/".join(reversed(parts))
 
     @property
     def num_faces(self) -> int:
         """Triangles of the full (unthinned) meshes."""
-        return int(sum(len(b.faces) for b in self.bodies))
+        return int(sum(len(link.faces) for link in self.links))
 
     def meshes(self, cell_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Per body (same order as ``bodies``): its mesh thinned on a ``cell_m`` grid
+        """Per link (same order as ``links``): its mesh thinned on a ``cell_m`` grid
         (0: the full mesh), vertices float32 and faces uint32, ready to send."""
         cached = self._mesh_cache.get(cell_m)
         if cached is None:
             cached = []
-            for b in self.bodies:
-                v, f = cluster_decimate(b.vertices, b.faces, cell_m)
+            for link in self.links:
+                v, f = cluster_decimate(link.vertices, link.faces, cell_m)
                 cached.append((v.astype(np.float32), f.astype(np.uint32)))
             self._mesh_cache[cell_m] = cached
         return cached
 
-    def joint_quats(self, q: list[float] | np.ndarray) -> np.ndarray:
-        """(J, 4) local rotations (wxyz) of the driven bodies for joint angles ``q``:
-        origin rotation times the rotation about the joint axis."""
-        q = np.asarray(q, dtype=np.float64)
-        if q.shape != (len(self.joint_names),):
-            raise ValueError(f"expected {len(self.joint_names)} joint angles, got shape {q.shape}")
-        half = 0.5 * q
-        axes = np.stack([self.bodies[i].axis for i in self.joint_body])
-        rot = np.concatenate([np.cos(half)[:, None], np.sin(half)[:, None] * axes], axis=1)
-        origins = np.stack([self.bodies[i].origin_wxyz for i in self.joint_body])
-        return quat_mul(origins, rot)
-
-    def world_poses(self, base_xyz, base_wxyz, q) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Forward kinematics: body name -> (position, wxyz) in the world (for tests and markers)."""
-        local = self.joint_quats(q)
-        by_joint = {self.joint_body[k]: local[k] for k in range(len(self.joint_names))}
-        out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for i, b in enumerate(self.bodies):
-            if b.parent is None:
-                out[b.name] = (np.asarray(base_xyz, dtype=np.float64), np.asarray(base_wxyz, dtype=np.float64))
-                continue
-            pp, pq = out[b.parent]
-            lq = by_joint.get(i, b.origin_wxyz)
-            out[b.name] = (pp + quat_rotate(pq, b.origin_xyz), quat_mul(pq, lq))
-        return out
-
 
 def build_model(
     urdf_path: Path | None = None,
-    joint_names: tuple[str, ...] | list[str] | None = None,
     *,
     markers: dict[str, tuple[str, tuple[float, float, float]]] | None = None,
 ) -> RobotModel:
-    """The welded model: ``joint_names`` are driven, every other joint is fixed at 0.
+    """The links with a visual mesh, each link's meshes joined in its own frame. Where links
+    are in the world comes from the server (``LinkPoses``, its forward kinematics): this model
+    has no joints.
 
-    ``markers`` names points on links (``{"left_foot": ("left_ankle_roll_link", (x, y, z))}``);
-    each is stored on the body that link was merged into, in that body's frame.
+    ``markers`` names points on links (``{"left_foot": ("LL_FOOT", (x, y, z))}``); a marker on a
+    link without a mesh is carried up its fixed joints to the first link that has one (a
+    constant transform: no joint angle moves it there).
     """
-    if joint_names is None:
-        from .msgs import M
-
-        joint_names = M.EXBODY2_JOINTS
-    joint_names = tuple(joint_names)
     urdf = parse_urdf(urdf_path or holosoma_urdf())
-    by_name = {j.name: j for j in urdf.joints.values()}
-    missing = [n for n in joint_names if n not in by_name]
-    if missing:
-        raise ValueError(f"joints missing from the URDF: {missing}")
-    for n in joint_names:
-        if by_name[n].kind not in ("revolute", "continuous"):
-            raise ValueError(f"joint {n} is {by_name[n].kind}, not revolute")
-    driven = set(joint_names)
-
-    # Each link: its body and its transform in that body's frame.
-    children: dict[str, list[str]] = {}
-    for j in urdf.joints.values():
-        children.setdefault(j.parent, []).append(j.child)
-    root = urdf.root
-    link_body: dict[str, tuple[str, np.ndarray]] = {root: (root, np.eye(4))}
-    bodies: dict[str, Body] = {root: Body(name=root, parent=None, joint=None)}
-    order = [root]
-    stack = [root]
-    while stack:
-        link = stack.pop()
-        for child in sorted(children.get(link, [])):
-            j = urdf.joints[child]
-            body, in_body = link_body[link]
-            if j.name in driven:
-                t = in_body @ j.origin
-                bodies[child] = Body(
-                    name=child, parent=body, joint=j.name,
-                    origin_xyz=t[:3, 3].copy(), origin_wxyz=matrix_to_quat(t[:3, :3]),
-                    axis=j.axis / np.linalg.norm(j.axis),
-                )
-                link_body[child] = (child, np.eye(4))
-                order.append(child)
-            else:
-                link_body[child] = (body, in_body @ j.origin)  # fixed (or welded at 0)
-            stack.append(child)
-
-    # Meshes into body frames.
-    parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-    for link, visuals in urdf.links.items():
-        if link not in link_body:
+    links: list[Link] = []
+    for name, visuals in urdf.links.items():
+        if not visuals:
             continue
-        body, in_body = link_body[link]
+        vs, fs, offset = [], [], 0
         for vis in visuals:
             v, f = load_mesh(vis.mesh_path)
-            t = in_body @ vis.origin
-            v = (v * vis.scale) @ t[:3, :3].T + t[:3, 3]
-            parts.setdefault(body, []).append((v, f))
-    for name, plist in parts.items():
-        offset, vs, fs = 0, [], []
-        for v, f in plist:
+            v = (v * vis.scale) @ vis.origin[:3, :3].T + vis.origin[:3, 3]
             vs.append(v)
             fs.append(f + offset)
             offset += len(v)
-        bodies[name].vertices, bodies[name].faces = np.concatenate(vs), np.concatenate(fs)
-
-    for marker, (link, xyz) in (markers or {}).items():
-        body, in_body = link_body[link]
-        bodies[body].markers[marker] = in_body[:3, :3] @ np.asarray(xyz, dtype=np.float64) + in_body[:3, 3]
-
-    body_list = [bodies[n] for n in order]
-    index = {b.name: i for i, b in enumerate(body_list)}
-    joint_body = [index[by_name[n].child] for n in joint_names]
-    return RobotModel(bodies=body_list, joint_names=joint_names, joint_body=joint_body)
+        links.append(Link(name=name, vertices=np.concatenate(vs), faces=np.concatenate(fs)))
+    by_name = {link.name: link for link in links}
+    for marker, (name, xyz) in (markers or {}).items():
+        point = np.asarray(xyz, dtype=np.float64)
+        while name not in by_name:
+            joint = urdf.joints.get(name)
+            if joint is None or joint.kind != "fixed":
+                raise ValueError(f"marker {marker}: link {name} has no mesh and no fixed joint to a link with one")
+            point = joint.origin[:3, :3] @ point + joint.origin[:3, 3]
+            name = joint.parent
+        by_name[name].markers[marker] = point
+    return RobotModel(links=links)

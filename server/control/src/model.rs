@@ -15,6 +15,8 @@ use crate::config::{FootCollider, TwinConfig};
 pub struct VisualMesh {
     /// Index into [`G1Model::bodies`].
     pub body: usize,
+    /// The URDF link the mesh belongs to (its frame is in [`G1Model::frames`]).
+    pub link: String,
     /// Mesh path as written in the URDF (relative to the URDF's folder).
     pub filename: String,
     pub body_from_mesh: Isometry3<f64>,
@@ -191,13 +193,14 @@ impl G1Model {
         // Every link starts as its own frame.
         let mut frames: HashMap<String, (String, Isometry3<f64>)> =
             robot.links.iter().map(|l| (l.name.clone(), (l.name.clone(), Isometry3::identity()))).collect();
-        // Visuals follow their link through merges: (owner link, owner_from_mesh).
-        let mut visuals: Vec<(String, String, Isometry3<f64>, [f64; 3], Option<[f64; 4]>)> = Vec::new();
+        // Visuals follow their link through merges: (link, owner link, owner_from_mesh).
+        let mut visuals: Vec<(String, String, String, Isometry3<f64>, [f64; 3], Option<[f64; 4]>)> = Vec::new();
         for link in &robot.links {
             for v in &link.visual {
                 if let Geometry::Mesh { filename, scale } = &v.geometry {
                     let rgba = v.material.as_ref().and_then(|m| m.color.as_ref()).map(|c| c.rgba.0);
                     visuals.push((
+                        link.name.clone(),
                         link.name.clone(),
                         filename.clone(),
                         iso_from_urdf(&v.origin),
@@ -245,7 +248,7 @@ impl G1Model {
                         *t = parent_from_child * *t;
                     }
                 }
-                for (owner, _, t, _, _) in visuals.iter_mut() {
+                for (_, owner, _, t, _, _) in visuals.iter_mut() {
                     if *owner == child_name {
                         *owner = parent_name.clone();
                         *t = parent_from_child * *t;
@@ -353,8 +356,8 @@ impl G1Model {
             .collect();
         let visuals = visuals
             .into_iter()
-            .filter_map(|(owner, filename, t, scale, rgba)| {
-                body_index.get(&owner).map(|&body| VisualMesh { body, filename, body_from_mesh: t, scale, rgba })
+            .filter_map(|(link, owner, filename, t, scale, rgba)| {
+                body_index.get(&owner).map(|&body| VisualMesh { body, link, filename, body_from_mesh: t, scale, rgba })
             })
             .collect();
         let mass_kg = robot.links.iter().map(|l| l.inertial.mass.value).sum();

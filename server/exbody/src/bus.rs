@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use crossbeam_channel::Receiver;
 use exbody_schema::keys::Keys;
-use exbody_schema::{EXBODY2_JOINTS, ReplayStatus, SCHEMA_VERSION, SessionInfo, encode};
+use exbody_schema::{EXBODY2_JOINTS, LinkPoses, ReplayStatus, SCHEMA_VERSION, SessionInfo, encode};
+use exbody_twin::{G1Model, Kinematics};
 use zenoh::Wait;
 
 use crate::rt::{BUILTIN_SOURCE, Inputs, TickRecord};
@@ -278,12 +279,54 @@ pub fn subscribe(session: &zenoh::Session, keys: &Keys, inputs: &Arc<Inputs>) ->
     Ok(Subscriptions { _subs: subs })
 }
 
-/// Publishes every record's twin state and the session metadata; runs until the queue closes.
+/// The links a viewer draws (the URDF links with a visual mesh, in the model's visual order)
+/// and, for each, its body and `body_from_link`.
+struct DrawnLinks {
+    names: Vec<String>,
+    frames: Vec<(usize, nalgebra::Isometry3<f64>)>,
+}
+
+impl DrawnLinks {
+    fn new(model: &G1Model) -> Self {
+        let mut names: Vec<String> = Vec::new();
+        for v in &model.visuals {
+            if !names.contains(&v.link) {
+                names.push(v.link.clone());
+            }
+        }
+        let (names, frames) = names.into_iter().filter_map(|n| model.frames.get(&n).map(|f| (n, *f))).unzip();
+        Self { names, frames }
+    }
+
+    /// The twin's and the reference's link poses for one record, by the model's forward
+    /// kinematics (the reference at the twin's base, wrists at 0).
+    fn poses(&self, model: &G1Model, kin: &mut Kinematics<'_>, state: &exbody_schema::TwinState) -> LinkPoses {
+        let base = crate::viewer::iso(state.base_pos_m, state.base_quat_wxyz);
+        let mut out = LinkPoses { tick: state.tick, links: self.names.clone(), twin: Vec::new(), reference: Vec::new() };
+        for (q, wrists, poses) in [
+            (&state.joint_pos_rad, state.wrist_pos_rad.as_deref(), &mut out.twin),
+            (&state.ref_joint_pos_rad, None, &mut out.reference),
+        ] {
+            kin.update(&base, &crate::viewer::model_q_with_wrists(model, q, wrists));
+            poses.reserve(7 * self.frames.len());
+            for (body, body_from_link) in &self.frames {
+                let t = kin.body_poses()[*body] * body_from_link;
+                let r = t.rotation.quaternion();
+                poses.extend([t.translation.x, t.translation.y, t.translation.z, r.w, r.i, r.j, r.k]);
+            }
+        }
+        out
+    }
+}
+
+/// Publishes every record's twin state, its link poses (the server's forward kinematics, so
+/// viewers need none) and the session metadata; runs until the queue closes.
 pub fn spawn_publisher(
     session: zenoh::Session,
     keys: Keys,
     meta: SessionMeta,
     inputs: Arc<Inputs>,
+    model: Arc<G1Model>,
     rx: Receiver<Arc<TickRecord>>,
 ) -> Result<JoinHandle<()>> {
     let latest_info: Arc<Mutex<Vec<u8>>> = Arc::new(Mutex::new(encode(&meta.info(&inputs, None))));
@@ -303,13 +346,23 @@ pub fn spawn_publisher(
         .declare_publisher(keys.twin_state())
         .wait()
         .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys.twin_state()))?;
+    let links_pub = session
+        .declare_publisher(keys.twin_links())
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring {}: {e}", keys.twin_links()))?;
     let handle = std::thread::Builder::new().name("zenoh-publisher".into()).spawn(move || {
         let _queryable = queryable;
+        let drawn = DrawnLinks::new(&model);
+        let mut kin = Kinematics::new(&model);
         let mut last_info = Instant::now() - Duration::from_secs(10);
         let mut known_sources = 0usize;
         for rec in rx.iter() {
-            if let Err(e) = state_pub.put(encode(&rec.twin_state())).wait() {
+            let state = rec.twin_state();
+            if let Err(e) = state_pub.put(encode(&state)).wait() {
                 tracing::debug!("twin state publish failed: {e}");
+            }
+            if let Err(e) = links_pub.put(encode(&drawn.poses(&model, &mut kin, &state))).wait() {
+                tracing::debug!("link poses publish failed: {e}");
             }
             let n_sources = inputs.source_names().len();
             let dynamic_changed = std::mem::take(&mut lock_info(&meta.dynamic).changed);

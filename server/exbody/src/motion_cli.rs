@@ -29,6 +29,33 @@ pub enum MotionCommand {
     /// Run the action recogniser over clips played once at the control rate, as the loop
     /// would: one line per run (tick, label, probability), then each clip's summary.
     Recognise(RecogniseArgs),
+    /// Stream the built-in motion program's frames on stdout, for a publisher in another
+    /// language (`motion_sources/builtin_source.py`): frame k is the program at t = k / rate,
+    /// with its look-ahead, as `serve`'s in-process source makes it; each is a wire payload
+    /// (a `MotionFrame`, `seq` = k) behind its length (u32 little-endian). Writes until
+    /// `--frames` or until the reader closes the pipe (the pipe paces it).
+    Builtin(BuiltinArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BuiltinArgs {
+    /// Include the stepping clips (the walk): for a controller that can step.
+    #[arg(long)]
+    pub walk: bool,
+    #[arg(long, default_value_t = 50.0)]
+    pub rate_hz: f64,
+    /// The frames' source name.
+    #[arg(long, default_value = "builtin")]
+    pub source: String,
+    /// Stop after this many frames (default: until the reader closes the pipe).
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// A motions TOML instead of the embedded `motion_sources/builtin_motions.toml`.
+    #[arg(long)]
+    pub motions: Option<PathBuf>,
+    /// A twin TOML for the default pose and spawn height (default: the embedded one).
+    #[arg(long)]
+    pub twin_config: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -131,6 +158,45 @@ pub fn run(cmd: &MotionCommand) -> Result<()> {
         MotionCommand::Retarget(a) => retarget(a),
         MotionCommand::Inspect(a) => inspect(a),
         MotionCommand::Recognise(a) => recognise(a),
+        MotionCommand::Builtin(a) => builtin(a),
+    }
+}
+
+fn builtin(a: &BuiltinArgs) -> Result<()> {
+    use std::io::Write as _;
+    if !(a.rate_hz.is_finite() && a.rate_hz > 0.0) {
+        bail!("--rate-hz must be a positive number, not {}", a.rate_hz);
+    }
+    if a.source.is_empty() || a.source.contains(['/', '*', '$', '?', '#']) {
+        bail!("--source must be a non-empty key segment (no / * $ ? #), not `{}`", a.source);
+    }
+    let twin_toml = match &a.twin_config {
+        Some(p) => std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        None => exbody_twin::DEFAULT_CONFIG_TOML.to_owned(),
+    };
+    let cfg = exbody_twin::TwinConfig::from_toml(&twin_toml)?;
+    let motions = match &a.motions {
+        Some(p) => std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        None => exbody_motion::builtin::BUILTIN_MOTIONS_TOML.to_owned(),
+    };
+    let program = exbody_motion::builtin::BuiltinProgram::from_toml_with(&motions, cfg.default_pose(), cfg.sim.spawn_height_m, a.walk)
+        .map_err(|e| anyhow!("the motion program: {e}"))?;
+    let mut out = std::io::stdout().lock();
+    let mut k: u64 = 0;
+    while a.frames.is_none_or(|n| k < n) {
+        let payload = exbody_schema::encode(&program.frame(&a.source, k, k as f64 / a.rate_hz));
+        let len = u32::try_from(payload.len()).context("frame too large")?.to_le_bytes();
+        match out.write_all(&len).and_then(|_| out.write_all(&payload)) {
+            Ok(()) => {}
+            // The reader has what it wanted: its end of the pipe is closed.
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+            Err(e) => return Err(e).context("writing frames to stdout"),
+        }
+        k += 1;
+    }
+    match out.flush() {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e).context("writing frames to stdout"),
+        _ => Ok(()),
     }
 }
 

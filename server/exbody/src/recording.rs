@@ -110,6 +110,22 @@ pub struct Recording {
     pub truncated: Option<String>,
 }
 
+/// A recording as `exbody recordings dump` writes it: one CBOR map of what
+/// [`parse_recording`] read.
+#[derive(Debug, Serialize)]
+pub struct Dump<'a> {
+    pub header: &'a RecordingHeader,
+    pub ticks: &'a [TickEntry],
+    pub footer: Option<&'a RecordingFooter>,
+    pub truncated: Option<&'a str>,
+}
+
+impl<'a> Dump<'a> {
+    pub fn of(rec: &'a Recording) -> Self {
+        Dump { header: &rec.header, ticks: &rec.ticks, footer: rec.footer.as_ref(), truncated: rec.truncated.as_deref() }
+    }
+}
+
 impl Recording {
     pub fn duration_secs(&self) -> f64 {
         self.ticks.len() as f64 / self.header.control_hz

@@ -32,6 +32,15 @@ pub enum RecordingsCommand {
         #[arg(long, short)]
         output: PathBuf,
     },
+    /// The whole recording as one CBOR map `{header, ticks, footer, truncated}` (the Rust
+    /// reader's result: the checksums checked, a truncated tail cut and named), for other
+    /// languages to read without a second reader of the block format (`tests/exrec.py`).
+    Dump {
+        recording: PathBuf,
+        /// Where to write (`-`: standard output).
+        #[arg(long, short, default_value = "-")]
+        output: PathBuf,
+    },
     /// Write the recorded twin states to a rerun `.rrd` (open with `rerun FILE`).
     Export {
         recording: PathBuf,
@@ -183,6 +192,20 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
             }
             recording::write_recording(output, &rec)?;
             println!("wrote {} ({} ticks)", output.display(), rec.ticks.len());
+        }
+        RecordingsCommand::Dump { recording: path, output } => {
+            let rec = recording::read_recording(path)?;
+            let dump = recording::Dump::of(&rec);
+            if output.as_os_str() == "-" {
+                let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+                ciborium::into_writer(&dump, &mut out).context("writing the dump to stdout")?;
+                std::io::Write::flush(&mut out)?;
+            } else {
+                let file = std::fs::File::create(output).with_context(|| format!("creating {}", output.display()))?;
+                let mut out = std::io::BufWriter::new(file);
+                ciborium::into_writer(&dump, &mut out).with_context(|| format!("writing {}", output.display()))?;
+                std::io::Write::flush(&mut out)?;
+            }
         }
         RecordingsCommand::Export { recording: path, output, g1_urdf } => {
             let rec = recording::read_recording(path)?;

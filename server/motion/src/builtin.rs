@@ -1,6 +1,7 @@
 //! The built-in demo motion: sinusoid terms on the G1 default pose, defined in
-//! `motion_sources/builtin_motions.toml` (the formula is documented there). The Python
-//! publisher `motion_sources/builtin_source.py` implements the same formula; a test compares.
+//! `motion_sources/builtin_motions.toml` (the formula is documented there). This is its one
+//! implementation: the Python publisher `motion_sources/builtin_source.py` reads these frames
+//! from `exbody motion builtin`.
 
 use serde::Deserialize;
 

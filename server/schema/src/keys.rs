@@ -65,6 +65,10 @@ impl Keys {
     pub fn twin_state(&self) -> String {
         format!("{}/twin/state", self.prefix)
     }
+    /// The twin's and the reference's link poses ([`crate::LinkPoses`]).
+    pub fn twin_links(&self) -> String {
+        format!("{}/twin/links", self.prefix)
+    }
     pub fn session_info(&self) -> String {
         format!("{}/session/info", self.prefix)
     }

@@ -19,7 +19,7 @@ pub mod viewer_to_server;
 use serde::{Serialize, de::DeserializeOwned};
 
 pub use joints::{ACTION_DIM, EXBODY2_JOINTS, G1_JOINTS_29, G1_WRIST_JOINTS, KEY_BODIES, NUM_KEY_BODIES, NUM_WRISTS};
-pub use server_to_viewer::{ReplayStatus, SessionInfo, SourceHealthSeen, TwinState};
+pub use server_to_viewer::{LinkPoses, ReplayStatus, SessionInfo, SourceHealthSeen, TwinState};
 pub use source_to_server::{
     HUMAN_POSE_JOINTS, HumanPoseFrame, LookaheadFrame, MAX_LOOKAHEAD_FRAMES, MAX_LOOKAHEAD_SECS, MotionFrame, SourceHealth, VelocityCommand,
     VrPoseFrame, XrPose,
@@ -60,7 +60,7 @@ pub trait Message: Serialize + DeserializeOwned {
 }
 
 /// Every kind this schema defines, for tools that list or route messages.
-pub const ALL_KINDS: [&str; 8] = [
+pub const ALL_KINDS: [&str; 9] = [
     MotionFrame::KIND,
     HumanPoseFrame::KIND,
     VelocityCommand::KIND,
@@ -68,6 +68,7 @@ pub const ALL_KINDS: [&str; 8] = [
     SourceHealth::KIND,
     Control::KIND,
     TwinState::KIND,
+    LinkPoses::KIND,
     SessionInfo::KIND,
 ];
 

@@ -153,6 +153,15 @@ pub fn session_info() -> SessionInfo {
     }
 }
 
+pub fn link_poses() -> crate::LinkPoses {
+    crate::LinkPoses {
+        tick: 1234,
+        links: vec!["pelvis".into(), "left_hip_pitch_link".into()],
+        twin: vec![0.1, -0.2, 0.79, 1.0, 0.0, 0.0, 0.0, 0.1, -0.12, 0.7, 0.6, 0.8, 0.0, 0.0],
+        reference: vec![0.1, -0.2, 0.79, 0.0, 0.0, 0.6, 0.8, 0.11, -0.1, 0.69, 1.0, 0.0, 0.0, 0.0],
+    }
+}
+
 /// `(kind, encoded payload)` for every sample message, in a fixed order.
 pub fn all_encoded() -> Vec<(&'static str, Vec<u8>)> {
     use crate::{Message, encode};
@@ -165,6 +174,7 @@ pub fn all_encoded() -> Vec<(&'static str, Vec<u8>)> {
     ];
     out.extend(controls().iter().map(|c| (Control::KIND, encode(c))));
     out.push((TwinState::KIND, encode(&twin_state())));
+    out.push((crate::LinkPoses::KIND, encode(&link_poses())));
     out.push((SessionInfo::KIND, encode(&session_info())));
     out
 }

@@ -161,3 +161,52 @@ impl Message for SessionInfo {
         Ok(())
     }
 }
+
+/// Most links a [`LinkPoses`] may carry (the G1 URDF has about 40).
+pub const MAX_LINKS: usize = 256;
+
+/// Where the robot's drawn links are, from the server's forward kinematics, published with
+/// every twin state on `<prefix>/twin/links`: a viewer places each link's meshes (from the
+/// URDF it draws) at these poses and needs no kinematic model of its own. The links are the
+/// URDF links with a visual mesh, named in the message so that it stands alone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinkPoses {
+    /// The [`TwinState::tick`] these poses belong to.
+    pub tick: u64,
+    /// URDF link names.
+    pub links: Vec<String>,
+    /// The twin's links in the world: per link x, y, z (m) then the quaternion w, x, y, z.
+    pub twin: Vec<f64>,
+    /// The reference pose's links (`ref_joint_pos_rad`, wrists at 0) at the twin's base pose:
+    /// the ghost a viewer draws beside the twin. Same layout.
+    pub reference: Vec<f64>,
+}
+
+impl LinkPoses {
+    /// The pose of link `i` in `poses` (`twin` or `reference`): (position, wxyz).
+    pub fn pose(poses: &[f64], i: usize) -> ([f64; 3], [f64; 4]) {
+        let p = &poses[7 * i..7 * i + 7];
+        ([p[0], p[1], p[2]], [p[3], p[4], p[5], p[6]])
+    }
+}
+
+impl Message for LinkPoses {
+    const KIND: &'static str = "link_poses";
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        let n = self.links.len();
+        if n > MAX_LINKS {
+            return Err(SchemaError::Invalid { field: "links", reason: format!("{n} links (at most {MAX_LINKS})") });
+        }
+        if self.links.iter().any(|l| l.is_empty() || l.len() > 128) {
+            return Err(SchemaError::Invalid { field: "links", reason: "a link name is empty or longer than 128 bytes".into() });
+        }
+        for (field, poses) in [("twin", &self.twin), ("reference", &self.reference)] {
+            check_values(field, poses, Some(7 * n))?;
+            for i in 0..n {
+                check_quat(field, &LinkPoses::pose(poses, i).1)?;
+            }
+        }
+        Ok(())
+    }
+}

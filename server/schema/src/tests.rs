@@ -218,6 +218,7 @@ fn golden_samples_cross_check_the_python_mirror() {
             }
             "twin_state" => assert_eq!(decode::<TwinState>(bytes), Ok(samples::twin_state())),
             "session_info" => assert_eq!(decode::<SessionInfo>(bytes), Ok(samples::session_info())),
+            "link_poses" => assert_eq!(decode::<crate::LinkPoses>(bytes), Ok(samples::link_poses())),
             other => panic!("unknown kind {other}"),
         }
     }
@@ -261,4 +262,27 @@ fn health_reports_are_checked() {
     }
     assert_eq!(crate::keys::Keys::default().health("cam0"), "exbody/health/cam0");
     assert_eq!(crate::keys::Keys::default().source_of("exbody/vr/quest"), Some("quest"));
+}
+
+#[test]
+fn link_poses_round_trip_and_bad_ones_are_refused() {
+    let ok = samples::link_poses();
+    assert_eq!(decode::<crate::LinkPoses>(&encode(&ok)), Ok(ok.clone()));
+    let mut bad = ok.clone();
+    bad.twin.pop();
+    assert!(matches!(decode::<crate::LinkPoses>(&encode(&bad)), Err(SchemaError::WrongLength { field: "twin", expected: 14, got: 13 })));
+    let mut bad = ok.clone();
+    bad.reference[2] = f64::NAN;
+    assert!(matches!(decode::<crate::LinkPoses>(&encode(&bad)), Err(SchemaError::BadValue { field: "reference", index: 2, .. })));
+    let mut bad = ok.clone();
+    bad.twin[10] = 0.0; // the second link's quaternion (0.6, 0.8, 0, 0) becomes (0, 0.8, 0, 0)
+    assert!(decode::<crate::LinkPoses>(&encode(&bad)).is_err(), "a non-unit quaternion is refused");
+    let mut bad = ok.clone();
+    bad.links[1].clear();
+    assert!(matches!(decode::<crate::LinkPoses>(&encode(&bad)), Err(SchemaError::Invalid { field: "links", .. })));
+    let mut bad = ok;
+    bad.links = vec!["l".into(); crate::server_to_viewer::MAX_LINKS + 1];
+    bad.twin = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0].repeat(bad.links.len());
+    bad.reference = bad.twin.clone();
+    assert!(matches!(decode::<crate::LinkPoses>(&encode(&bad)), Err(SchemaError::Invalid { field: "links", .. })));
 }

@@ -312,7 +312,7 @@ fn run_replay(
                 dynamic: Arc::clone(&dynamic),
             };
             let q = SinkQueue::new("zenoh", 64);
-            publisher = Some(bus::spawn_publisher(session.clone(), keys.clone(), meta, Arc::new(Inputs::default()), q.receiver())?);
+            publisher = Some(bus::spawn_publisher(session.clone(), keys.clone(), meta, Arc::new(Inputs::default()), Arc::clone(&model), q.receiver())?);
             sinks.push(q);
             // Viewers scrub the replay through the same control key as a live session.
             let (tx, rx) = crossbeam_channel::bounded::<Control>(256);

@@ -450,7 +450,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         Some(on_clip),
     )?;
     let logger = viewer::spawn_logger(viewer.streams().into_iter().cloned().collect(), Arc::clone(&model), control_hz, rerun_q.receiver())?;
-    let publisher = bus::spawn_publisher(zsession.clone(), keys.clone(), meta, Arc::clone(&inputs), zenoh_q.receiver())?;
+    let publisher = bus::spawn_publisher(zsession.clone(), keys.clone(), meta, Arc::clone(&inputs), Arc::clone(&model), zenoh_q.receiver())?;
 
     let stop = Arc::new(AtomicBool::new(false));
     {

@@ -235,6 +235,7 @@ fn zenoh_round_trip_of_every_message_type_with_python() {
             "vr_pose_frame" => assert_eq!(decode::<exbody_schema::VrPoseFrame>(bytes).expect("vr"), samples::vr_pose_frame()),
             "source_health" => assert_eq!(decode::<exbody_schema::SourceHealth>(bytes).expect("sh"), samples::source_health()),
             "twin_state" => assert_eq!(decode::<TwinState>(bytes).expect("ts"), samples::twin_state()),
+            "link_poses" => assert_eq!(decode::<exbody_schema::LinkPoses>(bytes).expect("lp"), samples::link_poses()),
             "session_info" => assert_eq!(decode::<SessionInfo>(bytes).expect("si"), samples::session_info()),
             "control" => {}
             other => panic!("unexpected kind {other}"),
@@ -242,14 +243,6 @@ fn zenoh_round_trip_of_every_message_type_with_python() {
     }
     let errs = errors.lock().expect("lock").clone();
     assert!(errs.iter().any(|e| e.contains("joint_pos_rad") && e.contains('7')), "python names the NaN: {errs:?}");
-}
-
-/// The in-process built-in program and the Python publisher's program are the same motion.
-#[test]
-fn builtin_program_matches_its_python_twin() {
-    for walk in [false, true] {
-        compare_builtin_with_python(walk);
-    }
 }
 
 /// The Python mirror (`motion_sources/exbody_msgs.py`) has exactly the Rust schema's fields,
@@ -274,6 +267,7 @@ fn python_schema_mirror_has_the_rust_fields() {
     rust.insert("SourceHealth", keys(serde_json::to_value(samples::source_health()).expect("json")));
     rust.insert("Control", keys(serde_json::to_value(&samples::controls()[0]).expect("json")));
     rust.insert("TwinState", keys(serde_json::to_value(samples::twin_state()).expect("json")));
+    rust.insert("LinkPoses", keys(serde_json::to_value(samples::link_poses()).expect("json")));
     let info = samples::session_info();
     rust.insert("ReplayStatus", keys(serde_json::to_value(info.replay.clone().expect("sample replay")).expect("json")));
     rust.insert("SessionInfo", keys(serde_json::to_value(&info).expect("json")));

@@ -22,44 +22,6 @@ pub(crate) fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("free port")
 }
 
-pub(crate) fn compare_builtin_with_python(walk: bool) {
-    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
-    let program = BuiltinProgram::embedded_with(cfg.default_pose(), cfg.sim.spawn_height_m, walk).expect("builtin");
-    // A loop and a half: the walk's x carries over into the next loop.
-    let n = (1.5 * program.duration_secs() / 0.02) as usize + 10;
-    let mut cmd = Command::new(python());
-    cmd.arg(repo_root().join("motion_sources/builtin_source.py")).args(["--dump", &n.to_string(), "--dt", "0.02"]);
-    if walk {
-        cmd.arg("--walk");
-    }
-    let out = cmd.output().expect("run builtin_source.py --dump");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let text = String::from_utf8_lossy(&out.stdout);
-    let mut compared = 0;
-    let mut max_err: f64 = 0.0;
-    let mut walked: f64 = 0.0;
-    for line in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(line).expect("json line");
-        let t = v["t"].as_f64().expect("t");
-        let s = program.sample(t);
-        assert_eq!(v["clip"].as_str(), Some(s.clip.as_str()), "clip at t = {t}");
-        assert_eq!(v["label"].as_str(), Some(s.label.as_str()));
-        let joints: Vec<f64> = v["joints"].as_array().expect("joints").iter().map(|x| x.as_f64().expect("f64")).collect();
-        assert_eq!(joints.len(), 23);
-        for (a, b) in joints.iter().zip(s.joint_pos_rad) {
-            max_err = max_err.max((a - b).abs());
-        }
-        max_err = max_err.max((v["root_z"].as_f64().expect("root_z") - s.root_z_m).abs());
-        max_err = max_err.max((v["root_x"].as_f64().expect("root_x") - s.root_x_m).abs());
-        max_err = max_err.max((v["root_vx"].as_f64().expect("root_vx") - s.root_vx_mps).abs());
-        walked = walked.max(s.root_x_m);
-        compared += 1;
-    }
-    assert_eq!(compared, n);
-    assert!(max_err < 1e-9, "Rust and Python programs differ by {max_err} (walk {walk})");
-    assert_eq!(walked > 4.0, walk, "walked {walked} m (walk {walk})");
-}
-
 pub(crate) fn control(seq: u64, command: ControlCommand) -> Control {
     Control { sender: "t".into(), seq, command }
 }
