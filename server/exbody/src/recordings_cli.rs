@@ -41,6 +41,20 @@ pub enum RecordingsCommand {
         #[arg(long, short, default_value = "-")]
         output: PathBuf,
     },
+    /// The loop's compute time per tick over the session, window by window (p50, p99, max µs,
+    /// ticks over a budget): is a long session's loop as fast at the end as at the start?
+    Timing {
+        recording: PathBuf,
+        /// Window length (s).
+        #[arg(long, default_value_t = 60.0)]
+        window_secs: f64,
+        /// A tick over this many µs counts as over budget (default: the tick period).
+        #[arg(long)]
+        budget_us: Option<f64>,
+        /// One JSON object a window instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Write the recorded twin states to a rerun `.rrd` (open with `rerun FILE`).
     Export {
         recording: PathBuf,
@@ -105,6 +119,22 @@ fn summarize(rec: &Recording) -> Summary {
         clips.push((from, last.tick + 1));
     }
     Summary { senders, sources, labels, controllers, falls, controls, clips }
+}
+
+/// One window's compute-time statistics.
+struct TimingWindow {
+    p50: f64,
+    p99: f64,
+    max: f64,
+    over: usize,
+}
+
+/// Nearest-rank percentiles of the ticks' compute times.
+fn timing_window(ticks: &[recording::TickEntry], budget_us: f64) -> TimingWindow {
+    let mut us: Vec<f64> = ticks.iter().map(|t| t.compute_us).collect();
+    us.sort_by(f64::total_cmp);
+    let rank = |p: f64| us[((p * us.len() as f64).ceil() as usize).clamp(1, us.len()) - 1];
+    TimingWindow { p50: rank(0.5), p99: rank(0.99), max: us[us.len() - 1], over: us.iter().filter(|&&u| u > budget_us).count() }
 }
 
 pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
@@ -207,6 +237,32 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
                 std::io::Write::flush(&mut out)?;
             }
         }
+        RecordingsCommand::Timing { recording: path, window_secs, budget_us, json } => {
+            let rec = recording::read_recording(path)?;
+            let hz = rec.header.control_hz;
+            if !(window_secs.is_finite() && *window_secs * hz >= 1.0) {
+                bail!("--window-secs must cover at least one tick ({} s at {hz} Hz)", 1.0 / hz);
+            }
+            let budget = budget_us.unwrap_or(1e6 / hz);
+            let per = (window_secs * hz).round() as usize;
+            if !json {
+                println!("{}: loop compute time per tick, {window_secs} s windows (budget {budget:.0} µs)", path.display());
+                println!("| from (s) | ticks | p50 (µs) | p99 (µs) | max (µs) | over budget |");
+                println!("|---:|---:|---:|---:|---:|---:|");
+            }
+            for chunk in rec.ticks.chunks(per) {
+                let w = timing_window(chunk, budget);
+                let from = chunk[0].tick as f64 / hz;
+                if *json {
+                    println!(
+                        "{}",
+                        serde_json::json!({"from_secs": from, "ticks": chunk.len(), "p50_us": w.p50, "p99_us": w.p99, "max_us": w.max, "over_budget": w.over})
+                    );
+                } else {
+                    println!("| {from:.0} | {} | {:.0} | {:.0} | {:.0} | {} |", chunk.len(), w.p50, w.p99, w.max, w.over);
+                }
+            }
+        }
         RecordingsCommand::Export { recording: path, output, g1_urdf } => {
             let rec = recording::read_recording(path)?;
             let config = TwinConfig::from_toml(&rec.header.twin_config_toml)?;
@@ -221,3 +277,35 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
     Ok(())
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn entries(us: &[f64]) -> Vec<recording::TickEntry> {
+        us.iter()
+            .enumerate()
+            .map(|(i, &u)| recording::TickEntry {
+                tick: i as u64,
+                controls: vec![],
+                reference: None,
+                reference_changed: false,
+                reference_stale: false,
+                velocity_cmd: [0.0; 3],
+                state: exbody_schema::samples::twin_state(),
+                compute_us: u,
+                reference_age_ms: None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn timing_windows_use_nearest_rank_percentiles() {
+        // 1..=100 µs: p50 is the 50th value, p99 the 99th, two over a 98 µs budget.
+        let ticks = entries(&(1..=100).map(f64::from).rev().collect::<Vec<_>>());
+        let w = timing_window(&ticks, 98.0);
+        assert_eq!((w.p50, w.p99, w.max, w.over), (50.0, 99.0, 100.0, 2));
+        let w = timing_window(&entries(&[7.0]), 5.0);
+        assert_eq!((w.p50, w.p99, w.max, w.over), (7.0, 7.0, 7.0, 1));
+    }
+}

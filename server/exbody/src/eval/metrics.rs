@@ -1,0 +1,124 @@
+//! The paper's per-step tracking errors (E_vel, MPKPE and MPJPE, upper and lower) and their
+//! per-step averages.
+
+use super::*;
+
+/// Joints of the upper body (waist and arms, ExBody2 order) and the legs.
+pub const UPPER_JOINTS: std::ops::Range<usize> = 12..ACTION_DIM;
+pub const LOWER_JOINTS: std::ops::Range<usize> = 0..12;
+
+/// One step's errors.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StepErrors {
+    pub vel_mps: f64,
+    pub mpkpe_upper_m: f64,
+    pub mpkpe_lower_m: f64,
+    pub mpjpe_upper_rad: f64,
+    pub mpjpe_lower_rad: f64,
+}
+
+impl StepErrors {
+    pub fn mpkpe_m(&self) -> f64 {
+        0.5 * (self.mpkpe_upper_m + self.mpkpe_lower_m)
+    }
+    pub fn mpjpe_rad(&self) -> f64 {
+        (self.mpjpe_upper_rad * UPPER_JOINTS.len() as f64 + self.mpjpe_lower_rad * LOWER_JOINTS.len() as f64)
+            / ACTION_DIM as f64
+    }
+}
+
+/// A reference frame as the sensors of a robot standing in exactly that pose.
+pub fn reference_sensors(f: &MotionFrame, config: &TwinConfig) -> Sensors {
+    let mut q = [0.0; ACTION_DIM];
+    q.copy_from_slice(&f.joint_pos_rad[..ACTION_DIM]);
+    Sensors::from_state(
+        &RawState {
+            sim_time_secs: f.stamp_secs,
+            base_pos_m: f.root_pos_m,
+            base_quat_wxyz: f.root_quat_wxyz,
+            base_lin_vel_world_mps: [0.0; 3],
+            base_ang_vel_body_radps: [0.0; 3],
+            joint_pos_rad: q,
+            joint_vel_radps: [0.0; ACTION_DIM],
+            joint_torque_nm: [0.0; ACTION_DIM],
+            foot_contact: [false; 2],
+            wrists: None,
+        },
+        config,
+    )
+}
+
+/// The reference's key bodies (heading frame), from the same forward kinematics as the robot's.
+pub(super) fn reference_keypoints(f: &MotionFrame, fk: &KeypointFk, config: &TwinConfig) -> [f64; 3 * NUM_KEY_BODIES] {
+    let mut out = [0.0; 3 * NUM_KEY_BODIES];
+    fk.compute(&reference_sensors(f, config), &mut out);
+    out
+}
+
+/// The errors of the robot state `s` against the reference `f` whose key bodies are
+/// `reference` (both sides from the same forward kinematics `fk`).
+pub(super) fn errors_against(s: &Sensors, f: &MotionFrame, reference: &[f64; 3 * NUM_KEY_BODIES], fk: &KeypointFk) -> StepErrors {
+    let mut robot = [0.0; 3 * NUM_KEY_BODIES];
+    fk.compute(s, &mut robot);
+    let dist = |k: usize| {
+        let d: f64 = (0..3).map(|i| (robot[3 * k + i] - reference[3 * k + i]).powi(2)).sum();
+        d.sqrt()
+    };
+    let mean = |ix: &[usize]| ix.iter().map(|k| dist(*k)).sum::<f64>() / ix.len() as f64;
+    let jerr = |r: std::ops::Range<usize>| {
+        let n = r.len() as f64;
+        r.map(|i| (s.joint_pos_rad[i] - f.joint_pos_rad[i]).abs()).sum::<f64>() / n
+    };
+    // The reference velocity is in its own heading frame already.
+    let v_ref = f.root_lin_vel_mps.unwrap_or([0.0; 3]);
+    let v = crate::fidelity::heading_velocity(s);
+    StepErrors {
+        vel_mps: ((v[0] - v_ref[0]).powi(2) + (v[1] - v_ref[1]).powi(2)).sqrt(),
+        mpkpe_upper_m: mean(&UPPER_KEY_BODIES),
+        mpkpe_lower_m: mean(&LOWER_KEY_BODIES),
+        mpjpe_upper_rad: jerr(UPPER_JOINTS),
+        mpjpe_lower_rad: jerr(LOWER_JOINTS),
+    }
+}
+
+/// The paper's errors of the robot state `s` against the reference frame `f` (its key bodies
+/// from the same forward kinematics): what `exbody eval` averages, for one step.
+pub fn step_errors(s: &Sensors, f: &MotionFrame, fk: &KeypointFk, config: &TwinConfig) -> StepErrors {
+    errors_against(s, f, &reference_keypoints(f, fk, config), fk)
+}
+
+/// Sums of step errors.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct ErrorSums {
+    pub steps: u64,
+    pub sum: StepErrors,
+}
+
+impl ErrorSums {
+    pub fn add(&mut self, e: &StepErrors) {
+        self.steps += 1;
+        self.sum.vel_mps += e.vel_mps;
+        self.sum.mpkpe_upper_m += e.mpkpe_upper_m;
+        self.sum.mpkpe_lower_m += e.mpkpe_lower_m;
+        self.sum.mpjpe_upper_rad += e.mpjpe_upper_rad;
+        self.sum.mpjpe_lower_rad += e.mpjpe_lower_rad;
+    }
+    pub fn merge(&mut self, o: &ErrorSums) {
+        self.steps += o.steps;
+        self.sum.vel_mps += o.sum.vel_mps;
+        self.sum.mpkpe_upper_m += o.sum.mpkpe_upper_m;
+        self.sum.mpkpe_lower_m += o.sum.mpkpe_lower_m;
+        self.sum.mpjpe_upper_rad += o.sum.mpjpe_upper_rad;
+        self.sum.mpjpe_lower_rad += o.sum.mpjpe_lower_rad;
+    }
+    pub fn mean(&self) -> StepErrors {
+        let n = self.steps.max(1) as f64;
+        StepErrors {
+            vel_mps: self.sum.vel_mps / n,
+            mpkpe_upper_m: self.sum.mpkpe_upper_m / n,
+            mpkpe_lower_m: self.sum.mpkpe_lower_m / n,
+            mpjpe_upper_rad: self.sum.mpjpe_upper_rad / n,
+            mpjpe_lower_rad: self.sum.mpjpe_lower_rad / n,
+        }
+    }
+}

@@ -1,0 +1,49 @@
+//! The clock the loop runs on: the wall clock live, a simulated one headless.
+
+use super::*;
+
+/// The clock the loop runs on.
+pub trait Clock: Send {
+    /// Waits until `deadline_secs` after the loop's start (a simulated clock returns at once).
+    fn wait_until(&mut self, deadline_secs: f64);
+    /// Seconds since the loop's start.
+    fn now_secs(&self) -> f64;
+}
+
+/// Wall-clock pacing.
+pub struct RealClock {
+    start: Instant,
+}
+
+impl RealClock {
+    pub fn new() -> Self {
+        Self { start: Instant::now() }
+    }
+}
+
+impl Clock for RealClock {
+    fn wait_until(&mut self, deadline_secs: f64) {
+        let now = self.now_secs();
+        if deadline_secs > now {
+            std::thread::sleep(Duration::from_secs_f64(deadline_secs - now));
+        }
+    }
+    fn now_secs(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+}
+
+/// As fast as possible: headless runs, tests, replays.
+#[derive(Default)]
+pub struct SimClock {
+    now: f64,
+}
+
+impl Clock for SimClock {
+    fn wait_until(&mut self, deadline_secs: f64) {
+        self.now = self.now.max(deadline_secs);
+    }
+    fn now_secs(&self) -> f64 {
+        self.now
+    }
+}
