@@ -1,4 +1,5 @@
-//! Minimal NumPy `.npy` / `.npz` reading: numeric arrays (`f4`, `f8`, `i1`–`i8`, `u1`–`u8`,
+//! Minimal NumPy `.npy` / `.npz` reading (hand-written for a measured reason: the maintained
+//! `npyz` crate does not check its shape arithmetic; see `server/motion/Cargo.toml`): numeric arrays (`f4`, `f8`, `i1`–`i8`, `u1`–`u8`,
 //! `b1`, either byte order, C or Fortran order) converted to `f64` in C order. Only the arrays
 //! asked for are decoded, so string or object arrays in the same archive (AMASS `gender`) are
 //! never touched.
@@ -395,8 +396,12 @@ pub(crate) mod tests {
         assert!(parse_npy(&good[..good.len() - 3]).expect_err("refused").contains("truncated"));
         assert!(parse_npy(&npy_raw(&[1], "<U6", false, &[0; 24])).expect_err("refused").contains("not numeric"));
         assert!(parse_npy(&npy_raw(&[1], "<c16", false, &[0; 16])).is_err());
-        let huge = npy_raw(&[usize::MAX, 4], "<f8", false, &[]);
-        assert!(parse_npy(&huge).expect_err("refused").contains("overflows"));
+        // Shapes whose element count overflows (npyz 0.9.1 panics on both, or in a release
+        // build takes the second as an empty array: see Cargo.toml).
+        for shape in [[usize::MAX, 4], [1 << 32, 1 << 32]] {
+            let huge = npy_raw(&shape, "<f8", false, &[]);
+            assert!(parse_npy(&huge).expect_err("refused").contains("overflows"), "{shape:?}");
+        }
     }
 
     #[test]
