@@ -38,6 +38,10 @@ pub struct Viewer {
 /// How long the file stream gathers rows before it writes a chunk: long chunks amortise the
 /// per-chunk schema (a chunk per entity per 0.2 s made 0.8 MB/s of mostly headers).
 const FILE_FLUSH_SECS: u64 = 4;
+/// The live stream's chunk length (ms): a browser viewer ingests a bounded number of chunks a
+/// second (one per entity per flush), so rows are batched this long (the view lags by up to
+/// this much). Measured with a headless Chromium joining late (tests/test_e2e_rerun_live.py).
+const LIVE_FLUSH_MS: u64 = 1000;
 
 impl Viewer {
     /// Every stream: the file's, then the live viewer's.
@@ -60,9 +64,33 @@ impl Viewer {
 /// The longest a flush of the rerun streams waits.
 pub const FLUSH_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
 
+/// History the live viewer's server keeps beyond the static scene (bytes): about 5 s at
+/// [`LIVE_VIEW_HZ`] (~50 KB/s), so that a viewer joining late is at "now" within seconds (it
+/// gets the history before the live rows; 2 MB, 40 s, kept one opened a minute in on its
+/// join time for over 45 s).
+const LIVE_HISTORY_BYTES: u64 = 256 << 10;
+/// Room in the live server's limit for the static data besides the meshes (blueprint, series
+/// names, the ground; tens of KB) and the meshes' encoding.
+const LIVE_STATIC_SLACK_BYTES: u64 = 256 << 10;
+
+/// Bytes of the static scene [`log_static_scene`] sends, as rerun's gRPC server counts them
+/// against its memory limit: each message is an lz4 block of its encoded data, and the meshes
+/// are nearly all of it (the rest is in [`LIVE_STATIC_SLACK_BYTES`]). The limit must hold it,
+/// or rerun drops static meshes to stay under it and a late viewer sees a robot with parts
+/// missing; so each mesh is compressed here once, as rerun will (~55% of the STL bytes).
+pub fn static_scene_bytes(model: &G1Model, mesh_dir: &Path) -> u64 {
+    model
+        .visuals
+        .iter()
+        .filter_map(|v| std::fs::read(mesh_dir.join(&v.filename)).ok())
+        .map(|bytes| lz4_flex::block::compress(&bytes).len() as u64 + 1024)
+        .sum()
+}
+
 /// Opens the recording streams: an `.rrd` file always, and the web viewer unless `viewer` is
 /// None. Both carry the `tick` and `sim_time` timelines the logger sets (no `log_time`).
-pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>) -> Result<Viewer> {
+/// `static_bytes`: what the static scene will take ([`static_scene_bytes`]).
+pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>, static_bytes: u64) -> Result<Viewer> {
     if let Some(dir) = rrd_path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -87,15 +115,27 @@ pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>) -
         "127.0.0.1",
         v.grpc_port,
         rerun::ServerOptions {
-            // A viewer that connects late sees now first, then the history back to 256 MB.
+            // A viewer that connects late gets the static scene, a few seconds of history newest
+            // first, then live data (the history goes out before the live rows, so a larger one
+            // delays "now": at 256 MB a viewer opened a minute in stayed at its join time while
+            // the history crawled in; the .rrd keeps everything). The static scene (meshes,
+            // ~12 MB) comes on top: rerun drops static data too to meet its limit. The small
+            // buffer also keeps the server's memory flat (the soak benchmark).
             playback_behavior: rerun::PlaybackBehavior::NewestFirst,
-            memory_limit: rerun::MemoryLimit::from_bytes(256 << 20),
+            memory_limit: rerun::MemoryLimit::from_bytes(static_bytes + LIVE_STATIC_SLACK_BYTES + LIVE_HISTORY_BYTES),
             ..Default::default()
         },
     )
     .context("starting the rerun gRPC server")?;
+    let live_batching = rerun::log::ChunkBatcherConfig {
+        flush_tick: std::time::Duration::from_millis(LIVE_FLUSH_MS),
+        flush_num_bytes: 4 << 20,
+        flush_num_rows: u64::MAX,
+        ..rerun::log::ChunkBatcherConfig::DEFAULT
+    };
     let live = rerun::RecordingStreamBuilder::new("exbody")
         .recording_id(session_id)
+        .batcher_config(live_batching)
         .set_sinks((grpc,))
         .context("starting the rerun live stream")?;
     live.set_log_time_enabled(false);
@@ -256,8 +296,11 @@ pub(crate) fn iso(pos: [f64; 3], quat_wxyz: [f64; 4]) -> Isometry3<f64> {
 
 /// The rates the rerun streams sample the loop at (Hz, rounded to a whole number of ticks):
 /// the live viewer's, and the `.rrd` file's (every fourth tick at 50 Hz: the `.exrec` keeps
-/// every tick, the `.rrd` is for looking, and its size target is 50 KB/s).
-pub const LIVE_VIEW_HZ: f64 = 25.0;
+/// every tick, the `.rrd` is for looking, and its size target is 50 KB/s). The live rate is
+/// what a browser viewer on a 2-core machine ingests with room to catch up (at 25 Hz one that
+/// joined late stayed 8 s behind for good; at 12.5 Hz it caught up within 20 s of opening:
+/// tests/test_e2e_rerun_live.py).
+pub const LIVE_VIEW_HZ: f64 = 12.5;
 pub const FILE_VIEW_HZ: f64 = 12.5;
 
 /// Plot groups: (entity, ExBody2 joint indices).
