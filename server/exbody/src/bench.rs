@@ -45,7 +45,9 @@ pub struct BenchArgs {
     pub repeats: usize,
 }
 
-fn percentiles(mut us: Vec<f64>) -> (f64, f64, f64) {
+/// (p50, p99, max) of loop times: the sample at the rounded linear index (one definition for
+/// the benchmarks and `exbody recordings timing`).
+pub(crate) fn percentiles(mut us: Vec<f64>) -> (f64, f64, f64) {
     us.sort_by(f64::total_cmp);
     let pct = |p: f64| us.get(((us.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(0.0);
     (pct(0.5), pct(0.99), us.last().copied().unwrap_or(0.0))

@@ -129,12 +129,12 @@ struct TimingWindow {
     over: usize,
 }
 
-/// Nearest-rank percentiles of the ticks' compute times.
+/// The ticks' compute-time percentiles (the benchmarks' definition, [`crate::bench::percentiles`]).
 fn timing_window(ticks: &[recording::TickEntry], budget_us: f64) -> TimingWindow {
-    let mut us: Vec<f64> = ticks.iter().map(|t| t.compute_us).collect();
-    us.sort_by(f64::total_cmp);
-    let rank = |p: f64| us[((p * us.len() as f64).ceil() as usize).clamp(1, us.len()) - 1];
-    TimingWindow { p50: rank(0.5), p99: rank(0.99), max: us[us.len() - 1], over: us.iter().filter(|&&u| u > budget_us).count() }
+    let us: Vec<f64> = ticks.iter().map(|t| t.compute_us).collect();
+    let over = us.iter().filter(|&&u| u > budget_us).count();
+    let (p50, p99, max) = crate::bench::percentiles(us);
+    TimingWindow { p50, p99, max, over }
 }
 
 pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
@@ -300,11 +300,12 @@ mod tests {
     }
 
     #[test]
-    fn timing_windows_use_nearest_rank_percentiles() {
-        // 1..=100 µs: p50 is the 50th value, p99 the 99th, two over a 98 µs budget.
+    fn timing_windows_use_the_benchmarks_percentiles() {
+        // 1..=100 µs, unsorted: p50 at index round(99 x 0.5) = 50 (the value 51), p99 at
+        // round(99 x 0.99) = 98 (the value 99); two over a 98 µs budget.
         let ticks = entries(&(1..=100).map(f64::from).rev().collect::<Vec<_>>());
         let w = timing_window(&ticks, 98.0);
-        assert_eq!((w.p50, w.p99, w.max, w.over), (50.0, 99.0, 100.0, 2));
+        assert_eq!((w.p50, w.p99, w.max, w.over), (51.0, 99.0, 100.0, 2));
         let w = timing_window(&entries(&[7.0]), 5.0);
         assert_eq!((w.p50, w.p99, w.max, w.over), (7.0, 7.0, 7.0, 1));
     }
