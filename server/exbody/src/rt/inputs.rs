@@ -16,6 +16,8 @@ pub struct Inputs {
     rejected: AtomicU64,
     last_reject_log: Mutex<Option<Instant>>,
     suppressed_logs: AtomicU64,
+    /// How long a source must have been silent to be forgotten for a new one.
+    forget_after: Duration,
 }
 
 impl Default for Inputs {
@@ -30,11 +32,18 @@ impl Default for Inputs {
             rejected: AtomicU64::new(0),
             last_reject_log: Mutex::new(None),
             suppressed_logs: AtomicU64::new(0),
+            forget_after: Duration::from_secs_f64(FORGET_SOURCE_AFTER_SECS),
         }
     }
 }
 
 impl Inputs {
+    /// [`Inputs::default`] with another silence after which a source can be forgotten (tests).
+    pub fn with_forget_after(mut self, after: Duration) -> Self {
+        self.forget_after = after;
+        self
+    }
+
     pub fn rejected(&self) -> u64 {
         self.rejected.load(Ordering::Relaxed)
     }
@@ -65,7 +74,8 @@ impl Inputs {
     }
 
     /// A payload's source must be its key's last segment (no peer speaks for another), short,
-    /// and either known or within the bound on sources.
+    /// and either known or within the bound on sources (a source silent for
+    /// [`FORGET_SOURCE_AFTER_SECS`] makes room: it is forgotten).
     pub fn check_source(&self, key: &str, source: &str) -> Result<(), SchemaError> {
         let from_key = key.rsplit('/').next().unwrap_or_default();
         if source != from_key {
@@ -77,9 +87,28 @@ impl Inputs {
         if source.len() > MAX_SOURCE_NAME_LEN {
             return Err(SchemaError::Invalid { field: "source", reason: format!("longer than {MAX_SOURCE_NAME_LEN} bytes") });
         }
-        let frames = self.frames.lock().unwrap_or_else(|p| p.into_inner());
+        let mut frames = self.frames.lock().unwrap_or_else(|p| p.into_inner());
         if !frames.contains_key(source) && frames.len() >= MAX_SOURCES {
-            return Err(SchemaError::Invalid { field: "source", reason: format!("more than {MAX_SOURCES} sources") });
+            // Room for a new name: the longest-silent source, when it has been silent long enough.
+            let now = Instant::now();
+            let oldest = frames.iter().min_by_key(|(_, (_, at))| *at).map(|(name, (_, at))| (name.clone(), now.duration_since(*at)));
+            match oldest {
+                Some((name, quiet)) if quiet >= self.forget_after => {
+                    frames.remove(&name);
+                    drop(frames);
+                    self.future_runs.lock().unwrap_or_else(|p| p.into_inner()).remove(&name);
+                    tracing::info!(
+                        "source `{name}` (silent {:.0} s) forgotten to make room for `{source}` ({MAX_SOURCES} sources at most)",
+                        quiet.as_secs_f64()
+                    );
+                }
+                _ => {
+                    return Err(SchemaError::Invalid {
+                        field: "source",
+                        reason: format!("more than {MAX_SOURCES} sources, none silent for {:.0} s", self.forget_after.as_secs_f64()),
+                    });
+                }
+            }
         }
         Ok(())
     }
@@ -167,7 +196,7 @@ impl Inputs {
         }
     }
 
-    /// Names of every source heard from so far.
+    /// Names of every source heard from so far (less those forgotten to make room).
     pub fn source_names(&self) -> Vec<String> {
         self.frames.lock().unwrap_or_else(|p| p.into_inner()).keys().cloned().collect()
     }

@@ -47,6 +47,9 @@ pub const FUTURE_TOLERANCE_SECS: f64 = 1.0;
 pub const CLOCK_RESET_SECS: f64 = 1.0;
 /// Most bus sources the server keeps (further new names are refused).
 pub const MAX_SOURCES: usize = 64;
+/// A source silent this long is forgotten when a new name needs its room (a long session with
+/// churning sources would otherwise refuse every new name once it had heard [`MAX_SOURCES`]).
+pub const FORGET_SOURCE_AFTER_SECS: f64 = 60.0;
 /// Longest source name accepted.
 pub const MAX_SOURCE_NAME_LEN: usize = 64;
 /// Prefix of a file source's name: `clip:<path>`.

@@ -299,3 +299,34 @@ fn shipped_zenoh_config_parses() {
     let text = format!("{config:?}");
     assert!(text.contains("127.0.0.1:7447"), "loopback listen endpoint present");
 }
+
+/// Source names are bounded, and a long session with churning sources still takes new ones: a
+/// source silent long enough is forgotten to make room; one that still speaks never is.
+#[test]
+fn the_source_bound_forgets_the_longest_silent_source_for_a_new_one() {
+    use exbody::rt::MAX_SOURCES;
+    let inputs = Inputs::default().with_forget_after(std::time::Duration::from_millis(300));
+    let offer = |name: &str, stamp: f64| {
+        let f = MotionFrame { source: name.into(), stamp_secs: stamp, ..samples::motion_frame() };
+        inputs.offer_motion(&format!("exbody/motion/{name}"), &encode(&f));
+    };
+    for i in 0..MAX_SOURCES {
+        offer(&format!("s{i}"), 1.0);
+    }
+    assert_eq!(inputs.source_names().len(), MAX_SOURCES);
+    let rejected = inputs.rejected();
+    offer("new0", 1.0);
+    assert_eq!(inputs.rejected(), rejected + 1, "a new name beyond the bound is refused while every source is recent");
+    std::thread::sleep(std::time::Duration::from_millis(400));
+    // s0 speaks again: s1 is now the longest silent.
+    offer("s0", 2.0);
+    offer("new1", 1.0);
+    let names = inputs.source_names();
+    assert_eq!(names.len(), MAX_SOURCES);
+    assert!(names.contains(&"new1".to_owned()) && names.contains(&"s0".to_owned()), "{names:?}");
+    assert!(!names.contains(&"s1".to_owned()), "the longest-silent source was forgotten: {names:?}");
+    assert_eq!(inputs.rejected(), rejected + 1, "the new name was taken");
+    // The forgotten source may come back later, in its turn.
+    offer("s1", 3.0);
+    assert!(inputs.source_names().contains(&"s1".to_owned()));
+}
