@@ -18,8 +18,9 @@ live rerun stream run for the whole soak as in a real session. Around it:
 - Source churn: every 20 s a source process runs for 15 s, alternately the synthetic person
   (`motion_sources/human_pose_source.py`: HumanPoseFrames retargeted live in the server) and
   the built-in program over the bus (`motion_sources/builtin_source.py --walk`), under a name
-  from a rotating set of eight (`churn0`..`churn7`; the server forgets a source silent for 60 s only when
-  it needs the room past 64 names, so the set stays bounded either way). Once the server reports the source's health it is selected
+  from a rotating set of eight (`churn0`..`churn7`; the server forgets a source silent for
+  60 s only when it needs room past 64 names, so the set stays bounded either way). Once the
+  server reports the source's health it is selected
   (`select_source`), back to `builtin` half a second before it stops; it is stopped by
   SIGTERM, every third one by SIGKILL (with its process group: the builtin source's
   `exbody motion builtin` child goes too).
