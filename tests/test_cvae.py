@@ -432,7 +432,7 @@ def test_a_tiny_training_run_resumes_to_the_same_weights_and_exports(tiny_clips)
 def test_the_server_tracks_the_cvae_source_with_twist2(tmp_path):
     ort()
     from test_e2e_serve import require
-    from web_harness import BusWatch, Proc, Server, zenoh_session
+    from web_harness import BusWatch, Proc, Server, close_all, zenoh_session
     from web_harness import free_port as server_port
 
     require([TWIST2_ONNX], "the TWIST2 ONNX")
@@ -495,9 +495,4 @@ def test_the_server_tracks_the_cvae_source_with_twist2(tmp_path):
         if sent is not None and sent.poll() is None:
             sent.kill()
             sent.wait()
-        if watch is not None:
-            watch.close()
-        if session is not None:
-            session.close()
-        for p in reversed(procs):
-            p.stop()
+        close_all([], watch, session, procs)

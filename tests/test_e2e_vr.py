@@ -184,7 +184,7 @@ class VrBus:
             with self.lock:
                 if self.states and s.tick < self.states[-1].tick:
                     self.states.clear()  # a new server: its ticks start again
-                    self.links = {t: lp for t, lp in self.links.items() if t <= s.tick + 5}
+                    self.links.clear()  # the old server's poses; the new one's follow its states
                 self.states.append(s)
                 del self.states[:-3000]
 

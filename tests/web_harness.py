@@ -156,13 +156,6 @@ class BusWatch:
             while len(self.links) > self.keep:
                 del self.links[next(iter(self.links))]
 
-    def links_of(self, st):
-        """The LinkPoses published with state ``st`` (same tick), if it arrived; a new server's
-        ticks start again from 0, so a stale entry of the same tick is possible right after a
-        restart: call ``clear`` then."""
-        with self.lock:
-            return self.links.get(st.tick)
-
     def _on_state(self, sample) -> None:
         try:
             st = M.decode(bytes(sample.payload.to_bytes()), M.TwinState)

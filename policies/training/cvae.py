@@ -738,10 +738,6 @@ def tracker_policy() -> Path:
     return TWIST2 if TWIST2_ONNX.exists() else GENERALIST
 
 
-def exbody_bin() -> Path:
-    from builtin_motion import exbody_bin as where  # one definition of where the binary is
-
-    return where()
 
 
 def generate(m: cm.Manifest, sess, labels: list[str], seconds: float, temperature: float, seed: int, start,
@@ -762,6 +758,8 @@ def generate(m: cm.Manifest, sess, labels: list[str], seconds: float, temperatur
 
 
 def run_tracking(files: list[Path], policy: Path, json_out: Path) -> dict:
+    from builtin_motion import exbody_bin  # one definition of where the binary is
+
     cmd = [str(exbody_bin()), "eval", str(policy), *map(str, files), "--sims", "twin", "--loops", "1", "--json", str(json_out),
            "--category-from", "dir"]
     print("$ " + " ".join(cmd), flush=True)

@@ -225,17 +225,14 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
         }
         RecordingsCommand::Dump { recording: path, output } => {
             let rec = recording::read_recording(path)?;
-            let dump = recording::Dump::of(&rec);
-            if output.as_os_str() == "-" {
-                let mut out = std::io::BufWriter::new(std::io::stdout().lock());
-                ciborium::into_writer(&dump, &mut out).context("writing the dump to stdout")?;
-                std::io::Write::flush(&mut out)?;
+            let out: Box<dyn std::io::Write> = if output.as_os_str() == "-" {
+                Box::new(std::io::stdout().lock())
             } else {
-                let file = std::fs::File::create(output).with_context(|| format!("creating {}", output.display()))?;
-                let mut out = std::io::BufWriter::new(file);
-                ciborium::into_writer(&dump, &mut out).with_context(|| format!("writing {}", output.display()))?;
-                std::io::Write::flush(&mut out)?;
-            }
+                Box::new(std::fs::File::create(output).with_context(|| format!("creating {}", output.display()))?)
+            };
+            let mut out = std::io::BufWriter::new(out);
+            ciborium::into_writer(&recording::Dump::of(&rec), &mut out).with_context(|| format!("writing {}", output.display()))?;
+            std::io::Write::flush(&mut out).with_context(|| format!("writing {}", output.display()))?;
         }
         RecordingsCommand::Timing { recording: path, window_secs, budget_us, json } => {
             let rec = recording::read_recording(path)?;
@@ -267,7 +264,7 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
             let rec = recording::read_recording(path)?;
             let config = TwinConfig::from_toml(&rec.header.twin_config_toml)?;
             let (model, mesh_dir, _) = load_model(&config, g1_urdf.as_deref())?;
-            let vw = viewer::open(&rec.header.session_id, output, None, 0)?;
+            let vw = viewer::open(&rec.header.session_id, output, None, || 0)?;
             viewer::log_static_scene(&vw.rec, &model, &mesh_dir)?;
             viewer::log_states(&vw.rec, &model, config.control_hz(), rec.ticks.iter().map(|t| &t.state))?;
             vw.rec.flush_blocking()?;

@@ -89,8 +89,9 @@ pub fn static_scene_bytes(model: &G1Model, mesh_dir: &Path) -> u64 {
 
 /// Opens the recording streams: an `.rrd` file always, and the web viewer unless `viewer` is
 /// None. Both carry the `tick` and `sim_time` timelines the logger sets (no `log_time`).
-/// `static_bytes`: what the static scene will take ([`static_scene_bytes`]).
-pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>, static_bytes: u64) -> Result<Viewer> {
+/// `static_bytes`: what the static scene will take ([`static_scene_bytes`]); asked only when
+/// there is a live viewer (it reads and compresses every mesh).
+pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>, static_bytes: impl FnOnce() -> u64) -> Result<Viewer> {
     if let Some(dir) = rrd_path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -122,7 +123,7 @@ pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>, s
             // ~12 MB) comes on top: rerun drops static data too to meet its limit. The small
             // buffer also keeps the server's memory flat (the soak benchmark).
             playback_behavior: rerun::PlaybackBehavior::NewestFirst,
-            memory_limit: rerun::MemoryLimit::from_bytes(static_bytes + LIVE_STATIC_SLACK_BYTES + LIVE_HISTORY_BYTES),
+            memory_limit: rerun::MemoryLimit::from_bytes(static_bytes() + LIVE_STATIC_SLACK_BYTES + LIVE_HISTORY_BYTES),
             ..Default::default()
         },
     )

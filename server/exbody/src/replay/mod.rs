@@ -279,7 +279,7 @@ fn run_replay(
     let viewer_handle = match viewer {
         Some(v) => {
             let tmp = std::env::temp_dir().join(format!("exbody-replay-{}.rrd", std::process::id()));
-            let vw = viewer::open(&format!("replay-{}", rec.header.session_id), &tmp, Some(v), viewer::static_scene_bytes(&model, &mesh_dir))?;
+            let vw = viewer::open(&format!("replay-{}", rec.header.session_id), &tmp, Some(v), || viewer::static_scene_bytes(&model, &mesh_dir))?;
             for r in vw.streams() {
                 viewer::log_static_scene(r, &model, &mesh_dir)?;
             }

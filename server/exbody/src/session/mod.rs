@@ -383,7 +383,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let rrd_path = args.recordings_dir.join(format!("{id}.rrd"));
     let rec_path = args.recordings_dir.join(format!("{id}.exrec"));
     let viewer_opts = (!args.no_viewer).then(|| ViewerOptions { web_port: args.web_port, grpc_port: args.grpc_port });
-    let viewer = viewer::open(&id, &rrd_path, viewer_opts.as_ref(), viewer::static_scene_bytes(&model, &mesh_dir))?;
+    let viewer = viewer::open(&id, &rrd_path, viewer_opts.as_ref(), || viewer::static_scene_bytes(&model, &mesh_dir))?;
     for rec in viewer.streams() {
         viewer::log_static_scene(rec, &model, &mesh_dir)?;
     }
