@@ -30,9 +30,12 @@ JOIN_AFTER_SECS = 60.0
 # The bounds this test holds the late viewer to, a minute after it opened: its cursor within
 # this much of the server's latest tick, and moving at at least LIVE_SPEED_MIN of real time over
 # the last 20 s (it follows live data, not history). Measured here (2 cores, the viewer
-# rendering through SwiftShader), three runs: 9.5 s behind at 1.0x, 13.1 s at 0.89x; with the
-# old 256 MB history it never left its join tick (0x). The "within a few seconds" is
-# not met on this machine: the printed line says how far it is.
+# rendering through SwiftShader), 2026-12-22: with the time panel left to rerun's default
+# (playing from where it joined) 9.5 s behind at 1.0x and 13.1 s at 0.89x; with the live
+# stream's blueprint set to follow the newest data, three runs 2.1 s, 9.2 s and 7.7 s behind at
+# 1.04-1.15x (the cursor on the newest tick it holds; the rest is how fast the page ingests
+# while it renders in software), and 41 s with two other servers busy on the same 2 cores;
+# with the old 256 MB history it never left its join tick (0x). The printed line says how far.
 BEHIND_MAX_SECS = 30.0
 LIVE_SPEED_MIN = 0.5
 CONTROL_HZ = 50.0

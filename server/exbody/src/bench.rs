@@ -12,20 +12,16 @@ use exbody_twin::config::FootCollider;
 use exbody_twin::{Twin, TwinConfig};
 
 use crate::assets;
-use crate::session::load_twin_config;
 
 #[derive(Debug, Clone, Args)]
 pub struct BenchArgs {
     /// Simulated seconds per variant.
     #[arg(long, default_value_t = 20.0)]
     pub seconds: f64,
-    #[arg(long)]
-    pub twin_config: Option<PathBuf>,
-    #[arg(long)]
-    pub g1_urdf: Option<PathBuf>,
-    /// Python with mujoco installed (default: the project venv).
-    #[arg(long)]
-    pub python: Option<PathBuf>,
+    #[command(flatten)]
+    pub twin: crate::cli::TwinArgs,
+    #[command(flatten)]
+    pub mujoco: crate::cli::MujocoArgs,
     /// Only the shipped config (no variants).
     #[arg(long)]
     pub quick: bool,
@@ -99,8 +95,8 @@ fn fmt_spread(v: &[f64]) -> String {
 /// `exbody bench --tracking <manifest> --clip <file>`.
 fn bench_tracking(args: &BenchArgs, manifest: &std::path::Path) -> Result<()> {
     let clip = args.clip.as_deref().context("--tracking needs --clip <human motion file>")?;
-    let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, Some(exbody_twin::config::WristMode::Pd))?;
-    let rmodel = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
+    let cfg = crate::session::with_wrists(args.twin.config()?, Some(exbody_twin::config::WristMode::Pd))?;
+    let rmodel = crate::motion_cli::robot_model(args.twin.urdf())?;
     let track = crate::motion_cli::load_track(clip, &rmodel, &crate::motion_cli::default_cache_dir())?;
     let player = exbody_motion::player::ClipPlayer::new(track, Default::default()).map_err(anyhow::Error::msg)?;
     let positions = crate::motion_cli::load_human_positions(clip)?;
@@ -198,8 +194,8 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
     if let Some(m) = &args.tracking {
         return bench_tracking(args, m);
     }
-    let base = load_twin_config(args.twin_config.as_deref())?;
-    let urdf_path = assets::find_g1_urdf(args.g1_urdf.as_deref())?;
+    let base = args.twin.config()?;
+    let urdf_path = assets::find_g1_urdf(args.twin.urdf())?;
     let urdf = assets::read_text(&urdf_path)?;
     let mut variants: Vec<(String, TwinConfig)> = vec![("shipped config".into(), base.clone())];
     if !args.quick {
@@ -234,7 +230,7 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         loop_rows.push((name.clone(), loop_ticks(&base, &name, std::slice::from_ref(p), None, args.seconds)?));
     }
 
-    let python = args.python.clone().unwrap_or_else(|| PathBuf::from(".venv/bin/python"));
+    let python = args.mujoco.python();
     eprintln!("[bench] mujoco: same G1, same gains, same dt");
     let out = Command::new(&python)
         .arg("tests/bench/mujoco_g1.py")

@@ -57,6 +57,43 @@ impl ZenohArgs {
     }
 }
 
+/// The twin a simulating subcommand builds (`serve`, `eval`, `fidelity`, `bench`): its config
+/// and the G1 description it is built from.
+#[derive(Debug, Clone, Args)]
+pub struct TwinArgs {
+    /// Twin config (TOML). Default: the shipped server/config/g1_twin.toml.
+    #[arg(long)]
+    pub twin_config: Option<std::path::PathBuf>,
+    /// The G1 URDF (default: found in the project's venv, installed by setup).
+    #[arg(long)]
+    pub g1_urdf: Option<std::path::PathBuf>,
+}
+
+impl TwinArgs {
+    /// The twin config these flags name (the shipped one without `--twin-config`).
+    pub fn config(&self) -> Result<exbody_twin::TwinConfig> {
+        crate::session::load_twin_config(self.twin_config.as_deref())
+    }
+
+    pub fn urdf(&self) -> Option<&std::path::Path> {
+        self.g1_urdf.as_deref()
+    }
+}
+
+/// The MuJoCo reference simulator's Python (`eval`, `fidelity`, `bench`).
+#[derive(Debug, Clone, Args)]
+pub struct MujocoArgs {
+    /// Python with mujoco installed (default: the project venv).
+    #[arg(long)]
+    pub python: Option<std::path::PathBuf>,
+}
+
+impl MujocoArgs {
+    pub fn python(&self) -> std::path::PathBuf {
+        self.python.clone().unwrap_or_else(|| crate::assets::repo_file(".venv/bin/python"))
+    }
+}
+
 fn serde_json_list(items: &[String]) -> String {
     let quoted: Vec<String> = items.iter().map(|s| format!("{s:?}")).collect();
     format!("[{}]", quoted.join(","))

@@ -805,11 +805,11 @@ fn inspect(a: &InspectArgs) -> Result<()> {
 
     let rrd = a.rrd.clone().unwrap_or_else(|| std::env::temp_dir().join(format!("exbody-inspect-{}.rrd", s.name)));
     let opts = a.viewer.then_some(viewer::ViewerOptions { web_port: a.web_port, grpc_port: a.grpc_port });
-    let v = viewer::open(&format!("inspect-{}", s.name), &rrd, opts.as_ref(), || viewer::static_scene_bytes(&model, &mesh_dir))?;
+    let v = viewer::open(&format!("inspect-{}", s.name), &rrd, viewer::RrdFile::Indexed, opts.as_ref(), || viewer::static_scene_bytes(&model, &mesh_dir))?;
     let mut kin = Kinematics::new(&model);
     let mut frames = 0;
     for rec in v.streams() {
-    viewer::log_static_scene(rec, &model, &mesh_dir)?;
+    viewer::log_static_scene(rec, &model, &mesh_dir, false)?;
     frames = match (&clip, &s.loaded) {
         (Some(c), _) => {
             for (i, f) in c.frames.iter().enumerate() {

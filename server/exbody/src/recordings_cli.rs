@@ -264,8 +264,8 @@ pub fn recordings(cmd: &RecordingsCommand) -> Result<()> {
             let rec = recording::read_recording(path)?;
             let config = TwinConfig::from_toml(&rec.header.twin_config_toml)?;
             let (model, mesh_dir, _) = load_model(&config, g1_urdf.as_deref())?;
-            let vw = viewer::open(&rec.header.session_id, output, None, || 0)?;
-            viewer::log_static_scene(&vw.rec, &model, &mesh_dir)?;
+            let vw = viewer::open(&rec.header.session_id, output, viewer::RrdFile::Indexed, None, || 0)?;
+            viewer::log_static_scene(&vw.rec, &model, &mesh_dir, false)?;
             viewer::log_states(&vw.rec, &model, config.control_hz(), rec.ticks.iter().map(|t| &t.state))?;
             vw.rec.flush_blocking()?;
             println!("wrote {} ({} ticks)", output.display(), rec.ticks.len());

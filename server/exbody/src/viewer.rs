@@ -49,6 +49,16 @@ impl Viewer {
         std::iter::once(&self.rec).chain(self.live.as_ref()).collect()
     }
 
+    /// Logs the static scene ([`log_static_scene`]) to every stream; the live viewer's time
+    /// panel follows the newest tick, so a browser opened late shows now.
+    pub fn log_static_scene(&self, model: &G1Model, mesh_dir: &Path) -> Result<()> {
+        log_static_scene(&self.rec, model, mesh_dir, false)?;
+        if let Some(live) = &self.live {
+            log_static_scene(live, model, mesh_dir, true)?;
+        }
+        Ok(())
+    }
+
     /// Flushes every stream: blocks until written, for at most [`FLUSH_TIMEOUT`] (a file
     /// writer that died, of a full disk for example, is never waited for).
     pub fn flush(&self) -> Result<()> {
@@ -60,6 +70,9 @@ impl Viewer {
         Ok(())
     }
 }
+
+/// The timeline of loop ticks (the other is `sim_time`).
+pub const TICK_TIMELINE: &str = "tick";
 
 /// The longest a flush of the rerun streams waits.
 pub const FLUSH_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
@@ -87,15 +100,30 @@ pub fn static_scene_bytes(model: &G1Model, mesh_dir: &Path) -> u64 {
         .sum()
 }
 
+/// How an `.rrd` file is written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RrdFile {
+    /// Streamed as the session goes, without rerun's footer (the manifest of every chunk,
+    /// for random access): rerun keeps that manifest in memory until the file closes, so a
+    /// session writing one grew without bound (~0.7 MB a minute, found with heaptrack; the
+    /// soak benchmark). rerun's FileSink documents the trade (rerun issue #12623); the file
+    /// is valid and opens in the viewers by streaming it, and `rerun rrd optimize` (or
+    /// `exbody recordings export` from the `.exrec`) writes one with the footer.
+    Streamed,
+    /// Written at once (an export): with the footer.
+    Indexed,
+}
+
 /// Opens the recording streams: an `.rrd` file always, and the web viewer unless `viewer` is
 /// None. Both carry the `tick` and `sim_time` timelines the logger sets (no `log_time`).
 /// `static_bytes`: what the static scene will take ([`static_scene_bytes`]); asked only when
 /// there is a live viewer (it reads and compresses every mesh).
-pub fn open(session_id: &str, rrd_path: &Path, viewer: Option<&ViewerOptions>, static_bytes: impl FnOnce() -> u64) -> Result<Viewer> {
+pub fn open(session_id: &str, rrd_path: &Path, file: RrdFile, viewer: Option<&ViewerOptions>, static_bytes: impl FnOnce() -> u64) -> Result<Viewer> {
     if let Some(dir) = rrd_path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let file_sink = rerun::sink::FileSink::new(rrd_path)
+    let options = rerun::sink::FileSinkOptions { write_footer: file == RrdFile::Indexed };
+    let file_sink = rerun::sink::FileSink::with_options(rrd_path, options)
         .with_context(|| format!("opening {}", rrd_path.display()))?;
     let batching = rerun::log::ChunkBatcherConfig {
         flush_tick: std::time::Duration::from_secs(FILE_FLUSH_SECS),
@@ -176,9 +204,11 @@ pub(crate) fn body_path(model: &G1Model, body: usize) -> String {
     format!("world/g1/{}", model.bodies[body].name)
 }
 
-/// Logs the static scene: ground, the G1's meshes (from the installed description).
-pub fn log_static_scene(rec: &rerun::RecordingStream, model: &G1Model, mesh_dir: &Path) -> Result<()> {
-    send_blueprint(rec)?;
+/// Logs the static scene: ground, the G1's meshes (from the installed description), and the
+/// layout; `follow`: the time panel follows the newest data (a live viewer), rather than
+/// rerun's default of playing from the start.
+pub fn log_static_scene(rec: &rerun::RecordingStream, model: &G1Model, mesh_dir: &Path, follow: bool) -> Result<()> {
+    send_blueprint(rec, follow)?;
     rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
     rec.log_static(
         "world/ground",
@@ -230,10 +260,11 @@ fn joint_plot_path(name: &str) -> String {
 }
 
 /// The default layout: the 3D twin large, joint plots in tabs, loop health and status.
-pub fn send_blueprint(rec: &rerun::RecordingStream) -> Result<()> {
+pub fn send_blueprint(rec: &rerun::RecordingStream, follow: bool) -> Result<()> {
     use rerun::blueprint::{
         Blueprint, BlueprintActivation, BlueprintPanel, Horizontal, SelectionPanel, Spatial3DView, Tabs,
-        TextDocumentView, TimeSeriesView, Vertical, components::PanelState,
+        TextDocumentView, TimePanel, TimeSeriesView, Vertical,
+        components::{PanelState, PlayState},
     };
     let plots = |name: &str, origin: &str| TimeSeriesView::new(name).with_origin(origin).into();
     let bp = Blueprint::new(
@@ -263,6 +294,11 @@ pub fn send_blueprint(rec: &rerun::RecordingStream) -> Result<()> {
     .with_auto_views(false)
     .with_blueprint_panel(BlueprintPanel::from_state(PanelState::Collapsed))
     .with_selection_panel(SelectionPanel::from_state(PanelState::Collapsed));
+    let bp = if follow {
+        bp.with_time_panel(TimePanel::new().with_timeline(TICK_TIMELINE).with_play_state(PlayState::Following))
+    } else {
+        bp
+    };
     bp.send(rec, BlueprintActivation { make_active: true, make_default: true })?;
     Ok(())
 }
@@ -389,7 +425,7 @@ impl TickLogger {
             return Ok(());
         }
         let model = Arc::clone(&self.model);
-        rec.set_time_sequence("tick", s.tick as i64);
+        rec.set_time_sequence(TICK_TIMELINE, s.tick as i64);
         rec.set_duration_secs("sim_time", s.sim_time_secs);
         let base = iso(s.base_pos_m, s.base_quat_wxyz);
         kin.update(&base, &model_q_with_wrists(&model, &s.joint_pos_rad, s.wrist_pos_rad.as_deref()));

@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::assets;
 use crate::fidelity::{MujocoSim, RapierSim, Sim};
-use crate::session::{load_model, load_twin_config};
+use crate::session::load_model;
 
 #[derive(Debug, Clone, Args)]
 pub struct EvalArgs {
@@ -82,13 +82,10 @@ pub struct EvalArgs {
     /// Ticks of the trace (default 200).
     #[arg(long, default_value_t = 200)]
     pub trace_ticks: usize,
-    #[arg(long)]
-    pub twin_config: Option<PathBuf>,
-    #[arg(long)]
-    pub g1_urdf: Option<PathBuf>,
-    /// Python with mujoco installed (default: the project venv).
-    #[arg(long)]
-    pub python: Option<PathBuf>,
+    #[command(flatten)]
+    pub twin: crate::cli::TwinArgs,
+    #[command(flatten)]
+    pub mujoco: crate::cli::MujocoArgs,
     /// Folder of the retargeting cache.
     #[arg(long)]
     pub cache_dir: Option<PathBuf>,
@@ -322,12 +319,12 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     // A 29-DoF policy that drives its wrists runs on a twin that simulates them.
     // A policy that acts on the wrists (29-DoF, 27-DoF) runs on a twin that simulates them.
     let wrists = manifest.joints.iter().any(|j| exbody_schema::G1_WRIST_JOINTS.contains(&j.name.as_str())).then_some(WristMode::Pd);
-    let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, wrists)?;
+    let cfg = crate::session::with_wrists(args.twin.config()?, wrists)?;
     crate::session::check_rate(&manifest, &cfg)?;
-    let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
+    let (model, _, _) = load_model(&cfg, args.twin.urdf())?;
     // A teacher (keybody_diff) sees the robot's key bodies, from the same FK as in `serve`.
     crate::session::wire_keypoints(&mut policy, &model, &cfg)?;
-    let rmodel = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
+    let rmodel = crate::motion_cli::robot_model(args.twin.urdf())?;
     let cache = args.cache_dir.clone().unwrap_or_else(crate::motion_cli::default_cache_dir);
     let files = collect_clips(&args.clips)?;
 
@@ -375,7 +372,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     let results: Mutex<Vec<ClipResult>> = Mutex::new(Vec::new());
     let started = std::time::Instant::now();
     let workers = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
-    let python = args.python.clone().unwrap_or_else(|| assets::repo_file(".venv/bin/python"));
+    let python = args.mujoco.python();
     let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
     // The policy is not shared between threads: each worker gets its own copy.
     let copies: Vec<exbody_policy::OnnxPolicy> = (0..workers.min(jobs.len())).map(|_| policy.clone_policy()).collect();
@@ -467,10 +464,10 @@ fn attribute_falls(args: &EvalArgs, report: &mut EvalReport) -> Result<()> {
     if todo.is_empty() {
         return Ok(());
     }
-    let cfg = load_twin_config(args.twin_config.as_deref())?;
-    let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
+    let cfg = args.twin.config()?;
+    let (model, _, _) = load_model(&cfg, args.twin.urdf())?;
     let bodies = crate::feasibility::Bodies::of(&model)?;
-    let rmodel = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
+    let rmodel = crate::motion_cli::robot_model(args.twin.urdf())?;
     let cache = args.cache_dir.clone().unwrap_or_else(crate::motion_cli::default_cache_dir);
     let mut checked: std::collections::HashMap<String, Option<(f64, Vec<crate::feasibility::FrameCheck>)>> = Default::default();
     for i in todo {
@@ -493,7 +490,7 @@ fn attribute_falls(args: &EvalArgs, report: &mut EvalReport) -> Result<()> {
 }
 
 fn write_outputs(args: &EvalArgs, report: &EvalReport, json: Option<&Path>) -> Result<()> {
-    let python = args.python.clone().unwrap_or_else(|| assets::repo_file(".venv/bin/python"));
+    let python = args.mujoco.python();
     let mut report = report.clone();
     attribute_falls(args, &mut report)?;
     // The JSON keeps the attributions (with --report-from: written only where --json asks).

@@ -23,7 +23,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde_json::{Value, json};
 
 use crate::assets;
-use crate::session::{load_model, load_twin_config};
+use crate::session::load_model;
 
 mod metrics;
 mod sim;
@@ -42,14 +42,10 @@ pub struct FidelityArgs {
     /// policies; track_clip for whole-body tracking policies).
     #[arg(long = "scenario")]
     pub scenarios: Vec<String>,
-    /// Twin config (TOML). Default: the shipped server/config/g1_twin.toml.
-    #[arg(long)]
-    pub twin_config: Option<PathBuf>,
-    #[arg(long)]
-    pub g1_urdf: Option<PathBuf>,
-    /// Python with mujoco installed (default: the project venv).
-    #[arg(long)]
-    pub python: Option<PathBuf>,
+    #[command(flatten)]
+    pub twin: crate::cli::TwinArgs,
+    #[command(flatten)]
+    pub mujoco: crate::cli::MujocoArgs,
     /// MuJoCo integrator: `implicitfast` (default) integrates the PD's damping implicitly, as
     /// the twin and Isaac Lab's PhysX drives do; `euler` is the scene as shipped (explicit
     /// actuator damping; see policies/FIDELITY.md for what it changes).
@@ -261,7 +257,7 @@ pub fn command_line(args: &FidelityArgs) -> String {
     for s in &args.scenarios {
         c += &format!(" --scenario {s}");
     }
-    for (flag, v) in [("--twin-config", &args.twin_config), ("--g1-urdf", &args.g1_urdf), ("--python", &args.python)] {
+    for (flag, v) in [("--twin-config", &args.twin.twin_config), ("--g1-urdf", &args.twin.g1_urdf), ("--python", &args.mujoco.python)] {
         if let Some(p) = v {
             c += &format!(" {flag} {}", p.display());
         }
@@ -353,7 +349,7 @@ pub fn write_section(path: &Path, name: &str, section: &str) -> Result<()> {
 
 pub fn fidelity(args: &FidelityArgs) -> Result<()> {
     check_args(args)?;
-    let cfg = crate::session::with_wrists(load_twin_config(args.twin_config.as_deref())?, args.wrists)?;
+    let cfg = crate::session::with_wrists(args.twin.config()?, args.wrists)?;
     let mut policy = if args.raw_commands {
         assets::load_policy_with(&args.policy, |m| {
             for t in m.obs.iter_mut().filter(|t| t.kind == TermKind::VelocityCommand) {
@@ -382,7 +378,7 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
     if args.sweep {
         return sweep(args, &cfg, &mut policy, &scenarios, &initial);
     }
-    let (model, _, _) = load_model(&cfg, args.g1_urdf.as_deref())?;
+    let (model, _, _) = load_model(&cfg, args.twin.urdf())?;
     crate::session::wire_keypoints(&mut policy, &model, &cfg)?;
     let mut rapier = RapierSim::new(model, cfg.clone());
     let mut mujoco = if args.no_mujoco { None } else { Some(spawn_mujoco(args, &cfg)?) };
@@ -402,7 +398,7 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
         };
         rows.push(Row { scenario: sc, rapier: r, mujoco: mj });
     }
-    let cfg_label = args.twin_config.as_ref().map_or_else(|| "shipped".to_owned(), |p| p.display().to_string());
+    let cfg_label = args.twin.twin_config.as_ref().map_or_else(|| "shipped".to_owned(), |p| p.display().to_string());
     // One section per policy and setting, so the variants sit side by side in one file.
     let mut key = name.clone();
     if args.raw_commands {
@@ -424,7 +420,7 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
 }
 
 fn spawn_mujoco(args: &FidelityArgs, cfg: &TwinConfig) -> Result<MujocoSim> {
-    let python = args.python.clone().unwrap_or_else(|| assets::repo_file(".venv/bin/python"));
+    let python = args.mujoco.python();
     MujocoSim::spawn(&python, Some(args.mujoco_integrator.as_str()), cfg.clone())
 }
 
@@ -484,7 +480,7 @@ fn sweep(
     for (label, change) in sweep_variants() {
         let mut c = cfg.clone();
         change(&mut c);
-        let (model, _, _) = load_model(&c, args.g1_urdf.as_deref())?;
+        let (model, _, _) = load_model(&c, args.twin.urdf())?;
         let mut sim = RapierSim::new(model, c.clone());
         let mut runs = Vec::new();
         for (sc, eff) in scenarios.iter().zip(&commands) {

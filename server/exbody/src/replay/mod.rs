@@ -279,10 +279,8 @@ fn run_replay(
     let viewer_handle = match viewer {
         Some(v) => {
             let tmp = std::env::temp_dir().join(format!("exbody-replay-{}.rrd", std::process::id()));
-            let vw = viewer::open(&format!("replay-{}", rec.header.session_id), &tmp, Some(v), || viewer::static_scene_bytes(&model, &mesh_dir))?;
-            for r in vw.streams() {
-                viewer::log_static_scene(r, &model, &mesh_dir)?;
-            }
+            let vw = viewer::open(&format!("replay-{}", rec.header.session_id), &tmp, viewer::RrdFile::Streamed, Some(v), || viewer::static_scene_bytes(&model, &mesh_dir))?;
+            vw.log_static_scene(&model, &mesh_dir)?;
             let q = SinkQueue::new("rerun", 256);
             logger = Some(viewer::spawn_logger(vw.streams().into_iter().cloned().collect(), Arc::clone(&model), control_hz, q.receiver())?);
             sinks.push(q);

@@ -25,12 +25,8 @@ pub use thread::*;
 
 #[derive(Debug, Clone, Args)]
 pub struct ServeArgs {
-    /// Twin config (TOML). Default: the shipped server/config/g1_twin.toml.
-    #[arg(long)]
-    pub twin_config: Option<PathBuf>,
-    /// The G1 URDF (default: found in the project's venv, installed by setup).
-    #[arg(long)]
-    pub g1_urdf: Option<PathBuf>,
+    #[command(flatten)]
+    pub twin: crate::cli::TwinArgs,
     /// Initial motion source: `builtin` (in-process), `clip:<file>` (any importable motion
     /// file, retargeted through the cached library) or the name of a bus source.
     #[arg(long, default_value = BUILTIN_SOURCE)]
@@ -276,7 +272,7 @@ fn clip_loader(args: &ServeArgs, model: exbody_motion::RobotModel) -> crate::rt:
 }
 
 pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
-    let (config_text, config) = load_twin_config_text(args.twin_config.as_deref())?;
+    let (config_text, config) = load_twin_config_text(args.twin.twin_config.as_deref())?;
     // A config changed on the command line is recorded as it was used.
     let (config_text, config) = match args.wrists {
         None => (config_text, config),
@@ -285,7 +281,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
             (c.to_toml()?, c)
         }
     };
-    let (model, mesh_dir, urdf_hash) = load_model(&config, args.g1_urdf.as_deref())?;
+    let (model, mesh_dir, urdf_hash) = load_model(&config, args.twin.urdf())?;
 
     let control_hz = config.control_hz();
     let physics_hz = 1.0 / config.sim.dt_secs;
@@ -361,7 +357,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         warm_switch: true,
     };
     // The retargeter's G1 model, parsed once: file sources and human pose frames share it.
-    let retarget_model = crate::motion_cli::robot_model(args.g1_urdf.as_deref())?;
+    let retarget_model = crate::motion_cli::robot_model(args.twin.urdf())?;
     // A file source named on the command line must load before the session starts.
     let initial_clip = match args.source.strip_prefix(crate::rt::CLIP_PREFIX) {
         Some(file) => Some(load_clip_player(std::path::Path::new(file), args, &retarget_model)?),
@@ -383,10 +379,8 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     let rrd_path = args.recordings_dir.join(format!("{id}.rrd"));
     let rec_path = args.recordings_dir.join(format!("{id}.exrec"));
     let viewer_opts = (!args.no_viewer).then(|| ViewerOptions { web_port: args.web_port, grpc_port: args.grpc_port });
-    let viewer = viewer::open(&id, &rrd_path, viewer_opts.as_ref(), || viewer::static_scene_bytes(&model, &mesh_dir))?;
-    for rec in viewer.streams() {
-        viewer::log_static_scene(rec, &model, &mesh_dir)?;
-    }
+    let viewer = viewer::open(&id, &rrd_path, viewer::RrdFile::Streamed, viewer_opts.as_ref(), || viewer::static_scene_bytes(&model, &mesh_dir))?;
+    viewer.log_static_scene(&model, &mesh_dir)?;
     // On disk now, not at the file stream's first 4 s flush: a session killed early still
     // leaves an .rrd that shows the robot. A stream that cannot be written (a full disk) is
     // reported and the session goes on: the loop and the .exrec do not depend on the .rrd.
