@@ -336,6 +336,9 @@ def test_ctrl_c_leaves_a_valid_recording(server):
     assert len(rrds) == 1, rrds
     assert rrds[0].stat().st_size > 1_000_000, "meshes and ticks were written"
     rerun_cli = Path(sys.executable).parent / "rerun"
+    # Streamed without rerun's footer (the chunk index rerun would keep in memory for the whole
+    # session), which the server adds when the session ends: without it `rrd verify` fails
+    # ("Missing RRD footer"), as it does for a killed session's file.
     out = subprocess.run([str(rerun_cli), "rrd", "verify", str(rrds[0])], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
     assert any("recording written" in line for line in server.lines)
@@ -351,3 +354,4 @@ def test_ctrl_c_leaves_a_valid_recording(server):
     assert "tick:" in index and "sim_time:" in index, index
     rows = {k.strip(): v.strip() for k, v in (l.split("=", 1) for l in text.splitlines() if "=" in l)}
     assert float(rows["num_rows_avg"].replace(" ", "")) > 5.0, f"rows per chunk: {rows['num_rows_avg']}\n{text}"
+    assert any("rerun recording indexed" in line for line in server.lines), "the footer is added at the end"

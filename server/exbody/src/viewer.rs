@@ -106,12 +106,51 @@ pub enum RrdFile {
     /// Streamed as the session goes, without rerun's footer (the manifest of every chunk,
     /// for random access): rerun keeps that manifest in memory until the file closes, so a
     /// session writing one grew without bound (~0.7 MB a minute, found with heaptrack; the
-    /// soak benchmark). rerun's FileSink documents the trade (rerun issue #12623); the file
-    /// is valid and opens in the viewers by streaming it, and `rerun rrd optimize` (or
-    /// `exbody recordings export` from the `.exrec`) writes one with the footer.
+    /// soak benchmark). rerun's FileSink documents the trade (rerun issue #12623). A session
+    /// that ends cleanly adds the footer then ([`index_rrd`]); one killed leaves the file
+    /// without it (valid, opens by streaming).
     Streamed,
     /// Written at once (an export): with the footer.
     Indexed,
+}
+
+/// Rewrites a closed `.rrd` that was [`RrdFile::Streamed`] with rerun's footer (the chunk
+/// index random access and `rerun rrd verify` want): every message decoded and encoded again
+/// into `<file>.indexing`, then renamed over it. The index is built here once, for the length
+/// of the rewrite (about a second for ten minutes of session), rather than in memory for the
+/// whole session. On any error the streamed file is left as it was (still valid, unindexed).
+/// Returns the messages copied.
+pub fn index_rrd(path: &Path) -> Result<u64> {
+    use rerun::external::re_log_encoding::{DecoderApp, Encoder, EncodingOptions};
+    let tmp = path.with_extension("rrd.indexing");
+    let copy = || -> Result<u64> {
+        let input = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+        let output = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let mut enc = Encoder::new_eager(
+            rerun::external::re_build_info::CrateVersion::LOCAL,
+            EncodingOptions::PROTOBUF_COMPRESSED,
+            std::io::BufWriter::new(output),
+        )?;
+        let mut n = 0u64;
+        for msg in DecoderApp::decode_lazy(std::io::BufReader::new(input)) {
+            enc.append(&msg.with_context(|| format!("reading {}", path.display()))?)?;
+            n += 1;
+        }
+        enc.finish()?;
+        let file = enc.into_inner()?.into_inner().map_err(|e| anyhow::anyhow!("writing {}: {}", tmp.display(), e.error()))?;
+        file.sync_all()?;
+        Ok(n)
+    };
+    match copy() {
+        Ok(n) => {
+            std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+            Ok(n)
+        }
+        Err(e) => {
+            std::fs::remove_file(&tmp).ok();
+            Err(e)
+        }
+    }
 }
 
 /// Opens the recording streams: an `.rrd` file always, and the web viewer unless `viewer` is

@@ -384,7 +384,9 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
     // On disk now, not at the file stream's first 4 s flush: a session killed early still
     // leaves an .rrd that shows the robot. A stream that cannot be written (a full disk) is
     // reported and the session goes on: the loop and the .exrec do not depend on the .rrd.
+    let mut rrd_ok = true;
     if let Err(e) = viewer.flush() {
+        rrd_ok = false;
         tracing::error!(rrd = %rrd_path.display(), "{e:#}: the session goes on without it");
         // rerun's stream waits for its dead file writer without end when its last handle is
         // dropped: one handle is leaked on purpose so that never happens (and the process exits).
@@ -518,6 +520,14 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         tracing::error!("the rerun logger thread panicked");
     }
     drop(viewer);
+    if rrd_ok {
+        // Streamed without rerun's footer (its index would grow in memory all session): added now.
+        let t0 = std::time::Instant::now();
+        match viewer::index_rrd(&rrd_path) {
+            Ok(n) => tracing::info!(rrd = %rrd_path.display(), messages = n, secs = t0.elapsed().as_secs_f64(), "rerun recording indexed"),
+            Err(e) => tracing::warn!(rrd = %rrd_path.display(), "{e:#}: the .rrd is left without its index (it still opens)"),
+        }
+    }
     if let Err(e) = zsession.close().wait_close() {
         tracing::debug!("closing zenoh: {e}");
     }
