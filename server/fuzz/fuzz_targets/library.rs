@@ -1,8 +1,5 @@
 //! Motion library files (`.exmotion`) decoded from arbitrary bytes.
+//! The body is `exbody_fuzz_targets::library` (the stable smoke runs it too).
 #![no_main]
 
-use libfuzzer_sys::fuzz_target;
-
-fuzz_target!(|data: &[u8]| {
-    let _ = exbody_motion::library::decode(data);
-});
+libfuzzer_sys::fuzz_target!(|data: &[u8]| exbody_fuzz_targets::library(data));

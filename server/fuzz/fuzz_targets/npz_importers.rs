@@ -1,13 +1,5 @@
 //! The `.npz` importers (G1 npz, SMPL / AMASS / HybrIK npz) on arbitrary bytes.
+//! The body is `exbody_fuzz_targets::npz_importers` (the stable smoke runs it too).
 #![no_main]
 
-use exbody_motion::{SmplOptions, parse_amass_npz, parse_g1_npz, parse_hybrik_npz, parse_smpl_npz};
-use libfuzzer_sys::fuzz_target;
-
-fuzz_target!(|data: &[u8]| {
-    let opts = SmplOptions::default();
-    let _ = parse_g1_npz(data, "fuzz.npz", None);
-    let _ = parse_smpl_npz(data, "fuzz.npz", &opts);
-    let _ = parse_amass_npz(data, "fuzz.npz", &opts);
-    let _ = parse_hybrik_npz(data, "fuzz.npz", &opts);
-});
+libfuzzer_sys::fuzz_target!(|data: &[u8]| exbody_fuzz_targets::npz_importers(data));

@@ -262,3 +262,65 @@ fn seeking_a_replay_shows_the_recorded_state_at_the_tick() {
     assert_eq!(sc.seek(50).expect("seek"), 200);
     assert_eq!(sc.last().map(|r| r.twin_state()), Some(rec.ticks[200].state.clone()));
 }
+
+/// The recording reader under the fuzz smoke's mutations (server/fuzz-targets): a small real
+/// recording (the demo sample's header, 120 ticks, footer), mutated as bytes (most edits then
+/// fail a block's checksum) and block by block with the length and checksum made right again,
+/// so the CBOR decoding behind them is reached. Every input must read or be refused: no panic,
+/// and a read that succeeds keeps its ticks in order of the file.
+#[test]
+fn the_recording_reader_survives_mutated_recordings() {
+    use exbody_fuzz_targets::{SplitMix64, mutate};
+    let mut rec = exbody::recording::read_recording(&repo_root().join("recordings/samples/demo.exrec")).expect("sample");
+    rec.ticks.truncate(120);
+    let dir = std::env::temp_dir().join(format!("exbody-rec-smoke-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let seed_path = dir.join("seed.exrec");
+    exbody::recording::write_recording(&seed_path, &rec).expect("write");
+    let seed = std::fs::read(&seed_path).expect("read");
+    // The seed's blocks: (start of the block header, body range).
+    let mut blocks = Vec::new();
+    let mut pos = exbody::recording::MAGIC.len();
+    while pos + 9 <= seed.len() {
+        let len = u32::from_le_bytes(seed[pos + 1..pos + 5].try_into().expect("4 bytes")) as usize;
+        blocks.push((pos, pos + 9..pos + 9 + len));
+        pos += 9 + len;
+    }
+    assert!(blocks.len() >= 4, "header, ticks in blocks, footer: {}", blocks.len());
+    let read = |bytes: &[u8], what: &str| {
+        let r = std::panic::catch_unwind(|| exbody::recording::parse_recording(&seed_path, bytes));
+        match r {
+            Err(_) => {
+                let kept = dir.join(format!("panic-{what}.exrec"));
+                std::fs::write(&kept, bytes).ok();
+                panic!("the reader panicked on {what} (input kept at {})", kept.display());
+            }
+            Ok(Ok(rec)) => {
+                assert!(rec.ticks.windows(2).all(|w| w[0].tick < w[1].tick) || rec.ticks.len() < 2, "{what}: ticks out of order");
+                true
+            }
+            Ok(Err(_)) => false,
+        }
+    };
+    assert!(read(&seed, "the seed"));
+    let mut rng = SplitMix64(0xEC5EC);
+    let (mut accepted, mut decoded_partly) = (0, 0);
+    for i in 0..1500 {
+        accepted += usize::from(read(&mutate(&seed, b"EXREC\0v1", &mut rng), &format!("byte mutation {i}")));
+    }
+    for i in 0..1500 {
+        let (at, body) = blocks[rng.below(blocks.len())].clone();
+        let new_body = mutate(&seed[body.clone()], &seed[blocks[0].1.clone()], &mut rng);
+        let mut bytes = seed[..at + 1].to_vec();
+        bytes.extend_from_slice(&(new_body.len() as u32).to_le_bytes());
+        bytes.extend_from_slice(&crc32fast::hash(&new_body).to_le_bytes());
+        bytes.extend_from_slice(&new_body);
+        bytes.extend_from_slice(&seed[body.end..]);
+        let ok = read(&bytes, &format!("block mutation {i}"));
+        if let Ok(Ok(r)) = std::panic::catch_unwind(|| exbody::recording::parse_recording(&seed_path, &bytes)) {
+            decoded_partly += usize::from(r.truncated.is_some() && ok);
+        }
+    }
+    println!("recording reader smoke: 3000 mutated files, {accepted} byte-mutated ones read (the rest refused), {decoded_partly} block-mutated ones read up to a bad block");
+    std::fs::remove_dir_all(&dir).ok();
+}
