@@ -89,6 +89,9 @@ pub struct TickEntry {
     /// stamp, ms, for live bus sources (camera or headset to the loop; `None` otherwise).
     #[serde(default)]
     pub reference_age_ms: Option<f64>,
+    /// The active controller's inference was abandoned here (the hang guard); absent: no.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub inference_abandoned: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -170,6 +173,7 @@ impl TickEntry {
             state: r.twin_state(),
             compute_us: r.compute_us,
             reference_age_ms: r.reference_age_ms,
+            inference_abandoned: r.inference_abandoned,
         }
     }
 }
@@ -418,7 +422,12 @@ pub struct ReplayInputs {
 
 impl ReplayInputs {
     pub fn new(rec: &Recording) -> Self {
-        Self { first_tick: rec.ticks.first().map_or(0, |t| t.tick), ticks: Arc::new(rec.ticks.clone()), current: 0 }
+        Self::from_ticks(rec.ticks.clone())
+    }
+
+    /// The inputs of these recorded ticks (a recording's, or a loop's records made into entries).
+    pub fn from_ticks(ticks: Vec<TickEntry>) -> Self {
+        Self { first_tick: ticks.first().map_or(0, |t| t.tick), ticks: Arc::new(ticks), current: 0 }
     }
 
     /// Removes recorded control requests matching `pred` from tick `from_tick` on (a
@@ -476,5 +485,9 @@ impl InputSource for ReplayInputs {
 
     fn boxed_clone(&self) -> Option<Box<dyn InputSource>> {
         Some(Box::new(self.clone()))
+    }
+
+    fn inference_abandoned(&self, tick: u64) -> bool {
+        self.entry(tick).is_some_and(|e| e.inference_abandoned)
     }
 }

@@ -292,6 +292,7 @@ mod tests {
                 state: exbody_schema::samples::twin_state(),
                 compute_us: u,
                 reference_age_ms: None,
+                inference_abandoned: false,
             })
             .collect()
     }

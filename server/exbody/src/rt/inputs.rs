@@ -241,6 +241,10 @@ pub trait InputSource: Send {
     /// recorded like any other; inputs that cannot take one (a replay, which has the
     /// recorded one) ignore it.
     fn inject_control(&mut self, _c: Control) {}
+    /// The recorded session abandoned the active controller's inference at `tick` (replays).
+    fn inference_abandoned(&self, _tick: u64) -> bool {
+        false
+    }
 }
 
 /// Where [`LiveInputs`] asks for file sources it does not have yet, and gets them.

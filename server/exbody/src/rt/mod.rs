@@ -10,6 +10,7 @@
 //! (the tick record and the sinks' queues); the loop itself is here.
 
 mod clock;
+mod guard;
 mod inputs;
 mod options;
 mod sink;
@@ -132,6 +133,8 @@ pub struct RtLoop {
     watchdog_fired: Option<usize>,
     /// Ticks in a row the active controller overran the budget.
     overruns: u32,
+    /// The hang guard's worker (live loops with a budget; made at the first tick).
+    hang_guard: Option<guard::HangGuard>,
 }
 
 /// Everything of a loop that stepping changes, copied after some tick: the twin's physics,
@@ -278,6 +281,7 @@ impl RtLoop {
             policy_budget: None,
             watchdog_fired: None,
             overruns: 0,
+            hang_guard: None,
         };
         let gains = lp.controllers[0].gains();
         lp.twin.set_gains(gains);
@@ -329,8 +333,11 @@ impl RtLoop {
     /// [`WATCHDOG_STALL_FACTOR`] budgets once, is replaced by the standing controller from the
     /// next tick, by a `select_policy` control the loop sends itself (recorded, so a replay,
     /// which runs no watchdog, switches at the same tick). A lone overrun the OS caused (the
-    /// loop's thread preempted) is forgiven. It cannot interrupt an inference that never
-    /// returns; one that comes back late is replaced. `None`: off (replays).
+    /// loop's thread preempted) is forgiven. With a budget the active controller also runs
+    /// under the hang guard ([`guard`]): an inference still running after
+    /// [`WATCHDOG_STALL_FACTOR`] budgets (or one that panicked) is abandoned, and the standing
+    /// controller acts in that same tick. `None`: off (replays, which take an abandoned
+    /// inference from the recording instead).
     pub fn set_policy_budget(&mut self, budget: Option<std::time::Duration>) {
         self.policy_budget = budget;
     }
@@ -866,6 +873,62 @@ impl RtLoop {
         true
     }
 
+    /// The active controller's `act`: under the hang guard in a live loop with a budget; in
+    /// a replay, an inference the recording says was abandoned is abandoned again (the same
+    /// stand-in, so the same fallback, in the same tick). True: abandoned this tick.
+    fn act_active(&mut self, input: &ControlInput<'_>, reference: Option<Arc<MotionFrame>>) -> ([f64; ACTION_DIM], bool) {
+        let active = self.book.active_controller;
+        let abandon = |this: &mut Self, why: String| {
+            let c = &this.controllers[active];
+            let hold = this.book.last_targets.unwrap_or(this.standing_pose);
+            let stand_in = guard::Abandoned { name: c.name().to_owned(), gains: c.gains(), hold, why };
+            this.controllers[active] = Box::new(stand_in);
+            hold
+        };
+        if self.inputs.inference_abandoned(self.book.tick) {
+            let hold = abandon(self, "its inference was abandoned here in the recorded session".into());
+            return (hold, true);
+        }
+        let Some(budget) = self.policy_budget.filter(|_| self.controllers[active].name() != FALLBACK_CONTROLLER) else {
+            return (self.controllers[active].act(input), false);
+        };
+        if self.hang_guard.is_none() {
+            match guard::HangGuard::spawn() {
+                Ok(g) => self.hang_guard = Some(g),
+                Err(e) => {
+                    tracing::error!("no inference thread ({e}): the policy runs unguarded");
+                    return (self.controllers[active].act(input), false);
+                }
+            }
+        }
+        let Some(g) = self.hang_guard.as_ref() else { return (self.controllers[active].act(input), false) };
+        // The stand-in keeps the name and gains while the controller is on the worker.
+        let gains = self.controllers[active].gains();
+        let name = self.controllers[active].name().to_owned();
+        let hold = self.book.last_targets.unwrap_or(self.standing_pose);
+        let away = std::mem::replace(
+            &mut self.controllers[active],
+            Box::new(guard::Abandoned { name, gains, hold, why: String::new() }),
+        );
+        match g.act(away, input.sensors, reference, input.velocity_cmd, budget * WATCHDOG_STALL_FACTOR) {
+            Ok((controller, targets)) => {
+                self.controllers[active] = controller;
+                (targets, false)
+            }
+            Err(why) => {
+                self.hang_guard = None;
+                let why = why.to_string();
+                tracing::error!(
+                    tick = self.book.tick,
+                    policy = self.controllers[active].name(),
+                    "{why}: abandoned (its thread is left to it), the standing controller acts from this tick"
+                );
+                let hold = abandon(self, why);
+                (hold, true)
+            }
+        }
+    }
+
     /// The inference watchdog ([`Self::set_policy_budget`]): once per overrunning controller.
     fn watchdog(&mut self, took: std::time::Duration) {
         let active = self.book.active_controller;
@@ -996,7 +1059,7 @@ impl RtLoop {
         info_changed |= self.select_by_label(stale, &sensors_before);
         let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };
         let act_started = Instant::now();
-        let mut targets = self.controllers[self.book.active_controller].act(&input);
+        let (mut targets, inference_abandoned) = self.act_active(&input, tracked.clone());
         self.watchdog(act_started.elapsed());
         // A guarded switch made this tick: the outgoing controller acts too (once: a
         // cross-fade reuses it); too far a jump undoes the switch.
@@ -1090,6 +1153,7 @@ impl RtLoop {
             paused: self.book.paused,
             rejected_msgs: self.inputs.rejected(),
             compute_us: t0.elapsed().as_secs_f64() * 1e6,
+            inference_abandoned,
             reference_age_ms: self.book.last_reference.as_deref().and_then(|r| self.inputs.reference_age_ms(r)),
             controls,
             info_changed,

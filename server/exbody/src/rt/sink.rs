@@ -26,6 +26,9 @@ pub struct TickRecord {
     pub rejected_msgs: u64,
     /// Wall time spent computing this tick (µs).
     pub compute_us: f64,
+    /// The active controller's inference was abandoned in this tick (the hang guard: it did
+    /// not return in time, or panicked); a replay abandons it at the same tick.
+    pub inference_abandoned: bool,
     /// Age of the reference, capture to this tick, ms ([`InputSource::reference_age_ms`]).
     pub reference_age_ms: Option<f64>,
     /// Controls applied before this tick.

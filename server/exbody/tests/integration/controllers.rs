@@ -301,12 +301,101 @@ fn a_policy_that_overruns_its_tick_is_replaced_by_the_standing_controller() {
     // One slow tick (a preempted thread looks the same): forgiven.
     let recs = run(budget, Duration::from_millis(40), 1);
     assert!(recs.iter().all(|r| &*r.controller == "stalling" && r.controls.is_empty()));
-    // One stall of 400 ms: replaced at once.
+    // One stall of 400 ms: abandoned by the hang guard after 10 budgets (150 ms), the
+    // standing controller acting in that tick.
     let recs = run(budget, Duration::from_millis(400), 1);
-    assert!(recs[51..].iter().all(|r| &*r.controller == "reference_pd") && &*recs[50].controller == "stalling");
+    assert!(recs[50..].iter().all(|r| &*r.controller == "reference_pd") && &*recs[49].controller == "stalling");
+    assert!(recs[50].inference_abandoned && recs.iter().filter(|r| r.inference_abandoned).count() == 1);
+    assert!(recs[50].compute_us < 300_000.0, "the tick waited {} µs, not the whole stall", recs[50].compute_us);
     // No watchdog: the slow controller stays.
     let recs = run(None, Duration::from_millis(40), u64::MAX);
     assert!(recs.iter().all(|r| &*r.controller == "stalling" && r.controls.is_empty()));
+}
+
+/// The reference PD under another name whose `act` at its `at`-th call never comes back in
+/// time (sleeps `hang`) or panics.
+struct Hanging {
+    inner: exbody_twin::ReferencePd,
+    calls: u64,
+    at: u64,
+    hang: Option<Duration>,
+}
+
+impl exbody_twin::Controller for Hanging {
+    fn name(&self) -> &str {
+        "hanging"
+    }
+    fn gains(&self) -> exbody_twin::Gains {
+        self.inner.gains()
+    }
+    fn act(&mut self, input: &exbody_twin::ControlInput<'_>) -> [f64; exbody_schema::ACTION_DIM] {
+        self.calls += 1;
+        if self.calls == self.at {
+            match self.hang {
+                Some(d) => std::thread::sleep(d),
+                None => panic!("a policy bug (this panic is the test's)"),
+            }
+        }
+        self.inner.act(input)
+    }
+}
+
+/// An inference that does not return (or panics) cannot stop the loop: the hang guard
+/// abandons it after ten budgets and the standing controller acts in that tick; the loop
+/// runs on without a fall, the tick is marked in its record, selecting the policy again
+/// falls back again, and a replay of the records (no guard) abandons it at the same tick
+/// (its `act` is not called there) and reproduces every state bit for bit.
+#[test]
+fn an_inference_that_never_returns_is_abandoned_and_the_replay_matches() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let make = |hang: Option<Duration>, inputs: Box<dyn exbody::rt::InputSource>, sink: SinkQueue| {
+        let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+        let hanging = Hanging { inner: exbody_twin::ReferencePd::from_config(&cfg), calls: 0, at: 40, hang };
+        let controllers: Vec<Box<dyn exbody_twin::Controller>> = vec![Box::new(exbody_twin::ReferencePd::from_config(&cfg)), Box::new(hanging)];
+        let mut lp = RtLoop::new(twin, controllers, "builtin", inputs, vec![sink]).expect("loop");
+        lp.select_controller("hanging").expect("select");
+        lp
+    };
+    for hang in [Some(Duration::from_secs(3)), None] {
+        let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+        let inputs = Arc::new(Inputs::default());
+        let sink = SinkQueue::new("t", 500);
+        let rx = sink.receiver();
+        let mut lp = make(hang, Box::new(LiveInputs::new(Arc::clone(&inputs), builtin)), sink);
+        lp.set_policy_budget(Some(Duration::from_millis(15)));
+        let t0 = Instant::now();
+        lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(80));
+        // Asked back to the abandoned policy: it falls back again in that tick.
+        inputs.push_control(control(1, ControlCommand::SelectPolicy { name: "hanging".into() }));
+        lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(40));
+        let waited = t0.elapsed();
+        let recs: Vec<_> = rx.try_iter().collect();
+        assert_eq!(recs.len(), 120);
+        let what = if hang.is_some() { "a hang" } else { "a panic" };
+        assert!(recs[..39].iter().all(|r| &*r.controller == "hanging" && !r.inference_abandoned), "{what}");
+        assert!(recs[39].inference_abandoned, "{what}: not abandoned at its tick");
+        assert_eq!(&*recs[39].controller, "reference_pd", "{what}: the standing controller acts in the tick");
+        assert!(recs[40..].iter().all(|r| &*r.controller == "reference_pd" && !r.inference_abandoned), "{what}");
+        assert!(recs.iter().all(|r| !r.sensors.fallen && r.targets_rad.iter().all(|t| t.is_finite())), "{what}");
+        if hang.is_some() {
+            assert!(waited < Duration::from_secs(2), "{what}: the loop waited {waited:?} for it");
+        }
+        // The replay: the recorded inputs, the same controllers, no guard.
+        let entries: Vec<_> = recs.iter().map(|r| exbody::recording::TickEntry::from_record(r)).collect();
+        let sink = SinkQueue::new("r", 500);
+        let rx = sink.receiver();
+        let mut replay = make(hang, Box::new(exbody::recording::ReplayInputs::from_ticks(entries)), sink);
+        let t0 = Instant::now();
+        replay.run(&mut SimClock::default(), &AtomicBool::new(false), Some(120));
+        assert!(t0.elapsed() < Duration::from_secs(2), "{what}: the replay called the hanging act");
+        let again: Vec<_> = rx.try_iter().collect();
+        assert_eq!(again.len(), 120);
+        for (a, b) in recs.iter().zip(&again) {
+            assert_eq!(a.twin_state(), b.twin_state(), "{what}: the replay differs at tick {}", a.tick);
+            assert_eq!(a.inference_abandoned, b.inference_abandoned);
+        }
+    }
 }
 
 #[test]
