@@ -348,7 +348,9 @@ def test_ctrl_c_leaves_a_valid_recording(server):
     assert stats.returncode == 0, stats.stdout + stats.stderr
     text = stats.stdout
     for entity in ("/world/g1/pelvis", "/plots/legs", "/plots/arms", "/plots/waist", "/plots/base/height_m",
-                   "/plots/contacts", "/world/reference/skeleton", "/status"):
+                   "/plots/contacts", "/world/reference/skeleton", "/status",
+                   # the sources' health (test_source_health_... reports as cam_h)
+                   "/sources", "/plots/sources/cam_h"):
         assert any(line.startswith(entity + ":") for line in text.splitlines()), f"{entity} missing:\n{text}"
     index = text.split("Num chunks per index", 1)[1].split("Num chunks per component", 1)[0]
     assert "tick:" in index and "sim_time:" in index, index

@@ -49,19 +49,25 @@ pub struct SessionMeta {
     pub dynamic: SharedInfo,
 }
 
+/// The sources' health reports the session holds, with how old each is (for the session
+/// info and the rerun viewer).
+pub fn source_health(info: &SharedInfo) -> Vec<exbody_schema::SourceHealthSeen> {
+    let d = lock_info(info);
+    let now = Instant::now();
+    d.health
+        .values()
+        .map(|(h, at)| exbody_schema::SourceHealthSeen { health: h.clone(), age_secs: now.duration_since(*at).as_secs_f64() })
+        .collect()
+}
+
 impl SessionMeta {
     pub fn info(&self, inputs: &Inputs, rec: Option<&TickRecord>) -> SessionInfo {
         let mut sources = vec![BUILTIN_SOURCE.to_owned()];
         sources.extend(inputs.source_names().into_iter().filter(|s| s != BUILTIN_SOURCE));
-        let (clips, replay, source_health) = {
+        let source_health = source_health(&self.dynamic);
+        let (clips, replay) = {
             let d = lock_info(&self.dynamic);
-            let now = Instant::now();
-            let health = d
-                .health
-                .values()
-                .map(|(h, at)| exbody_schema::SourceHealthSeen { health: h.clone(), age_secs: now.duration_since(*at).as_secs_f64() })
-                .collect();
-            (d.clips.clone(), d.replay.clone(), health)
+            (d.clips.clone(), d.replay.clone())
         };
         SessionInfo {
             session_id: self.session_id.clone(),

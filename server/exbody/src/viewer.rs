@@ -7,7 +7,7 @@ use std::thread::JoinHandle;
 
 use anyhow::{Context, Result};
 use crossbeam_channel::Receiver;
-use exbody_schema::{EXBODY2_JOINTS, KEY_BODIES, TwinState};
+use exbody_schema::{EXBODY2_JOINTS, KEY_BODIES, SourceHealthSeen, TwinState};
 use exbody_twin::{G1Model, Kinematics};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
@@ -321,9 +321,14 @@ pub fn send_blueprint(rec: &rerun::RecordingStream, follow: bool) -> Result<()> 
                     plots("foot contacts", "/plots/contacts"),
                     plots("loop compute (µs)", "/plots/loop"),
                     plots("selection: recognised label's probability, switch blend", "/plots/selection"),
+                    plots("sources: frames/s, capture to publish (ms)", "/plots/sources"),
                 ])
                 .into(),
-                TextDocumentView::new("session").with_origin("/status").into(),
+                Tabs::new([
+                    TextDocumentView::new("session").with_origin("/status").into(),
+                    TextDocumentView::new("sources' health").with_origin("/sources").into(),
+                ])
+                .into(),
             ])
             .with_row_shares([0.45, 0.35, 0.2])
             .into(),
@@ -553,25 +558,84 @@ pub fn log_states<'a>(
 /// The rerun sink: logs every record to every stream until the queue closes, then flushes
 /// them. `streams`: the file's first (sampled at [`FILE_VIEW_HZ`]), then the live viewer's
 /// ([`LIVE_VIEW_HZ`]).
+/// The sources' health reports as the session holds them now (a live session's bus).
+pub type HealthFn = Box<dyn Fn() -> Vec<SourceHealthSeen> + Send>;
+/// The rerun logger asks for the sources' health every this many ticks (1 s at 50 Hz).
+const HEALTH_EVERY_TICKS: u64 = 50;
+
+/// Logs the sources' health at `tick`: per source `plots/sources/<source>` (frames a second
+/// and capture-to-publish latency, ms) and the `sources` text (state, rates, drops, how old
+/// the last report is, the source's own line). `named`: the sources whose series names were
+/// sent already.
+pub fn log_source_health(
+    rec: &rerun::RecordingStream,
+    tick: u64,
+    sim_time_secs: f64,
+    seen: &[SourceHealthSeen],
+    named: &mut std::collections::BTreeSet<String>,
+) -> Result<()> {
+    rec.set_time_sequence(TICK_TIMELINE, tick as i64);
+    rec.set_duration_secs("sim_time", sim_time_secs);
+    let mut text = String::new();
+    for s in seen {
+        let h = &s.health;
+        let path = rerun::EntityPath::new(vec!["plots".into(), "sources".into(), rerun::EntityPathPart::new(h.source.as_str())]);
+        if named.insert(h.source.clone()) {
+            rec.log_static(path.clone(), &rerun::SeriesLines::new().with_names(["frames/s", "capture to publish (ms)"]))?;
+        }
+        rec.log(path, &rerun::Scalars::new([h.fps, h.latency_ms.unwrap_or(f64::NAN)]))?;
+        text += &format!(
+            "{}: {}, {:.1} fps, {}, {} dropped, report {:.1} s old{}\n",
+            h.source,
+            h.state,
+            h.fps,
+            h.latency_ms.map_or_else(|| "no latency".to_owned(), |l| format!("{l:.0} ms")),
+            h.drops,
+            s.age_secs,
+            h.detail.as_deref().map_or_else(String::new, |d| format!(" ({d})")),
+        );
+    }
+    if text.is_empty() {
+        text = "no source reports its health".into();
+    }
+    rec.log("sources", &rerun::TextDocument::new(text))?;
+    Ok(())
+}
+
+/// `health`: the bus's source health, logged every [`HEALTH_EVERY_TICKS`] ticks (`None`: a
+/// replay, which has no bus).
 pub fn spawn_logger(
     streams: Vec<rerun::RecordingStream>,
     model: Arc<G1Model>,
     control_hz: f64,
     rx: Receiver<Arc<TickRecord>>,
+    health: Option<HealthFn>,
 ) -> Result<JoinHandle<()>> {
     Ok(std::thread::Builder::new().name("rerun-logger".into()).spawn(move || {
         let mut kin = Kinematics::new(&model);
         let mut loggers: Vec<TickLogger> = (0..streams.len())
             .map(|i| TickLogger::new(Arc::clone(&model), control_hz, if i == 0 { FILE_VIEW_HZ } else { LIVE_VIEW_HZ }))
             .collect();
+        let mut named: Vec<std::collections::BTreeSet<String>> = vec![Default::default(); streams.len()];
         let mut failed = false;
+        let mut fail = |e: anyhow::Error| {
+            if !failed {
+                tracing::error!("rerun logging failed (further errors not shown): {e}");
+                failed = true;
+            }
+        };
         for r in rx.iter() {
             let state = r.twin_state();
             for (rec, logger) in streams.iter().zip(&mut loggers) {
                 if let Err(e) = logger.push(rec, &mut kin, &state, Some(r.compute_us), r.reference_age_ms) {
-                    if !failed {
-                        tracing::error!("rerun logging failed (further errors not shown): {e}");
-                        failed = true;
+                    fail(e);
+                }
+            }
+            if let Some(h) = health.as_ref().filter(|_| r.tick % HEALTH_EVERY_TICKS == 0) {
+                let seen = h();
+                for (rec, named) in streams.iter().zip(&mut named) {
+                    if let Err(e) = log_source_health(rec, r.tick, r.sim_time_secs, &seen, named) {
+                        fail(e);
                     }
                 }
             }

@@ -282,7 +282,7 @@ fn run_replay(
             let vw = viewer::open(&format!("replay-{}", rec.header.session_id), &tmp, viewer::RrdFile::Streamed, Some(v), || viewer::static_scene_bytes(&model, &mesh_dir))?;
             vw.log_static_scene(&model, &mesh_dir)?;
             let q = SinkQueue::new("rerun", 256);
-            logger = Some(viewer::spawn_logger(vw.streams().into_iter().cloned().collect(), Arc::clone(&model), control_hz, q.receiver())?);
+            logger = Some(viewer::spawn_logger(vw.streams().into_iter().cloned().collect(), Arc::clone(&model), control_hz, q.receiver(), None)?);
             sinks.push(q);
             if let Some(url) = &vw.url {
                 println!("  browser viewer: {url}");

@@ -445,7 +445,9 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         move || record_dropped.load(std::sync::atomic::Ordering::Relaxed),
         Some(on_clip),
     )?;
-    let logger = viewer::spawn_logger(viewer.streams().into_iter().cloned().collect(), Arc::clone(&model), control_hz, rerun_q.receiver())?;
+    let health_info = Arc::clone(&meta.dynamic);
+    let health: viewer::HealthFn = Box::new(move || bus::source_health(&health_info));
+    let logger = viewer::spawn_logger(viewer.streams().into_iter().cloned().collect(), Arc::clone(&model), control_hz, rerun_q.receiver(), Some(health))?;
     let publisher = bus::spawn_publisher(zsession.clone(), keys.clone(), meta, Arc::clone(&inputs), Arc::clone(&model), zenoh_q.receiver())?;
 
     let stop = Arc::new(AtomicBool::new(false));
