@@ -38,6 +38,9 @@ MAX_ABS_VALUE = 1.0e4
 MAX_ABS_VELOCITY_CMD = 5.0
 """Largest absolute component of a :class:`VelocityCommand`."""
 
+BASE_HEIGHT_CMD_RANGE_M = (0.2, 1.2)
+"""Range of :attr:`VelocityCommand.base_height_m` (m)."""
+
 QUAT_NORM_TOLERANCE = 1.0e-3
 
 EXBODY2_JOINTS: tuple[str, ...] = (
@@ -469,6 +472,7 @@ class VelocityCommand:
         ("vx_mps", ("f64",)),
         ("vy_mps", ("f64",)),
         ("wz_radps", ("f64",)),
+        ("base_height_m", ("opt_f64",)),
     )
 
     source: str
@@ -476,6 +480,8 @@ class VelocityCommand:
     vx_mps: float
     vy_mps: float
     wz_radps: float
+    #: Base height command (m) for policies with a height command; None: the policy's default.
+    base_height_m: float | None = None
 
 
 CONTROL_OPS: tuple[str, ...] = (
@@ -839,6 +845,10 @@ def _validate_velocity_command(v: VelocityCommand) -> None:
     for i, c in enumerate(comps):
         if abs(c) > MAX_ABS_VELOCITY_CMD:
             raise SchemaError.bad_value("velocity", i, c)
+    if v.base_height_m is not None:
+        lo, hi = BASE_HEIGHT_CMD_RANGE_M
+        if not (isinstance(v.base_height_m, (int, float)) and lo <= v.base_height_m <= hi):
+            raise SchemaError.bad_value("base_height_m", 0, v.base_height_m)
 
 
 def _check_xr_pose(p: XrPose, pos: str, quat: str) -> None:
@@ -1524,7 +1534,7 @@ def sample_source_health() -> SourceHealth:
 
 
 def sample_velocity_command() -> VelocityCommand:
-    return VelocityCommand(source="joystick", seq=7, vx_mps=0.5, vy_mps=-0.1, wz_radps=0.25)
+    return VelocityCommand(source="joystick", seq=7, vx_mps=0.5, vy_mps=-0.1, wz_radps=0.25, base_height_m=0.72)
 
 
 def sample_controls() -> list[Control]:

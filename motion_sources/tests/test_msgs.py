@@ -63,7 +63,12 @@ def test_envelope_layout():
     payload = M.encode(M.sample_velocity_command())
     version, kind, body = cbor2.loads(payload)
     assert (version, kind) == (1, "velocity_command")
-    assert body == {"source": "joystick", "seq": 7, "vx_mps": 0.5, "vy_mps": -0.1, "wz_radps": 0.25}
+    assert body == {"source": "joystick", "seq": 7, "vx_mps": 0.5, "vy_mps": -0.1, "wz_radps": 0.25, "base_height_m": 0.72}
+    # An older sender's command without a height decodes with none; a height out of range is refused.
+    old = cbor2.dumps([1, "velocity_command", {k: v for k, v in body.items() if k != "base_height_m"}])
+    assert M.decode(old, M.VelocityCommand).base_height_m is None
+    with pytest.raises(M.SchemaError, match="base_height_m"):
+        M.encode(M.replace(M.sample_velocity_command(), base_height_m=2.0), check=True)
     m = cbor2.loads(M.encode(M.replace(M.sample_motion_frame(), label=None, keypoints_m=None)))[2]
     assert m["label"] is None and m["keypoints_m"] is None
     assert list(m) == [name for name, _ in M.MotionFrame.FIELDS]

@@ -13,6 +13,8 @@ pub struct ControlInput<'a> {
     pub reference: Option<&'a MotionFrame>,
     /// Base velocity command (vx, vy, wz) in the heading frame.
     pub velocity_cmd: [f64; 3],
+    /// Base height command (m) that came with it; `None`: the policy's default height.
+    pub base_height_cmd: Option<f64>,
 }
 
 /// PD command for the six wrist joints ([`exbody_schema::G1_WRIST_JOINTS`] order), used when

@@ -83,6 +83,9 @@ pub struct TickEntry {
     pub reference_changed: bool,
     pub reference_stale: bool,
     pub velocity_cmd: [f64; 3],
+    /// The base height command given with it; absent: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_height_cmd: Option<f64>,
     pub state: TwinState,
     pub compute_us: f64,
     /// Age of the reference at this tick: the server's Unix time less the frame's capture
@@ -170,6 +173,7 @@ impl TickEntry {
             reference_changed: r.reference_changed,
             reference_stale: r.reference_stale,
             velocity_cmd: r.velocity_cmd,
+            base_height_cmd: r.base_height_cmd,
             state: r.twin_state(),
             compute_us: r.compute_us,
             reference_age_ms: r.reference_age_ms,
@@ -469,6 +473,10 @@ impl InputSource for ReplayInputs {
 
     fn velocity_cmd(&mut self, tick: u64) -> [f64; 3] {
         self.entry(tick).map_or([0.0; 3], |e| e.velocity_cmd)
+    }
+
+    fn base_height_cmd(&mut self, tick: u64) -> Option<f64> {
+        self.entry(tick).and_then(|e| e.base_height_cmd)
     }
 
     fn rejected(&self) -> u64 {

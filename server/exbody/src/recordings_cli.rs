@@ -289,6 +289,7 @@ mod tests {
                 reference_changed: false,
                 reference_stale: false,
                 velocity_cmd: [0.0; 3],
+                base_height_cmd: None,
                 state: exbody_schema::samples::twin_state(),
                 compute_us: u,
                 reference_age_ms: None,

@@ -401,14 +401,20 @@ fn default_stand_phase() -> f64 {
 }
 
 /// Commands beyond planar velocity (`[commands]`), read by `base_height_command`,
-/// `stand_flag` and `walk_flag`. The velocity command message carries planar velocity only;
-/// these come from here.
+/// `stand_flag` and `walk_flag`. The stand and walk flags follow the velocity command; the
+/// height is the velocity command message's `base_height_m` when it has one (clamped to
+/// `base_height_range_m`), else `base_height_m` here.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CommandSpec {
-    /// The base height command, m (needed by `base_height_command`).
+    /// The base height command, m, when the velocity command gives none (needed by
+    /// `base_height_command`).
     #[serde(default)]
     pub base_height_m: Option<f64>,
+    /// The heights the policy was trained on, m (`[low, high]`): a commanded height is
+    /// clamped to them. Absent: the command as given (within the message's own range).
+    #[serde(default)]
+    pub base_height_range_m: Option<[f64; 2]>,
     /// When set, `base_height_command` emits `base_height_m` minus this (an offset command
     /// about a nominal height) instead of the absolute height.
     #[serde(default)]
@@ -424,7 +430,7 @@ fn default_stand_below() -> f64 {
 
 impl Default for CommandSpec {
     fn default() -> Self {
-        Self { base_height_m: None, height_offset_from_m: None, stand_below: default_stand_below() }
+        Self { base_height_m: None, base_height_range_m: None, height_offset_from_m: None, stand_below: default_stand_below() }
     }
 }
 
@@ -706,6 +712,11 @@ impl Manifest {
             {
                 return Err(fail(format!("commands.{what} = {v} is not a height in metres")));
             }
+        }
+        if let Some([lo, hi]) = commands.base_height_range_m
+            && !(lo.is_finite() && hi.is_finite() && (0.0..=2.0).contains(&lo) && lo <= hi && hi <= 2.0)
+        {
+            return Err(fail(format!("commands.base_height_range_m = [{lo}, {hi}] is not a range of heights in metres (low <= high)")));
         }
         if !(commands.stand_below.is_finite() && commands.stand_below >= 0.0) {
             return Err(fail(format!("commands.stand_below = {} must be finite and >= 0", commands.stand_below)));

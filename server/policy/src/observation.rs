@@ -43,6 +43,8 @@ pub struct ObservationInput<'a> {
     pub reference: ReferenceInput<'a>,
     /// (vx, vy, wz) in the heading frame.
     pub velocity_cmd: [f64; 3],
+    /// The base height command (m) given with it, for `base_height_command`.
+    pub base_height_cmd: Option<f64>,
     /// The previous sanitised raw action, policy order (zeros after a reset).
     pub last_action: &'a [f32],
     /// The robot's own key-body positions in its local frame (12 × 3), for `keybody_diff`;
@@ -587,7 +589,9 @@ impl ObservationBuilder {
             TermKind::Constant => raw.extend_from_slice(&term.values),
             TermKind::BaseHeightCommand => {
                 let c = &self.commands;
-                raw.push(c.base_height_m.unwrap_or(self.neutral_height_m) - c.height_offset_from_m.unwrap_or(0.0));
+                let commanded = input.base_height_cmd.map(|h| c.base_height_range_m.map_or(h, |[lo, hi]| h.clamp(lo, hi)));
+                let height = commanded.or(c.base_height_m).unwrap_or(self.neutral_height_m);
+                raw.push(height - c.height_offset_from_m.unwrap_or(0.0));
             }
             TermKind::StandFlag | TermKind::WalkFlag => {
                 let [vx, vy, wz] = input.velocity_cmd;

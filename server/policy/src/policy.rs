@@ -626,6 +626,7 @@ impl Controller for OnnxPolicy {
             sensors: input.sensors,
             reference,
             velocity_cmd: input.velocity_cmd,
+            base_height_cmd: input.base_height_cmd,
             last_action: &self.last_action,
             robot_keypoints_local_m: robot_keypoints,
         };

@@ -312,9 +312,9 @@ fn isaaclab_term_major_history_5_after_two_steps() {
     let a2: Vec<f32> = (0..29).map(|i| 0.1 * i as f32 - 1.0).collect();
     let cmd1 = [0.3, 0.0, 0.1];
     let cmd2 = [2.0, -0.5, 0.1]; // clipped to [1.0, -0.3, 0.1] by the deploy ranges
-    b.build(&ObservationInput { sensors: &s1, reference: ReferenceInput::None, velocity_cmd: cmd1, last_action: &a1, robot_keypoints_local_m: None });
+    b.build(&ObservationInput { sensors: &s1, reference: ReferenceInput::None, velocity_cmd: cmd1, base_height_cmd: None, last_action: &a1, robot_keypoints_local_m: None });
     let obs = b
-        .build(&ObservationInput { sensors: &s2, reference: ReferenceInput::None, velocity_cmd: cmd2, last_action: &a2, robot_keypoints_local_m: None })
+        .build(&ObservationInput { sensors: &s2, reference: ReferenceInput::None, velocity_cmd: cmd2, base_height_cmd: None, last_action: &a2, robot_keypoints_local_m: None })
         .to_vec();
     assert_eq!(obs.len(), 480);
 
@@ -367,7 +367,7 @@ fn isaaclab_term_major_history_5_after_two_steps() {
         vel_radps: [1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
     });
     let mut bw = ObservationBuilder::new(&m);
-    let obs = bw.build(&ObservationInput { sensors: &sw, reference: ReferenceInput::None, velocity_cmd: cmd1, last_action: &a1, robot_keypoints_local_m: None }).to_vec();
+    let obs = bw.build(&ObservationInput { sensors: &sw, reference: ReferenceInput::None, velocity_cmd: cmd1, base_height_cmd: None, last_action: &a1, robot_keypoints_local_m: None }).to_vec();
     // Policy joint 23 = left_wrist_roll (default 0.15), 24 = right_wrist_roll (default -0.15).
     assert!((obs[45 + 4 * 29 + 23] - (0.35 - 0.15)).abs() < 1e-6, "{}", obs[45 + 4 * 29 + 23]);
     assert!((obs[45 + 4 * 29 + 24] - (-0.4 + 0.15)).abs() < 1e-6);
@@ -377,7 +377,7 @@ fn isaaclab_term_major_history_5_after_two_steps() {
     let mut locked = m.clone();
     locked.wrists = Some(crate::WristHandling::Locked);
     let obs = ObservationBuilder::new(&locked)
-        .build(&ObservationInput { sensors: &sw, reference: ReferenceInput::None, velocity_cmd: cmd1, last_action: &a1, robot_keypoints_local_m: None })
+        .build(&ObservationInput { sensors: &sw, reference: ReferenceInput::None, velocity_cmd: cmd1, base_height_cmd: None, last_action: &a1, robot_keypoints_local_m: None })
         .to_vec();
     assert_eq!(obs[45 + 4 * 29 + 23], 0.0);
 }
@@ -412,7 +412,7 @@ fn exbody2_student_step_major_history_10() {
     let input = |s, a| ObservationInput {
         sensors: s,
         reference: ReferenceInput::Motion(&f),
-        velocity_cmd: [0.0; 3],
+        velocity_cmd: [0.0; 3], base_height_cmd: None,
         last_action: a,
         robot_keypoints_local_m: None,
     };
@@ -446,7 +446,7 @@ fn exbody2_teacher_single_step_with_privileged_terms() {
         .build(&ObservationInput {
             sensors: &s,
             reference: ReferenceInput::Motion(&f),
-            velocity_cmd: [0.0; 3],
+            velocity_cmd: [0.0; 3], base_height_cmd: None,
             last_action: &a,
             robot_keypoints_local_m: Some(&robot_kp),
         })
@@ -470,7 +470,7 @@ fn missing_reference_uses_the_neutral_reference_and_is_counted() {
     let s = sensors(1.0);
     let a = vec![0.0f32; 23];
     let obs = b
-        .build(&ObservationInput { sensors: &s, reference: ReferenceInput::None, velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None })
+        .build(&ObservationInput { sensors: &s, reference: ReferenceInput::None, velocity_cmd: [0.0; 3], base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None })
         .to_vec();
     let t = &obs[750..];
     let defaults: Vec<f64> = m.joints.iter().map(|j| j.default_rad).collect();
@@ -487,7 +487,7 @@ fn missing_reference_uses_the_neutral_reference_and_is_counted() {
     let mut f = frame();
     f.keypoints_m = None;
     f.root_lin_vel_mps = None;
-    b.build(&ObservationInput { sensors: &s, reference: ReferenceInput::Motion(&f), velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None });
+    b.build(&ObservationInput { sensors: &s, reference: ReferenceInput::Motion(&f), velocity_cmd: [0.0; 3], base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None });
     assert_eq!(b.stats().missing_reference_fields, 3);
 }
 
@@ -499,7 +499,7 @@ fn history_zeros_init_and_reset() {
     let a = vec![0.0f32; 23];
     let (s1, s2) = (sensors(1.0), sensors(2.0));
     let run = |b: &mut ObservationBuilder, s: &Sensors| {
-        b.build(&ObservationInput { sensors: s, reference: ReferenceInput::None, velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None })
+        b.build(&ObservationInput { sensors: s, reference: ReferenceInput::None, velocity_cmd: [0.0; 3], base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None })
             .to_vec()
     };
     assert_close(&run(&mut b, &s1), &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, -0.2, 0.3], "zeros then newest");
@@ -514,7 +514,7 @@ fn history_zeros_init_and_reset() {
 fn history_newest_first_in_both_orders() {
     let a = vec![0.0f32; 23];
     let run = |b: &mut ObservationBuilder, s: &Sensors| {
-        b.build(&ObservationInput { sensors: s, reference: ReferenceInput::None, velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None })
+        b.build(&ObservationInput { sensors: s, reference: ReferenceInput::None, velocity_cmd: [0.0; 3], base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None })
             .to_vec()
     };
     // Term-major, one term, 3 steps, zeros first.
@@ -559,7 +559,7 @@ fn holosoma_locomotion_sorted_terms_and_gait_phase() {
     let defaults: Vec<f64> = m.joints.iter().map(|j| j.default_rad).collect();
     let cmd = [0.5, 0.1, 0.2];
     let build = |b: &mut ObservationBuilder, cmd: [f64; 3]| {
-        b.build(&ObservationInput { sensors: &s, reference: ReferenceInput::None, velocity_cmd: cmd, last_action: &a, robot_keypoints_local_m: None })
+        b.build(&ObservationInput { sensors: &s, reference: ReferenceInput::None, velocity_cmd: cmd, base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None })
             .to_vec()
     };
     let obs = build(&mut b, cmd);
@@ -596,7 +596,7 @@ fn ref_orientation_6d_is_identity_when_the_robot_matches_and_rotates_otherwise()
     };
     let mut b = ObservationBuilder::new(&m);
     let build = |b: &mut ObservationBuilder, r: &ModelReference| {
-        b.build(&ObservationInput { sensors: &s, reference: ReferenceInput::Model(r), velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None })
+        b.build(&ObservationInput { sensors: &s, reference: ReferenceInput::Model(r), velocity_cmd: [0.0; 3], base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None })
             .to_vec()
     };
     // First tick: both yaws are captured and removed -> identity.
@@ -615,11 +615,11 @@ fn ref_orientation_6d_is_identity_when_the_robot_matches_and_rotates_otherwise()
     let mut b = ObservationBuilder::new(&m);
     let mut s2 = sensors(0.0);
     r.anchor_quat_wxyz = Some(yaw_quat(0.0));
-    b.build(&ObservationInput { sensors: &s2, reference: ReferenceInput::Model(&r), velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None });
+    b.build(&ObservationInput { sensors: &s2, reference: ReferenceInput::Model(&r), velocity_cmd: [0.0; 3], base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None });
     s2.joint_pos_rad[12] = 0.5; // waist_yaw
     r.anchor_quat_wxyz = Some(yaw_quat(0.5));
     let obs = b
-        .build(&ObservationInput { sensors: &s2, reference: ReferenceInput::Model(&r), velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None })
+        .build(&ObservationInput { sensors: &s2, reference: ReferenceInput::Model(&r), velocity_cmd: [0.0; 3], base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None })
         .to_vec();
     assert_close(&obs[layout_offset..], &[1.0, 0.0, 0.0, 1.0, 0.0, 0.0], "torso yaw through the waist");
 }
@@ -641,7 +641,7 @@ fn rotation_helpers_agree_with_the_twin_convention() {
 // ---- safety -------------------------------------------------------------------------------
 
 fn tick(p: &mut OnnxPolicy, s: &Sensors) -> [f64; ACTION_DIM] {
-    p.act(&ControlInput { sensors: s, reference: None, velocity_cmd: [0.0; 3] })
+    p.act(&ControlInput { sensors: s, reference: None, velocity_cmd: [0.0; 3], base_height_cmd: None })
 }
 
 #[test]
@@ -729,7 +729,7 @@ fn exbody2_fixtures_run_and_map_gains_to_the_twin() {
         let f = frame();
         let s = sensors(1.0);
         for _ in 0..3 {
-            let t = p.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3] });
+            let t = p.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3], base_height_cmd: None });
             assert!(t.iter().all(|v| v.is_finite()), "{rel}");
         }
         let g = p.gains();
@@ -752,12 +752,12 @@ fn a_copied_policy_acts_on_as_the_original() {
         s
     };
     for k in 0..6 {
-        p.act(&ControlInput { sensors: &s_at(k), reference: Some(&f), velocity_cmd: [0.0; 3] });
+        p.act(&ControlInput { sensors: &s_at(k), reference: Some(&f), velocity_cmd: [0.0; 3], base_height_cmd: None });
     }
     let mut copy = p.boxed_clone().expect("an ONNX policy can be copied");
     let mut fresh = load("policies/exbody2_student.toml").expect("fixture");
     for k in 6..16 {
-        let input = ControlInput { sensors: &s_at(k), reference: Some(&f), velocity_cmd: [0.0; 3] };
+        let input = ControlInput { sensors: &s_at(k), reference: Some(&f), velocity_cmd: [0.0; 3], base_height_cmd: None };
         let (a, b, c) = (p.act(&input), copy.act(&input), fresh.act(&input));
         assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "step {k}");
         assert!(a.iter().zip(&c).any(|(x, y)| x != y), "step {k}: the history matters (a fresh policy differs)");
@@ -811,7 +811,7 @@ fn isaaclab_velocity_policy_from_shared_builds_the_hand_computed_obs_and_acts() 
     let mut b = ObservationBuilder::new(&m);
     let a = vec![0.0f32; 29];
     let obs = b
-        .build(&ObservationInput { sensors: &s, reference: ReferenceInput::None, velocity_cmd: [0.5, 0.0, 0.0], last_action: &a, robot_keypoints_local_m: None })
+        .build(&ObservationInput { sensors: &s, reference: ReferenceInput::None, velocity_cmd: [0.5, 0.0, 0.0], base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None })
         .to_vec();
     let mut want = vec![0.0; 480];
     for k in 0..5 {
@@ -829,7 +829,7 @@ fn isaaclab_velocity_policy_from_shared_builds_the_hand_computed_obs_and_acts() 
         0.1774159, -0.0412655, -0.0848546, 0.0336333, 0.0122268, -0.0237814, -0.2158087, 0.0914288, -0.0655913,
         -0.0358392, -0.0483811,
     ];
-    let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.5, 0.0, 0.0] });
+    let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.5, 0.0, 0.0], base_height_cmd: None });
     for (i, (a, g)) in p.last_action().iter().zip(GOLDEN).enumerate() {
         assert!((f64::from(*a) - g).abs() < 1e-5, "action {i}: tract {a}, numpy {g}");
     }
@@ -846,7 +846,7 @@ fn isaaclab_velocity_policy_from_shared_builds_the_hand_computed_obs_and_acts() 
         assert_eq!((w.kp[k], w.kd[k]), (40.0, 10.0));
     }
     for i in 1..50 {
-        let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.5, 0.0, 0.0] });
+        let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.5, 0.0, 0.0], base_height_cmd: None });
         assert!(t.iter().all(|v| v.is_finite()), "tick {i}");
         assert_eq!(p.last_action().len(), 29);
         assert!(p.last_action().iter().all(|v| v.is_finite()));
@@ -884,7 +884,7 @@ fn holosoma_policies_load_cross_check_metadata_and_run() {
         s.base_ang_vel_radps = [0.0; 3];
         s.projected_gravity = [0.0, 0.0, -1.0];
         for i in 0..50 {
-            let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.3, 0.0, 0.0] });
+            let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.3, 0.0, 0.0], base_height_cmd: None });
             assert!(t.iter().all(|v| v.is_finite()), "{rel} tick {i}");
         }
         let h = p.health();
@@ -932,12 +932,12 @@ fn holosoma_wbt_reference_comes_from_the_model_clip() {
 fn time_act(p: &mut OnnxPolicy, reference: Option<&MotionFrame>) -> (f64, f64, f64) {
     let s = sensors(1.0);
     for _ in 0..50 {
-        p.act(&ControlInput { sensors: &s, reference, velocity_cmd: [0.3, 0.0, 0.0] });
+        p.act(&ControlInput { sensors: &s, reference, velocity_cmd: [0.3, 0.0, 0.0], base_height_cmd: None });
     }
     let mut us: Vec<f64> = (0..2000)
         .map(|_| {
             let t0 = std::time::Instant::now();
-            std::hint::black_box(p.act(&ControlInput { sensors: &s, reference, velocity_cmd: [0.3, 0.0, 0.0] }));
+            std::hint::black_box(p.act(&ControlInput { sensors: &s, reference, velocity_cmd: [0.3, 0.0, 0.0], base_height_cmd: None }));
             t0.elapsed().as_secs_f64() * 1e6
         })
         .collect();
@@ -1018,7 +1018,7 @@ fn a_leg_policy_acts_on_its_joints_in_its_order_and_the_others_follow_the_refere
         let mut p = OnnxPolicy::from_manifest_text(&bytes, &text).unwrap_or_else(|e| panic!("{mode}: {e}"));
         let s = sensors(1.0);
         let f = frame();
-        let t = p.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3] });
+        let t = p.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3], base_height_cmd: None });
         // Action k (the model's constant 0.1 (k + 1)) drives the k-th listed joint.
         for (k, name) in legs.iter().enumerate() {
             let tw = twin_index(name).expect("a twin joint");
@@ -1035,7 +1035,7 @@ fn a_leg_policy_acts_on_its_joints_in_its_order_and_the_others_follow_the_refere
         assert!(upper.iter().all(|n| g.kp[twin_index(n).unwrap()] == 300.0), "no joint left limp");
         // No reference yet: the other joints hold their pose in either mode.
         p.reset();
-        let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.0; 3] });
+        let t = p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.0; 3], base_height_cmd: None });
         assert!((t[twin_index(upper[0]).unwrap()] + 0.03).abs() < 1e-12);
     }
 }
@@ -1051,7 +1051,7 @@ fn a_27_dof_policy_holds_the_waist_joints_it_does_not_have() {
     let mut p = OnnxPolicy::from_manifest_text(&bytes, &text).expect("loads");
     let s = sensors(1.0);
     let f = frame();
-    let t = p.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3] });
+    let t = p.act(&ControlInput { sensors: &s, reference: Some(&f), velocity_cmd: [0.0; 3], base_height_cmd: None });
     for (i, name) in held.iter().enumerate() {
         assert!((t[twin_index(name).unwrap()] + 0.03 * (i as f64 + 1.0)).abs() < 1e-12, "{name} held at its pose");
     }
@@ -1119,7 +1119,7 @@ fn command_terms_and_the_skill_clock_read_the_manifest_and_the_command() {
     let mut p = OnnxPolicy::from_manifest_text(&bytes, &text).expect("loads");
     let s = sensors(1.0);
     let step = |p: &mut OnnxPolicy, cmd: [f64; 3]| -> Vec<f32> {
-        p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: cmd });
+        p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: cmd, base_height_cmd: None });
         p.last_observation().to_vec()
     };
     // Standing (below 0.1 m/s and rad/s): stand 1, walk 0; the skill clock starts at 0 and
@@ -1143,6 +1143,23 @@ fn command_terms_and_the_skill_clock_read_the_manifest_and_the_command() {
     let offset = tiny_manifest(rel, 6, COMMAND_TERMS, "") + &tables.replace("base_height_m = 0.7", "base_height_m = 0.7\nheight_offset_from_m = 0.75");
     let mut p = OnnxPolicy::from_manifest_text(&bytes, &offset).expect("loads");
     assert!((step(&mut p, [0.0; 3])[2] + 0.05).abs() < 1e-6);
+
+    // A height from the velocity command message wins over the manifest's, clamped to the
+    // trained range; none (or an expired command) gives the manifest's again.
+    let ranged = text.replace("base_height_m = 0.7", "base_height_m = 0.7\nbase_height_range_m = [0.5, 0.8]");
+    let mut p = OnnxPolicy::from_manifest_text(&bytes, &ranged).expect("loads");
+    let height = |p: &mut OnnxPolicy, h: Option<f64>| {
+        p.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: [0.0; 3], base_height_cmd: h });
+        p.last_observation()[2]
+    };
+    assert_eq!(height(&mut p, Some(0.6)), 0.6_f32);
+    assert_eq!(height(&mut p, Some(0.3)), 0.5_f32, "clamped to the range's low end");
+    assert_eq!(height(&mut p, Some(1.1)), 0.8_f32, "clamped to the range's high end");
+    assert_eq!(height(&mut p, None), 0.7_f32, "the manifest's default");
+    let mut p = OnnxPolicy::from_manifest_text(&bytes, &offset).expect("loads");
+    assert!((height(&mut p, Some(0.6)) + 0.15).abs() < 1e-6, "an offset policy gets the commanded height less its nominal");
+    let reversed = text.replace("base_height_m = 0.7", "base_height_m = 0.7\nbase_height_range_m = [0.8, 0.5]");
+    assert!(manifest_err(&reversed).contains("base_height_range_m"));
 
     // Each term says what it needs.
     let no_height = tiny_manifest(rel, 6, COMMAND_TERMS, "") + "\n[skill]\nduration_secs = 0.1\n";

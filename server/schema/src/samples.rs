@@ -77,7 +77,7 @@ pub fn source_health() -> SourceHealth {
 }
 
 pub fn velocity_command() -> VelocityCommand {
-    VelocityCommand { source: "joystick".into(), seq: 7, vx_mps: 0.5, vy_mps: -0.1, wz_radps: 0.25 }
+    VelocityCommand { source: "joystick".into(), seq: 7, vx_mps: 0.5, vy_mps: -0.1, wz_radps: 0.25, base_height_m: Some(0.72) }
 }
 
 pub fn controls() -> Vec<Control> {

@@ -143,7 +143,12 @@ impl MotionFrame {
     }
 }
 
-/// A base velocity command for locomotion policies, in the robot's heading frame.
+/// Range of a commanded base height (m): a G1 pelvis from a deep squat to tiptoe.
+pub const BASE_HEIGHT_CMD_RANGE_M: [f64; 2] = [0.2, 1.2];
+
+/// A base velocity command for locomotion policies, in the robot's heading frame, and the
+/// other commands such policies take with it. It lives as long as the velocity does (the
+/// dead-man's rule): when it expires the height command goes back to the policy's default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VelocityCommand {
     pub source: String,
@@ -151,6 +156,10 @@ pub struct VelocityCommand {
     pub vx_mps: f64,
     pub vy_mps: f64,
     pub wz_radps: f64,
+    /// Base (pelvis) height command, m, for policies with a `base_height_command` term
+    /// (each clamps it to its manifest's range); `None`: the manifest's default height.
+    #[serde(default)]
+    pub base_height_m: Option<f64>,
 }
 
 impl Message for VelocityCommand {
@@ -161,6 +170,12 @@ impl Message for VelocityCommand {
         for (i, v) in [self.vx_mps, self.vy_mps, self.wz_radps].into_iter().enumerate() {
             if v.abs() > 5.0 {
                 return Err(SchemaError::BadValue { field: "velocity", index: i, value: v });
+            }
+        }
+        if let Some(h) = self.base_height_m {
+            let [lo, hi] = BASE_HEIGHT_CMD_RANGE_M;
+            if !(lo..=hi).contains(&h) {
+                return Err(SchemaError::BadValue { field: "base_height_m", index: 0, value: h });
             }
         }
         Ok(())

@@ -72,6 +72,24 @@ fn bad_quaternion_is_rejected() {
     assert!(matches!(decode::<MotionFrame>(&encode(&m)), Err(SchemaError::Invalid { .. })));
 }
 
+/// A velocity command's base height: optional (older senders' commands decode with none),
+/// refused outside its range or when not finite.
+#[test]
+fn a_velocity_commands_base_height_is_optional_and_bounded() {
+    let good = samples::velocity_command();
+    let older = reencode_body(&encode(&good), |b| {
+        if let ciborium::Value::Map(m) = b {
+            m.retain(|(k, _)| k.as_text() != Some("base_height_m"));
+        }
+    });
+    assert_eq!(decode::<VelocityCommand>(&older).expect("an older command").base_height_m, None);
+    for h in [0.1, 1.3, f64::NAN, f64::INFINITY] {
+        let bad = VelocityCommand { base_height_m: Some(h), ..good.clone() };
+        assert!(matches!(bad.validate(), Err(SchemaError::BadValue { field: "base_height_m", .. })), "{h}");
+    }
+    assert!(VelocityCommand { base_height_m: Some(0.3), ..good }.validate().is_ok());
+}
+
 #[test]
 fn malformed_payloads_are_errors_not_panics() {
     let good = encode(&samples::motion_frame());

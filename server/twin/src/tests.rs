@@ -302,7 +302,7 @@ fn a_puppet_on_straight_legs_stands_with_the_ankle_strategy_and_tips_over_withou
             let a = ((k as f64 / hz) / 0.5).min(1.0);
             frame.joint_pos_rad = start.iter().zip(STANDING_PERSON).map(|(s, t)| s + a * (t - s)).collect();
             let s = twin.sensors().clone();
-            let targets = pd.act(&ControlInput { sensors: &s, reference: Some(&frame), velocity_cmd: [0.0; 3] });
+            let targets = pd.act(&ControlInput { sensors: &s, reference: Some(&frame), velocity_cmd: [0.0; 3], base_height_cmd: None });
             twin.step(&targets);
             let s = twin.sensors();
             if s.fallen {

@@ -190,7 +190,7 @@ pub fn run_clip(
         for tick in 0..ticks {
             let f = &frames[tick as usize];
             let previous_action = if trace.is_some() { policy.last_action().to_vec() } else { Vec::new() };
-            let targets = policy.act(&ControlInput { sensors: &s, reference: Some(f), velocity_cmd: [0.0; 3] });
+            let targets = policy.act(&ControlInput { sensors: &s, reference: Some(f), velocity_cmd: [0.0; 3], base_height_cmd: None });
             if let Some((w, n)) = trace.as_mut()
                 && k == 0
                 && (tick as usize) < *n

@@ -153,7 +153,7 @@ pub fn run_scenario(
     let (mut lin, mut yaw, mut jerr, mut tau, mut rerr) = (0.0, 0.0, 0.0, 0.0, None::<f64>);
     let mut mean_vel = [0.0; 3];
     for tick in 0..ticks {
-        let targets = controller.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: command });
+        let targets = controller.act(&ControlInput { sensors: &s, reference: None, velocity_cmd: command, base_height_cmd: None });
         if let Some(why) = controller.failure() {
             m.failure = Some(format!("policy failed: {why} at tick {tick}"));
             m.survived_secs = tick as f64 / control_hz;

@@ -21,6 +21,7 @@ struct Job {
     sensors: Sensors,
     reference: Option<Arc<MotionFrame>>,
     velocity_cmd: [f64; 3],
+    base_height_cmd: Option<f64>,
 }
 
 struct Done {
@@ -59,7 +60,12 @@ impl HangGuard {
         let (done_tx, done) = bounded::<Done>(1);
         std::thread::Builder::new().name("exbody-inference".into()).spawn(move || {
             for mut job in job_rx {
-                let input = ControlInput { sensors: &job.sensors, reference: job.reference.as_deref(), velocity_cmd: job.velocity_cmd };
+                let input = ControlInput {
+                    sensors: &job.sensors,
+                    reference: job.reference.as_deref(),
+                    velocity_cmd: job.velocity_cmd,
+                    base_height_cmd: job.base_height_cmd,
+                };
                 let targets = job.controller.act(&input);
                 if done_tx.send(Done { controller: job.controller, targets }).is_err() {
                     break;
@@ -69,17 +75,23 @@ impl HangGuard {
         Ok(Self { jobs, done })
     }
 
-    /// `controller.act` on the worker; the controller back with its targets, or why not
-    /// (then the controller is gone with its thread and this guard is spent).
+    /// `controller.act(input)` on the worker (`reference`: the input's, shared rather than
+    /// copied); the controller back with its targets, or why not (then the controller is gone
+    /// with its thread and this guard is spent).
     pub(super) fn act(
         &self,
         controller: Box<dyn Controller>,
-        sensors: &Sensors,
+        input: &ControlInput<'_>,
         reference: Option<Arc<MotionFrame>>,
-        velocity_cmd: [f64; 3],
         wait: Duration,
     ) -> Result<(Box<dyn Controller>, [f64; ACTION_DIM]), Abandon> {
-        let job = Job { controller, sensors: sensors.clone(), reference, velocity_cmd };
+        let job = Job {
+            controller,
+            sensors: input.sensors.clone(),
+            reference,
+            velocity_cmd: input.velocity_cmd,
+            base_height_cmd: input.base_height_cmd,
+        };
         if self.jobs.send(job).is_err() {
             return Err(Abandon::Panicked);
         }

@@ -10,7 +10,8 @@ pub struct Inputs {
     /// each other (its stamp and arrival): a clock that jumped ahead, taken once the run has
     /// lasted [`STALE_AFTER_SECS`] with the old clock silent.
     future_runs: Mutex<BTreeMap<String, (f64, Instant)>>,
-    velocity_cmd: Mutex<([f64; 3], Option<Instant>)>,
+    /// The latest velocity command, its base height command, and when it came.
+    velocity_cmd: Mutex<([f64; 3], Option<f64>, Option<Instant>)>,
     control_tx: Sender<Control>,
     control_rx: Receiver<Control>,
     rejected: AtomicU64,
@@ -26,7 +27,7 @@ impl Default for Inputs {
         Self {
             frames: Mutex::new(BTreeMap::new()),
             future_runs: Mutex::new(BTreeMap::new()),
-            velocity_cmd: Mutex::new(([0.0; 3], None)),
+            velocity_cmd: Mutex::new(([0.0; 3], None, None)),
             control_tx,
             control_rx,
             rejected: AtomicU64::new(0),
@@ -177,7 +178,7 @@ impl Inputs {
         match decode::<VelocityCommand>(payload) {
             Ok(v) => {
                 *self.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner()) =
-                    ([v.vx_mps, v.vy_mps, v.wz_radps], Some(Instant::now()));
+                    ([v.vx_mps, v.vy_mps, v.wz_radps], v.base_height_m, Some(Instant::now()));
             }
             Err(e) => self.reject(key, &e),
         }
@@ -221,6 +222,11 @@ pub trait InputSource: Send {
     fn reference(&mut self, tick: u64, sim_time_secs: f64, source: &str) -> (Option<Arc<MotionFrame>>, bool);
     /// Base velocity command (vx, vy, wz).
     fn velocity_cmd(&mut self, tick: u64) -> [f64; 3];
+    /// The base height command that came with it (`None`: the policy's default); it expires
+    /// with the velocity command.
+    fn base_height_cmd(&mut self, _tick: u64) -> Option<f64> {
+        None
+    }
     /// Refused payloads so far.
     fn rejected(&self) -> u64;
     /// How old `frame` (this tick's reference) is, capture to now, ms, where that is known
@@ -373,8 +379,13 @@ impl InputSource for LiveInputs {
         (frame, stale)
     }
 
+    fn base_height_cmd(&mut self, _tick: u64) -> Option<f64> {
+        let (_, height, at) = *self.inputs.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner());
+        height.filter(|_| at.is_some_and(|at| at.elapsed().as_secs_f64() <= self.timeout_secs))
+    }
+
     fn velocity_cmd(&mut self, _tick: u64) -> [f64; 3] {
-        let (cmd, at) = *self.inputs.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner());
+        let (cmd, _, at) = *self.inputs.velocity_cmd.lock().unwrap_or_else(|p| p.into_inner());
         // The dead-man's rule: a command lives `timeout_secs` after its last message.
         match at {
             Some(at) if at.elapsed().as_secs_f64() <= self.timeout_secs => {

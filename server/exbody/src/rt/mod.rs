@@ -910,7 +910,7 @@ impl RtLoop {
             &mut self.controllers[active],
             Box::new(guard::Abandoned { name, gains, hold, why: String::new() }),
         );
-        match g.act(away, input.sensors, reference, input.velocity_cmd, budget * WATCHDOG_STALL_FACTOR) {
+        match g.act(away, input, reference, budget * WATCHDOG_STALL_FACTOR) {
             Ok((controller, targets)) => {
                 self.controllers[active] = controller;
                 (targets, false)
@@ -1027,6 +1027,7 @@ impl RtLoop {
         let sensors_before = self.twin.sensors();
         // An e-stop wins over every input: no command, no source (the twin stands).
         let velocity_cmd = if self.book.estop { [0.0; 3] } else { self.inputs.velocity_cmd(self.book.tick) };
+        let base_height_cmd = if self.book.estop { None } else { self.inputs.base_height_cmd(self.book.tick) };
         let stale = stale || self.book.estop;
         // What the controller tracks: the source's frame, shaped when the loop shapes.
         let (tracked, reference_mode) = match self.book.shaper.take() {
@@ -1057,7 +1058,7 @@ impl RtLoop {
         info_changed |= self.skill_handover();
         self.recognise(stale);
         info_changed |= self.select_by_label(stale, &sensors_before);
-        let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };
+        let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd, base_height_cmd };
         let act_started = Instant::now();
         let (mut targets, inference_abandoned) = self.act_active(&input, tracked.clone());
         self.watchdog(act_started.elapsed());
@@ -1108,7 +1109,7 @@ impl RtLoop {
             );
             self.activate_controller(i);
             info_changed = true;
-            let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd };
+            let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd, base_height_cmd };
             targets = self.controllers[i].act(&input);
         }
         if !self.book.paused {
@@ -1148,6 +1149,7 @@ impl RtLoop {
             reference_changed,
             reference_stale: stale,
             velocity_cmd,
+            base_height_cmd,
             source: Arc::clone(&self.book.active_source),
             controller: Arc::clone(&self.book.controller_name),
             paused: self.book.paused,

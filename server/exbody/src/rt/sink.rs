@@ -20,6 +20,8 @@ pub struct TickRecord {
     pub reference_changed: bool,
     pub reference_stale: bool,
     pub velocity_cmd: [f64; 3],
+    /// The base height command given with it (`None`: none, or it expired).
+    pub base_height_cmd: Option<f64>,
     pub source: Arc<str>,
     pub controller: Arc<str>,
     pub paused: bool,

@@ -9,11 +9,21 @@ fn a_velocity_command_expires_and_a_repeating_source_is_stale() {
     let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
     let mut live = LiveInputs::new(Arc::clone(&inputs), builtin);
     use exbody::rt::InputSource as _;
-    let cmd = VelocityCommand { source: "joy".into(), seq: 1, vx_mps: 0.5, vy_mps: 0.0, wz_radps: 0.0 };
+    let cmd = VelocityCommand { source: "joy".into(), seq: 1, vx_mps: 0.5, vy_mps: 0.0, wz_radps: 0.0, base_height_m: None };
     inputs.offer_velocity("exbody/cmd_vel/joy", &encode(&cmd));
     assert_eq!(live.velocity_cmd(0), [0.5, 0.0, 0.0]);
     std::thread::sleep(Duration::from_millis(300));
     assert_eq!(live.velocity_cmd(1), [0.0; 3], "the command outlived its timeout");
+    // A height command lives as long as its velocity command; one out of range is refused.
+    let with_height = VelocityCommand { base_height_m: Some(0.6), ..cmd.clone() };
+    inputs.offer_velocity("exbody/cmd_vel/joy", &encode(&with_height));
+    assert_eq!((live.velocity_cmd(2), live.base_height_cmd(2)), ([0.5, 0.0, 0.0], Some(0.6)));
+    let rejected = inputs.rejected();
+    inputs.offer_velocity("exbody/cmd_vel/joy", &encode(&VelocityCommand { base_height_m: Some(2.0), ..cmd.clone() }));
+    assert_eq!(inputs.rejected(), rejected + 1, "a 2 m base height is refused");
+    assert_eq!(live.base_height_cmd(2), Some(0.6), "the refused one changes nothing");
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(live.base_height_cmd(3), None, "the height command expired with the velocity");
     // A source that keeps sending the same frame (stalled capture) goes stale.
     let mut f = samples::motion_frame();
     f.source = "cam".into();
@@ -329,4 +339,30 @@ fn the_source_bound_forgets_the_longest_silent_source_for_a_new_one() {
     // The forgotten source may come back later, in its turn.
     offer("s1", 3.0);
     assert!(inputs.source_names().contains(&"s1".to_owned()));
+}
+
+/// The base height command goes from the bus into each tick's record, and a replay of the
+/// records gives the policy the same command at the same ticks.
+#[test]
+fn a_base_height_command_is_recorded_and_replayed() {
+    use exbody::rt::InputSource as _;
+    let inputs = Arc::new(Inputs::default());
+    let sink = SinkQueue::new("t", 100);
+    let rx = sink.receiver();
+    let mut lp = make_loop(Arc::clone(&inputs), vec![sink]);
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(3));
+    let cmd = VelocityCommand { source: "joy".into(), seq: 1, vx_mps: 0.0, vy_mps: 0.0, wz_radps: 0.0, base_height_m: Some(0.65) };
+    inputs.offer_velocity("exbody/cmd_vel/joy", &encode(&cmd));
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(3));
+    let recs: Vec<_> = rx.try_iter().collect();
+    let heights: Vec<_> = recs.iter().map(|r| r.base_height_cmd).collect();
+    assert_eq!(heights, [None, None, None, Some(0.65), Some(0.65), Some(0.65)]);
+    let entries: Vec<_> = recs.iter().map(|r| exbody::recording::TickEntry::from_record(r)).collect();
+    // Through the recording's encoding too.
+    let mut bytes = Vec::new();
+    ciborium::into_writer(&entries, &mut bytes).expect("encode");
+    let entries: Vec<exbody::recording::TickEntry> = ciborium::from_reader(bytes.as_slice()).expect("decode");
+    let mut replay = exbody::recording::ReplayInputs::from_ticks(entries);
+    let replayed: Vec<_> = (0..6).map(|t| replay.base_height_cmd(t)).collect();
+    assert_eq!(replayed, heights);
 }

@@ -177,7 +177,7 @@ fn an_estop_stands_the_twin_whatever_the_inputs_until_a_release() {
     let control = |command| Control { sender: "operator".into(), seq: 0, command };
     lp.run(clock, &stop, Some(300)); // into the wave
     inputs.push_control(control(ControlCommand::Estop));
-    let cmd = VelocityCommand { source: "joy".into(), seq: 1, vx_mps: 0.5, vy_mps: 0.0, wz_radps: 0.0 };
+    let cmd = VelocityCommand { source: "joy".into(), seq: 1, vx_mps: 0.5, vy_mps: 0.0, wz_radps: 0.0, base_height_m: None };
     for _ in 0..100 {
         inputs.offer_velocity("exbody/cmd_vel/joy", &encode(&cmd));
         lp.run(clock, &stop, Some(1));

@@ -86,7 +86,7 @@ fn teacher_policy_gets_robot_keypoints_from_the_twin() {
     let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
     let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
     let s = twin.sensors();
-    let input = exbody_twin::ControlInput { sensors: &s, reference: None, velocity_cmd: [0.0; 3] };
+    let input = exbody_twin::ControlInput { sensors: &s, reference: None, velocity_cmd: [0.0; 3], base_height_cmd: None };
 
     let teacher = repo_root().join("policies/exbody2_teacher.toml");
     let mut bare = exbody::assets::load_policy(&teacher).expect("teacher");
@@ -110,7 +110,7 @@ fn teacher_policy_gets_robot_keypoints_from_the_twin() {
     assert!(exbody::session::wire_keypoints(&mut student, &model, &cfg).expect("wires"), "the student reads reference key bodies");
     let mut frame = samples::motion_frame();
     frame.keypoints_m = None;
-    let input = exbody_twin::ControlInput { sensors: &s, reference: Some(&frame), velocity_cmd: [0.0; 3] };
+    let input = exbody_twin::ControlInput { sensors: &s, reference: Some(&frame), velocity_cmd: [0.0; 3], base_height_cmd: None };
     student.act(&input);
     unwired.act(&input);
     let mut want = [0.0; 36];
@@ -177,7 +177,7 @@ fn observations_on_a_recorded_state_match_hand_computed_vectors() {
     push5(vec![0.0; 29]);
     let mut b = ObservationBuilder::new(&m);
     let a = vec![0.0f32; 29];
-    let input = ObservationInput { sensors: &s, reference: ReferenceInput::None, velocity_cmd: entry.velocity_cmd, last_action: &a, robot_keypoints_local_m: None };
+    let input = ObservationInput { sensors: &s, reference: ReferenceInput::None, velocity_cmd: entry.velocity_cmd, base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None };
     close(b.build(&input), &want, "isaaclab on the recorded state");
 
     // ExBody2 student: 10 identical proprio steps (first build), then the reference joints.
@@ -193,7 +193,7 @@ fn observations_on_a_recorded_state_match_hand_computed_vectors() {
     let want: Vec<f64> = (0..10).flat_map(|_| step.clone()).chain(reference.joint_pos_rad.iter().copied()).collect();
     let mut b = ObservationBuilder::new(&m);
     let a = vec![0.0f32; 23];
-    let input = ObservationInput { sensors: &s, reference: ReferenceInput::Motion(&reference), velocity_cmd: [0.0; 3], last_action: &a, robot_keypoints_local_m: None };
+    let input = ObservationInput { sensors: &s, reference: ReferenceInput::Motion(&reference), velocity_cmd: [0.0; 3], base_height_cmd: None, last_action: &a, robot_keypoints_local_m: None };
     let obs = b.build(&input);
     assert_eq!(obs.len(), 819);
     close(&obs[..750 + 23], &want, "exbody2 student on the recorded state");
