@@ -40,6 +40,13 @@ pub trait Controller: Send {
     /// controller with memory (its last action, an observation history) starts from them
     /// instead of from zero, so its first action is not a jump. Default: nothing.
     fn warm_start(&mut self, _targets_rad: &[f64; ACTION_DIM]) {}
+    /// A subset policy whose other joints another controller drives (`[other_joints] mode =
+    /// "controller"`): that controller's name and the joints (ExBody2 order) it drives. The
+    /// loop runs it in the same tick on the same input and takes its targets for those joints
+    /// (the gains stay this controller's). Default: none.
+    fn delegated_joints(&self) -> Option<(&str, [bool; ACTION_DIM])> {
+        None
+    }
     /// True when the controller can no longer be trusted (a policy producing non-finite
     /// actions, an inference error): the loop then switches to the standing controller.
     fn needs_fallback(&self) -> bool {

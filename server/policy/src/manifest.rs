@@ -103,6 +103,10 @@ pub enum OtherJointsMode {
     /// layout: the policy walks, the reference moves the upper body); `default_rad` while no
     /// reference has arrived.
     Reference,
+    /// Driven by another controller of the session, named by `controller` (a locomotion
+    /// policy's legs, a tracker's upper body): it acts in the same tick on the same input and
+    /// its targets for these joints are taken; the gains are the ones listed here.
+    Controller,
 }
 
 /// The twin joints a policy does not list in `joints` (a 12-leg locomotion policy, a 27-DoF
@@ -111,6 +115,10 @@ pub enum OtherJointsMode {
 #[serde(deny_unknown_fields)]
 pub struct OtherJoints {
     pub mode: OtherJointsMode,
+    /// With `mode = "controller"`: the controller that drives them (a policy's manifest name
+    /// or `reference_pd`), loaded in the same session.
+    #[serde(default)]
+    pub controller: Option<String>,
     pub joints: Vec<JointSpec>,
 }
 
@@ -845,6 +853,15 @@ fn validate_joints(joints: &[JointSpec], other: Option<&OtherJoints>, wrists: Op
         }
     }
     if let Some(o) = other {
+        match (o.mode, o.controller.as_deref()) {
+            (OtherJointsMode::Controller, None | Some("")) => {
+                return Err("other_joints: mode = \"controller\" needs `controller`, the name of the controller that drives them".into());
+            }
+            (OtherJointsMode::Hold | OtherJointsMode::Reference, Some(c)) => {
+                return Err(format!("other_joints: `controller = \"{c}\"` applies to mode = \"controller\" only"));
+            }
+            _ => {}
+        }
         for (i, j) in o.joints.iter().enumerate() {
             check_joint("other_joints.joints", i, j)?;
             if G1_WRIST_JOINTS.contains(&j.name.as_str()) {

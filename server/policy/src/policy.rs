@@ -522,7 +522,8 @@ impl OnnxPolicy {
     }
 
     /// The joints the policy does not act on: held, or following the reference
-    /// ([`crate::OtherJointsMode`]). Their targets are not actions: a failed policy's fallback
+    /// ([`crate::OtherJointsMode`]; another controller's are the loop's to fill in, held
+    /// here). Their targets are not actions: a failed policy's fallback
     /// holds them at their pose like the rest.
     fn drive_other_joints(&self, input: &ControlInput<'_>, targets: &mut [f64; ACTION_DIM]) {
         let Some(o) = &self.manifest.other_joints else {
@@ -567,6 +568,15 @@ impl Controller for OnnxPolicy {
 
     /// Held wrists: the policy's default pose; actuated: its wrist actions (the default pose
     /// while failed). Both with the manifest's gains. Locked: none.
+    fn delegated_joints(&self) -> Option<(&str, [bool; ACTION_DIM])> {
+        let o = self.manifest.other_joints.as_ref().filter(|o| o.mode == crate::OtherJointsMode::Controller)?;
+        let mut mask = [false; ACTION_DIM];
+        for (t, _) in &self.other_joints {
+            mask[*t] = true;
+        }
+        Some((o.controller.as_deref()?, mask))
+    }
+
     fn wrist_command(&self) -> Option<WristCommand> {
         let idx = self.wrist_joints?;
         let actuated = self.manifest.wrists == Some(WristHandling::Actuated)

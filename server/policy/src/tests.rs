@@ -1082,6 +1082,16 @@ fn subset_manifests_must_account_for_every_twin_joint() {
     twice.push(legs[0]);
     let err = manifest_err(&subset_manifest(rel, &legs, "hold", &twice, ""));
     assert!(err.contains("also listed"), "{err}");
+    // Another controller: named, and only with that mode.
+    let err = manifest_err(&subset_manifest(rel, &legs, "controller", &upper, ""));
+    assert!(err.contains("needs `controller`"), "{err}");
+    let err = manifest_err(&subset_manifest(rel, &legs, "hold", &upper, "").replace("mode = \"hold\"", "mode = \"hold\"\ncontroller = \"twist2\""));
+    assert!(err.contains("applies to mode = \"controller\" only"), "{err}");
+    let named = subset_manifest(rel, &legs, "controller", &upper, "").replace("mode = \"controller\"", "mode = \"controller\"\ncontroller = \"twist2\"");
+    let p = OnnxPolicy::from_manifest_text(&read_bytes(&repo_root().join(rel)), &named).expect("loads");
+    let (by, mask) = p.delegated_joints().expect("delegates");
+    assert_eq!(by, "twist2");
+    assert!(mask[12..].iter().all(|m| *m) && mask[..12].iter().all(|m| !*m));
     // An unknown mode, a wrist among the others, and half the wrists.
     let err = manifest_err(&subset_manifest(rel, &legs, "follow", &upper, ""));
     assert!(err.contains("follow") || err.contains("mode"), "{err}");

@@ -232,6 +232,23 @@ impl RtLoop {
         sinks: Vec<SinkQueue>,
     ) -> anyhow::Result<Self> {
         anyhow::ensure!(!controllers.is_empty(), "the loop needs at least one controller");
+        for c in &controllers {
+            if let Some((d, _)) = c.delegated_joints() {
+                let names: Vec<&str> = controllers.iter().map(|c| c.name()).collect();
+                let target = controllers.iter().find(|o| o.name() == d);
+                anyhow::ensure!(
+                    target.is_some(),
+                    "policy {}: its other joints are driven by `{d}` ([other_joints] controller), which is not loaded (have: {})",
+                    c.name(),
+                    names.join(", ")
+                );
+                anyhow::ensure!(
+                    d != c.name() && target.is_some_and(|t| t.delegated_joints().is_none()),
+                    "policy {}: `{d}` cannot drive its other joints (itself, or a controller that hands joints on too)",
+                    c.name()
+                );
+            }
+        }
         let control_hz = twin.config().control_hz();
         let controller_name: Arc<str> = controllers[0].name().into();
         let book = Bookkeeping {
@@ -580,7 +597,30 @@ impl RtLoop {
             && let Some(t) = self.book.last_targets
         {
             self.controllers[i].warm_start(&t);
+            if let Some((d, _)) = self.delegate_of(i) {
+                self.controllers[d].warm_start(&t);
+            }
         }
+    }
+
+    /// The controller that drives the other joints of controller `i`, with those joints
+    /// ([`Controller::delegated_joints`]; checked to exist when the loop was made).
+    fn delegate_of(&self, i: usize) -> Option<(usize, [bool; ACTION_DIM])> {
+        let (name, mask) = self.controllers[i].delegated_joints()?;
+        Some((self.controllers.iter().position(|c| c.name() == name)?, mask))
+    }
+
+    /// Controller `i` acts, its delegate too for the joints it drives.
+    fn act_with_delegate(&mut self, i: usize, input: &ControlInput<'_>, mut targets: [f64; ACTION_DIM]) -> [f64; ACTION_DIM] {
+        if let Some((d, mask)) = self.delegate_of(i) {
+            let other = self.controllers[d].act(input);
+            for (t, (o, m)) in targets.iter_mut().zip(other.iter().zip(mask)) {
+                if m {
+                    *t = *o;
+                }
+            }
+        }
+        targets
     }
 
     fn activate_controller(&mut self, i: usize) {
@@ -589,6 +629,9 @@ impl RtLoop {
         self.book.switch_blend = None;
         self.book.active_controller = i;
         self.controllers[i].reset();
+        if let Some((d, _)) = self.delegate_of(i) {
+            self.controllers[d].reset();
+        }
         self.book.controller_name = self.controllers[i].name().into();
         let gains = self.controllers[i].gains();
         self.twin.set_gains(gains);
@@ -1060,13 +1103,15 @@ impl RtLoop {
         info_changed |= self.select_by_label(stale, &sensors_before);
         let input = ControlInput { sensors: &sensors_before, reference: tracked.as_deref(), velocity_cmd, base_height_cmd };
         let act_started = Instant::now();
-        let (mut targets, inference_abandoned) = self.act_active(&input, tracked.clone());
+        let (targets, inference_abandoned) = self.act_active(&input, tracked.clone());
         self.watchdog(act_started.elapsed());
+        let mut targets = self.act_with_delegate(self.book.active_controller, &input, targets);
         // A guarded switch made this tick: the outgoing controller acts too (once: a
         // cross-fade reuses it); too far a jump undoes the switch.
         let mut outgoing = None;
         if let Some(from) = self.book.switch_check.take() {
             let old = self.controllers[from].act(&input);
+            let old = self.act_with_delegate(from, &input, old);
             if self.refuse_far_switch(from, &targets, &old) {
                 targets = old;
                 info_changed = true;
@@ -1075,7 +1120,9 @@ impl RtLoop {
             }
         }
         // A failing policy hands over to the standing controller, in this very tick.
-        let fallback = if self.controllers[self.book.active_controller].needs_fallback() {
+        let active = self.book.active_controller;
+        let delegate_failed = self.delegate_of(active).is_some_and(|(d, _)| self.controllers[d].needs_fallback());
+        let fallback = if self.controllers[active].needs_fallback() || delegate_failed {
             self.controllers.iter().position(|c| c.name() == FALLBACK_CONTROLLER).filter(|i| *i != self.book.active_controller)
         } else {
             None
@@ -1088,7 +1135,10 @@ impl RtLoop {
             let w = smoothstep(f64::from(b.done) / f64::from(b.total));
             let old = match outgoing {
                 Some((from, old)) if from == b.from => old,
-                _ => self.controllers[b.from].act(&input),
+                _ => {
+                    let old = self.controllers[b.from].act(&input);
+                    self.act_with_delegate(b.from, &input, old)
+                }
             };
             for (t, o) in targets.iter_mut().zip(old) {
                 *t = o + w * (*t - o);

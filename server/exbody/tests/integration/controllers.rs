@@ -398,6 +398,67 @@ fn an_inference_that_never_returns_is_abandoned_and_the_replay_matches() {
     }
 }
 
+/// A 12-leg policy whose upper body another controller drives (`[other_joints] mode =
+/// "controller"`): in every tick its upper-body targets are exactly what an independent
+/// reference PD gives on the same recorded input, its legs exactly what a standalone copy of
+/// the policy gives, and the upper body follows the reference (not held at the manifest's
+/// zero pose); a manifest that
+/// names a controller the session has not loaded is refused with the names there are.
+#[test]
+fn a_leg_policy_hands_its_upper_body_to_another_controller() {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let rel = "policies/test_models/const_legs12.onnx";
+    let bytes = std::fs::read(repo_root().join(rel)).expect("model file");
+    let joint = |name: &str, kp: f64| format!("  {{ name = \"{name}\", kp = {kp}, kd = 2.0, default_rad = 0.0 }},\n");
+    let legs: String = exbody_schema::EXBODY2_JOINTS[..12].iter().map(|j| joint(j, 100.0)).collect();
+    let upper: String = exbody_schema::EXBODY2_JOINTS[12..].iter().map(|j| joint(j, 60.0)).collect();
+    let text = format!(
+        "name = \"legs_and_pd\"\nkind = \"custom\"\nsource = \"test\"\nlicense = \"Apache-2.0\"\n\
+         control_rate_hz = 50.0\nhistory_order = \"term_major\"\njoints = [\n{legs}]\n\
+         [other_joints]\nmode = \"controller\"\ncontroller = \"reference_pd\"\njoints = [\n{upper}]\n\n\
+         [model]\npath = \"{rel}\"\ninput = \"obs\"\ninput_size = 6\noutput = \"actions\"\noutput_size = 12\n\n\
+         [action]\nscale = 0.5\nclip = 10.0\n\n\
+         [[obs]]\nterm = \"base_ang_vel\"\n\n[[obs]]\nterm = \"projected_gravity\"\n"
+    );
+    let policy = || exbody_policy::OnnxPolicy::from_manifest_text(&bytes, &text).expect("the manifest loads");
+    let make = |policy: exbody_policy::OnnxPolicy| {
+        let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+        let controllers: Vec<Box<dyn Controller>> = vec![Box::new(ReferencePd::from_config(&cfg)), Box::new(policy)];
+        let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+        let sink = SinkQueue::new("t", 500);
+        let rx = sink.receiver();
+        RtLoop::new(twin, controllers, "builtin", Box::new(LiveInputs::new(Arc::new(Inputs::default()), builtin)), vec![sink]).map(|lp| (lp, rx))
+    };
+    let (mut lp, rx) = make(policy()).expect("loop");
+    lp.select_controller("legs_and_pd").expect("select");
+    // 30 ticks: the constant leg actions of the test model do not stand for long (a fall,
+    // and the reset after it, would change the twin between two records).
+    lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(30));
+    let recs: Vec<_> = rx.try_iter().collect();
+    assert_eq!(recs.len(), 30);
+    let odd: Vec<_> = recs.iter().filter(|r| &*r.controller != "legs_and_pd" || r.sensors.fallen).map(|r| (r.tick, r.controller.to_string(), r.sensors.fallen)).collect();
+    assert!(odd.is_empty(), "{odd:?}");
+    let mut pd = ReferencePd::from_config(&cfg);
+    let mut alone = policy();
+    let mut before = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin").sensors();
+    let mut upper_moved = 0.0_f64;
+    for r in &recs {
+        let input = exbody_twin::ControlInput { sensors: &before, reference: r.tracked.as_deref(), velocity_cmd: r.velocity_cmd, base_height_cmd: None };
+        let (want_upper, want_legs) = (pd.act(&input), alone.act(&input));
+        assert_eq!(r.targets_rad[12..], want_upper[12..], "tick {}: the upper body is not the reference PD's", r.tick);
+        assert_eq!(r.targets_rad[..12], want_legs[..12], "tick {}: the legs are not the policy's", r.tick);
+        upper_moved = upper_moved.max(r.targets_rad[12..].iter().map(|t| t.abs()).fold(0.0, f64::max));
+        before = r.sensors.clone();
+    }
+    assert!(upper_moved > 0.1, "the upper body stayed at its default pose ({upper_moved} rad)");
+    // A controller the session has not loaded.
+    let text = text.replace("controller = \"reference_pd\"", "controller = \"nobody\"");
+    let lonely = exbody_policy::OnnxPolicy::from_manifest_text(&bytes, &text).expect("parses");
+    let err = make(lonely).err().expect("refused").to_string();
+    assert!(err.contains("`nobody`") && err.contains("not loaded") && err.contains("reference_pd"), "{err}");
+}
+
 #[test]
 fn a_policy_that_does_not_match_its_manifest_is_refused_by_name() {
     let dir = std::env::temp_dir().join(format!("exbody-bad-manifest-{}", std::process::id()));
