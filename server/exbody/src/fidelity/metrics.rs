@@ -8,6 +8,9 @@ pub struct RunMetrics {
     pub seconds: f64,
     /// Time until the fall (the full scenario when it never fell).
     pub survived_secs: f64,
+    /// A phase-based skill reached the end of its phase at this time, and the run ended
+    /// there (the loop would hand over).
+    pub finished_secs: Option<f64>,
     pub fell: bool,
     /// The policy declared itself failed (`policy failed: non-finite actions at tick 12`):
     /// the run stopped there, and its errors mean nothing.
@@ -99,6 +102,14 @@ pub fn verdict(rapier: &RunMetrics, mujoco: &RunMetrics) -> (bool, String) {
         (true, false) => return (false, format!("FAIL: falls in the twin at {:.1} s, survives in MuJoCo", rapier.survived_secs)),
         (false, true) => return (false, format!("FAIL: survives in the twin, falls in MuJoCo at {:.1} s", mujoco.survived_secs)),
         (false, false) => {}
+    }
+    if rapier.finished_secs.is_some() != mujoco.finished_secs.is_some() {
+        return (false, "FAIL: the skill reached the end of its phase in one simulator only".into());
+    }
+    if let (Some(t), None) = (rapier.finished_secs, rapier.ref_joint_err) {
+        // A skill without a reference inside the model: its velocity is not commanded, so
+        // the only thing both runs show is that it completed.
+        return (true, format!("pass: the skill completes in both ({t:.1} s) without a fall; no reference inside the model to compare tracking with"));
     }
     if a < NEAR_ZERO_ERR && b < NEAR_ZERO_ERR {
         let ok = (a - b).abs() <= NEAR_ZERO_ERR;

@@ -132,7 +132,17 @@ pub const SCENARIOS: &[Scenario] = &[
     Scenario { name: "walk_sideways", what: "walk 0.3 m/s sideways (left)", command: [0.0, 0.3, 0.0] },
     Scenario { name: "turn", what: "turn 0.5 rad/s (left)", command: [0.0, 0.0, 0.5] },
     Scenario { name: "track_clip", what: "track the motion clip inside the model", command: [0.0, 0.0, 0.0] },
+    Scenario { name: "skill", what: "run the skill from standing to the end of its phase", command: [0.0, 0.0, 0.0] },
 ];
+
+/// How long a scenario runs: `--seconds`, but a skill to the end of its phase (the run ends
+/// when it says it is finished; the extra second only keeps rounding from cutting it short).
+pub fn scenario_secs(scenario: &Scenario, manifest: &exbody_policy::Manifest, seconds: f64) -> f64 {
+    match (&manifest.skill, scenario.name) {
+        (Some(k), "skill") => k.duration_secs + 1.0,
+        _ => seconds,
+    }
+}
 
 /// Runs one scenario: the controller at the control rate, the simulator in between.
 pub fn run_scenario(
@@ -169,6 +179,14 @@ pub fn run_scenario(
             m.survived_secs = (tick + 1) as f64 / control_hz;
             break;
         }
+        if controller.finished() {
+            // A skill at the end of its phase: the loop would hand over here.
+            let t = (tick + 1) as f64 / control_hz;
+            (m.finished_secs, m.survived_secs, m.seconds) = (Some(t), t, t);
+            if tick < settle {
+                break;
+            }
+        }
         m.tau_peak = s.joint_torque_nm.iter().fold(m.tau_peak, |a, t| a.max(t.abs()));
         if tick < settle {
             continue;
@@ -188,6 +206,9 @@ pub fn run_scenario(
             mean_vel[k] += v[k];
         }
         m.samples += 1;
+        if m.finished_secs.is_some() {
+            break;
+        }
     }
     let n = m.samples.max(1) as f64;
     m.lin_vel_err = lin / n;
@@ -200,10 +221,13 @@ pub fn run_scenario(
 }
 
 /// The scenarios a policy is checked on, by what its manifest declares (not its informational
-/// `kind`): a policy that carries its own clip tracks it; one that reads a velocity command
+/// `kind`): a phase-based skill runs to the end of its phase; a policy that carries its own
+/// clip tracks it; one that reads a velocity command
 /// stands, walks and turns; any other (a reference tracker fed no reference here) stands.
 pub fn default_scenarios(manifest: &exbody_policy::Manifest) -> Vec<&'static Scenario> {
-    let names: &[&str] = if matches!(manifest.reference, exbody_policy::ReferenceSource::Model { .. }) {
+    let names: &[&str] = if manifest.skill.is_some() {
+        &["skill"]
+    } else if matches!(manifest.reference, exbody_policy::ReferenceSource::Model { .. }) {
         &["track_clip"]
     } else if manifest.obs.iter().any(|t| t.kind == TermKind::VelocityCommand) {
         &["stand", "walk_forward", "walk_sideways", "turn"]
@@ -235,7 +259,13 @@ fn fmt_run(scenario: &str, sim: &str, m: &RunMetrics) -> String {
     format!(
         "| {scenario} | {sim} | {:.1}{} | {:.3} | {:.3} | {:.3} | ({:+.2}, {:+.2}, {:+.2}) | {:.3} | {} | {:.1} | {:.1} |",
         m.survived_secs,
-        if m.fell { " (fell)" } else { "" },
+        if m.fell {
+            " (fell)"
+        } else if m.finished_secs.is_some() {
+            " (skill done)"
+        } else {
+            ""
+        },
         m.lin_vel_err,
         m.yaw_rate_err,
         m.vel_err(),
@@ -387,12 +417,13 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
     let mut rows = Vec::new();
     for sc in scenarios {
         let eff = effective_command(&manifest, sc.command);
-        eprintln!("[fidelity] {name}: {} ({} s) in the rapier twin", sc.what, args.seconds);
-        let r = run_scenario(&mut rapier, &mut policy, &initial, sc.command, eff, args.seconds, args.settle_secs, hz)?;
+        let secs = scenario_secs(sc, &manifest, args.seconds);
+        eprintln!("[fidelity] {name}: {} ({secs} s) in the rapier twin", sc.what);
+        let r = run_scenario(&mut rapier, &mut policy, &initial, sc.command, eff, secs, args.settle_secs, hz)?;
         let mj = match mujoco.as_mut() {
             Some(sim) => {
-                eprintln!("[fidelity] {name}: {} ({} s) in MuJoCo", sc.what, args.seconds);
-                Some(run_scenario(sim, &mut policy, &initial, sc.command, eff, args.seconds, args.settle_secs, hz)?)
+                eprintln!("[fidelity] {name}: {} ({secs} s) in MuJoCo", sc.what);
+                Some(run_scenario(sim, &mut policy, &initial, sc.command, eff, secs, args.settle_secs, hz)?)
             }
             None => None,
         };

@@ -259,3 +259,63 @@ fn fidelity_reports_a_failed_policy_and_an_early_fall_as_such() {
         assert!(line.contains(flag), "`{flag}` missing from `{line}`");
     }
 }
+
+/// The reference PD as a skill that is over after `length` ticks since its reset.
+struct TimedSkill {
+    inner: ReferencePd,
+    ticks: u64,
+    length: u64,
+}
+
+impl exbody_twin::Controller for TimedSkill {
+    fn name(&self) -> &str {
+        "timed_skill"
+    }
+    fn gains(&self) -> exbody_twin::Gains {
+        self.inner.gains()
+    }
+    fn reset(&mut self) {
+        self.ticks = 0;
+    }
+    fn act(&mut self, input: &exbody_twin::ControlInput<'_>) -> [f64; exbody_schema::ACTION_DIM] {
+        self.ticks += 1;
+        self.inner.act(input)
+    }
+    fn finished(&self) -> bool {
+        self.ticks >= self.length
+    }
+}
+
+/// A phase-based skill is checked by the skill scenario: chosen by its manifest's `[skill]`,
+/// run for the skill's duration from standing (whatever `--seconds` says), ended when the
+/// skill says its phase is over and reported so; the verdict passes a skill both simulators
+/// complete without a fall, fails one that completes in one only.
+#[test]
+fn fidelity_runs_a_skill_to_the_end_of_its_phase() {
+    let text = std::fs::read_to_string(repo_root().join("policies/unitree_rl_lab_g1_29dof_velocity.toml")).expect("manifest");
+    let plain = exbody_policy::Manifest::from_toml(&text).expect("parses");
+    let skill = exbody_policy::Manifest::from_toml(&format!("{text}\n[skill]\nduration_secs = 2.0\n")).expect("parses with a skill");
+    let names = |m: &exbody_policy::Manifest| fidelity::default_scenarios(m).iter().map(|s| s.name).collect::<Vec<_>>();
+    assert_eq!(names(&skill), ["skill"]);
+    assert!(!names(&plain).contains(&"skill"));
+    let sc = fidelity::SCENARIOS.iter().find(|s| s.name == "skill").expect("a skill scenario");
+    assert_eq!(fidelity::scenario_secs(sc, &skill, 20.0), 3.0, "the skill's duration (and a second of margin), not --seconds");
+    assert_eq!(fidelity::scenario_secs(sc, &plain, 20.0), 20.0);
+
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let mut rapier = RapierSim::new(Arc::clone(&model), cfg.clone());
+    let mut timed = TimedSkill { inner: ReferencePd::from_config(&cfg), ticks: 0, length: 100 };
+    let r = fidelity::run_scenario(&mut rapier, &mut timed, &cfg.default_pose(), [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("runs");
+    assert_eq!(r.finished_secs, Some(2.0), "{r:?}");
+    assert!(!r.fell && r.survived_secs == 2.0 && r.samples == 50, "{r:?}");
+    // Over before the settle time: ends there too.
+    let mut short = TimedSkill { inner: ReferencePd::from_config(&cfg), ticks: 0, length: 10 };
+    let r2 = fidelity::run_scenario(&mut rapier, &mut short, &cfg.default_pose(), [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("runs");
+    assert_eq!((r2.finished_secs, r2.samples), (Some(0.2), 0));
+    let (pass, why) = fidelity::verdict(&r, &r.clone());
+    assert!(pass && why.contains("completes in both"), "{why}");
+    let cut = RunMetrics { finished_secs: None, ..r.clone() };
+    let (pass, why) = fidelity::verdict(&r, &cut);
+    assert!(!pass && why.contains("one simulator only"), "{why}");
+}
