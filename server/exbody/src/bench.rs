@@ -36,9 +36,15 @@ pub struct BenchArgs {
     /// The clip for `--tracking` (a human motion file).
     #[arg(long)]
     pub clip: Option<PathBuf>,
-    /// Repeats for `--tracking` (alternated: tracker, reference_pd, retargeter).
+    /// Repeats for `--tracking` (alternated: tracker, reference_pd, retargeter) and
+    /// `--guard-cost` (alternated: without the hang guard, with it).
     #[arg(long, default_value_t = 5)]
     pub repeats: usize,
+    /// Instead: what the hang guard costs a tick. This policy in the headless loop without an
+    /// inference budget (acting on the loop's thread) and with the serve default of 20 ms
+    /// (acting on the guard's worker thread), alternated, `--repeats` times each.
+    #[arg(long)]
+    pub guard_cost: Option<PathBuf>,
 }
 
 /// (p50, p99, max) of loop times: the sample at the rounded linear index (one definition for
@@ -57,6 +63,19 @@ fn loop_ticks(
     policies: &[PathBuf],
     clip: Option<&exbody_motion::player::ClipPlayer>,
     seconds: f64,
+) -> Result<(f64, f64, f64)> {
+    loop_ticks_with_budget(cfg, controller, policies, clip, seconds, None)
+}
+
+/// [`loop_ticks`] with an inference budget (`Some`: the watchdog and the hang guard on, as
+/// `serve` runs).
+fn loop_ticks_with_budget(
+    cfg: &TwinConfig,
+    controller: &str,
+    policies: &[PathBuf],
+    clip: Option<&exbody_motion::player::ClipPlayer>,
+    seconds: f64,
+    budget: Option<std::time::Duration>,
 ) -> Result<(f64, f64, f64)> {
     use crate::rt::{Inputs, LiveInputs, LoopOptions, RtLoop, SimClock, SinkQueue};
     let (model, _, _) = crate::session::load_model(cfg, None)?;
@@ -79,6 +98,7 @@ fn loop_ticks(
         rt.set_options(LoopOptions { shaper: Some(Default::default()), ..Default::default() })?;
     }
     rt.select_controller(controller)?;
+    rt.set_policy_budget(budget);
     let summary = rt.run(&mut SimClock::default(), &std::sync::atomic::AtomicBool::new(false), Some(ticks));
     if summary.falls > 0 {
         eprintln!("[bench] note: {controller} fell {} times", summary.falls);
@@ -90,6 +110,37 @@ fn fmt_spread(v: &[f64]) -> String {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     format!("{:.0} ({:.0}-{:.0})", s[s.len() / 2], s[0], s[s.len() - 1])
+}
+
+/// `exbody bench --guard-cost <manifest>`: the loop's tick with the policy on the loop's
+/// thread and on the hang guard's worker, alternated; medians of the repeats and their ratio.
+fn bench_guard_cost(args: &BenchArgs, manifest: &std::path::Path) -> Result<()> {
+    let cfg = args.twin.config()?;
+    let policy = assets::load_policy(manifest)?;
+    let name = exbody_twin::Controller::name(&policy).to_owned();
+    let budget = std::time::Duration::from_millis(20);
+    let (mut off, mut on) = (Vec::new(), Vec::new());
+    for k in 0..args.repeats.max(1) {
+        eprintln!("[bench] repeat {}/{}: {name} without the hang guard, then with it", k + 1, args.repeats);
+        off.push(loop_ticks_with_budget(&cfg, &name, std::slice::from_ref(&manifest.to_path_buf()), None, args.seconds, None)?);
+        on.push(loop_ticks_with_budget(&cfg, &name, std::slice::from_ref(&manifest.to_path_buf()), None, args.seconds, Some(budget))?);
+    }
+    println!("| {name}, {} s headless, {} repeats | p50 µs median (min-max) | p99 µs median (min-max) | max µs (largest) |", args.seconds, args.repeats);
+    println!("|---|---|---|---|");
+    let median = |v: &[f64]| {
+        let mut s = v.to_vec();
+        s.sort_by(f64::total_cmp);
+        s[s.len() / 2]
+    };
+    for (what, runs) in [("on the loop's thread (no budget)", &off), ("on the hang guard's worker (budget 20 ms)", &on)] {
+        let p50: Vec<f64> = runs.iter().map(|r| r.0).collect();
+        let p99: Vec<f64> = runs.iter().map(|r| r.1).collect();
+        let max = runs.iter().map(|r| r.2).fold(0.0, f64::max);
+        println!("| {what} | {} | {} | {max:.0} |", fmt_spread(&p50), fmt_spread(&p99));
+    }
+    let ratio = |i: usize| median(&on.iter().map(|r| [r.0, r.1][i]).collect::<Vec<_>>()) / median(&off.iter().map(|r| [r.0, r.1][i]).collect::<Vec<_>>());
+    println!("\nWith the guard / without, medians: p50 x{:.3}, p99 x{:.3}.", ratio(0), ratio(1));
+    Ok(())
 }
 
 /// `exbody bench --tracking <manifest> --clip <file>`.
@@ -193,6 +244,9 @@ fn run_variant(name: &str, urdf: &str, cfg: &TwinConfig, seconds: f64) -> Result
 pub fn bench(args: &BenchArgs) -> Result<()> {
     if let Some(m) = &args.tracking {
         return bench_tracking(args, m);
+    }
+    if let Some(m) = &args.guard_cost {
+        return bench_guard_cost(args, m);
     }
     let base = args.twin.config()?;
     let urdf_path = assets::find_g1_urdf(args.twin.urdf())?;
