@@ -6,8 +6,9 @@
 //! the tick's record says so, so that a replay puts the same stand-in there at the same tick
 //! instead of running the controller (a replay runs no guard).
 //!
-//! The controller itself is moved to the worker and back each tick (a pointer), the sensors
-//! are copied (plain numbers): nothing is allocated on the way.
+//! The controller itself is moved to the worker and back each tick (a pointer; its slot holds
+//! a zero-sized placeholder meanwhile), the sensors are copied (plain numbers) and the
+//! reference shared: nothing is allocated on the way.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -100,6 +101,24 @@ impl HangGuard {
             Err(RecvTimeoutError::Timeout) => Err(Abandon::TimedOut(wait)),
             Err(RecvTimeoutError::Disconnected) => Err(Abandon::Panicked),
         }
+    }
+}
+
+/// The slot's placeholder while its controller is on the worker (zero-sized: boxing it
+/// allocates nothing). Nothing calls it: the loop waits for the worker.
+pub(super) struct Away;
+
+impl Controller for Away {
+    fn name(&self) -> &str {
+        "(on the inference thread)"
+    }
+
+    fn gains(&self) -> Gains {
+        Gains { kp: [0.0; ACTION_DIM], kd: [0.0; ACTION_DIM] }
+    }
+
+    fn act(&mut self, _input: &ControlInput<'_>) -> [f64; ACTION_DIM] {
+        [0.0; ACTION_DIM]
     }
 }
 

@@ -945,14 +945,10 @@ impl RtLoop {
             }
         }
         let Some(g) = self.hang_guard.as_ref() else { return (self.controllers[active].act(input), false) };
-        // The stand-in keeps the name and gains while the controller is on the worker.
+        // While the controller is on the worker its slot holds a placeholder (a zero-sized
+        // one: nothing is allocated) that nothing reads before it is back.
         let gains = self.controllers[active].gains();
-        let name = self.controllers[active].name().to_owned();
-        let hold = self.book.last_targets.unwrap_or(self.standing_pose);
-        let away = std::mem::replace(
-            &mut self.controllers[active],
-            Box::new(guard::Abandoned { name, gains, hold, why: String::new() }),
-        );
+        let away = std::mem::replace(&mut self.controllers[active], Box::new(guard::Away));
         match g.act(away, input, reference, budget * WATCHDOG_STALL_FACTOR) {
             Ok((controller, targets)) => {
                 self.controllers[active] = controller;
@@ -961,12 +957,14 @@ impl RtLoop {
             Err(why) => {
                 self.hang_guard = None;
                 let why = why.to_string();
+                let name = self.book.controller_name.to_string();
                 tracing::error!(
                     tick = self.book.tick,
-                    policy = self.controllers[active].name(),
+                    policy = %name,
                     "{why}: abandoned (its thread is left to it), the standing controller acts from this tick"
                 );
-                let hold = abandon(self, why);
+                let hold = self.book.last_targets.unwrap_or(self.standing_pose);
+                self.controllers[active] = Box::new(guard::Abandoned { name, gains, hold, why });
                 (hold, true)
             }
         }
