@@ -29,11 +29,12 @@ impl exbody_twin::Controller for Stalling {
     }
 }
 
-/// A skill that is over after `length` ticks since its reset (a phase clock at 1).
-struct Skill {
-    inner: exbody_twin::ReferencePd,
-    ticks: u64,
-    length: u64,
+/// A skill that is over after `length` ticks since its reset (a phase clock at 1); the
+/// fidelity tests use it too.
+pub(crate) struct Skill {
+    pub(crate) inner: exbody_twin::ReferencePd,
+    pub(crate) ticks: u64,
+    pub(crate) length: u64,
 }
 
 impl exbody_twin::Controller for Skill {

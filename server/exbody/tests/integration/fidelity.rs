@@ -260,32 +260,6 @@ fn fidelity_reports_a_failed_policy_and_an_early_fall_as_such() {
     }
 }
 
-/// The reference PD as a skill that is over after `length` ticks since its reset.
-struct TimedSkill {
-    inner: ReferencePd,
-    ticks: u64,
-    length: u64,
-}
-
-impl exbody_twin::Controller for TimedSkill {
-    fn name(&self) -> &str {
-        "timed_skill"
-    }
-    fn gains(&self) -> exbody_twin::Gains {
-        self.inner.gains()
-    }
-    fn reset(&mut self) {
-        self.ticks = 0;
-    }
-    fn act(&mut self, input: &exbody_twin::ControlInput<'_>) -> [f64; exbody_schema::ACTION_DIM] {
-        self.ticks += 1;
-        self.inner.act(input)
-    }
-    fn finished(&self) -> bool {
-        self.ticks >= self.length
-    }
-}
-
 /// A phase-based skill is checked by the skill scenario: chosen by its manifest's `[skill]`,
 /// run for the skill's duration from standing (whatever `--seconds` says), ended when the
 /// skill says its phase is over and reported so; the verdict passes a skill both simulators
@@ -305,12 +279,12 @@ fn fidelity_runs_a_skill_to_the_end_of_its_phase() {
     let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
     let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
     let mut rapier = RapierSim::new(Arc::clone(&model), cfg.clone());
-    let mut timed = TimedSkill { inner: ReferencePd::from_config(&cfg), ticks: 0, length: 100 };
+    let mut timed = Skill { inner: ReferencePd::from_config(&cfg), ticks: 0, length: 100 };
     let r = fidelity::run_scenario(&mut rapier, &mut timed, &cfg.default_pose(), [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("runs");
     assert_eq!(r.finished_secs, Some(2.0), "{r:?}");
     assert!(!r.fell && r.survived_secs == 2.0 && r.samples == 50, "{r:?}");
     // Over before the settle time: ends there too.
-    let mut short = TimedSkill { inner: ReferencePd::from_config(&cfg), ticks: 0, length: 10 };
+    let mut short = Skill { inner: ReferencePd::from_config(&cfg), ticks: 0, length: 10 };
     let r2 = fidelity::run_scenario(&mut rapier, &mut short, &cfg.default_pose(), [0.0; 3], [0.0; 3], 3.0, 1.0, cfg.control_hz()).expect("runs");
     assert_eq!((r2.finished_secs, r2.samples), (Some(0.2), 0));
     let (pass, why) = fidelity::verdict(&r, &r.clone());

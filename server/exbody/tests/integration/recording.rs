@@ -303,11 +303,18 @@ fn the_recording_reader_survives_mutated_recordings() {
         }
     };
     assert!(read(&seed, "the seed"));
-    let mut rng = SplitMix64(0xEC5EC);
-    let (mut accepted, mut decoded_partly) = (0, 0);
-    for i in 0..1500 {
-        accepted += usize::from(read(&mutate(&seed, b"EXREC\0v1", &mut rng), &format!("byte mutation {i}")));
+    // Byte-level: the smoke's own loop (a panic is reported with the input written out).
+    fn parse_in_order(data: &[u8]) {
+        if let Ok(rec) = exbody::recording::parse_recording(std::path::Path::new("mutated.exrec"), data) {
+            assert!(rec.ticks.windows(2).all(|w| w[0].tick < w[1].tick), "ticks out of order");
+        }
     }
+    // (The bare magic as a second seed: its bytes are what the recording's mutations splice in.)
+    let seeds = [("demo120".to_owned(), seed.clone()), ("magic".to_owned(), exbody::recording::MAGIC.to_vec())];
+    let runs = exbody_fuzz_targets::smoke("recording", parse_in_order, &seeds, 1500, &dir);
+    assert_eq!(runs, 3002);
+    let mut rng = SplitMix64(0xEC5EC);
+    let mut decoded_partly = 0;
     for i in 0..1500 {
         let (at, body) = blocks[rng.below(blocks.len())].clone();
         let new_body = mutate(&seed[body.clone()], &seed[blocks[0].1.clone()], &mut rng);
@@ -321,6 +328,6 @@ fn the_recording_reader_survives_mutated_recordings() {
             decoded_partly += usize::from(r.truncated.is_some() && ok);
         }
     }
-    println!("recording reader smoke: 3000 mutated files, {accepted} byte-mutated ones read (the rest refused), {decoded_partly} block-mutated ones read up to a bad block");
+    println!("recording reader smoke: 1500 byte- and 1500 block-mutated files, {decoded_partly} block-mutated ones read up to a bad block");
     std::fs::remove_dir_all(&dir).ok();
 }
