@@ -921,16 +921,9 @@ impl RtLoop {
     /// stand-in, so the same fallback, in the same tick). True: abandoned this tick.
     fn act_active(&mut self, input: &ControlInput<'_>, reference: Option<Arc<MotionFrame>>) -> ([f64; ACTION_DIM], bool) {
         let active = self.book.active_controller;
-        let abandon = |this: &mut Self, why: String| {
-            let c = &this.controllers[active];
-            let hold = this.book.last_targets.unwrap_or(this.standing_pose);
-            let stand_in = guard::Abandoned { name: c.name().to_owned(), gains: c.gains(), hold, why };
-            this.controllers[active] = Box::new(stand_in);
-            hold
-        };
         if self.inputs.inference_abandoned(self.book.tick) {
-            let hold = abandon(self, "its inference was abandoned here in the recorded session".into());
-            return (hold, true);
+            let gains = self.controllers[active].gains();
+            return (self.abandon_active(gains, "its inference was abandoned here in the recorded session".into()), true);
         }
         let Some(budget) = self.policy_budget.filter(|_| self.controllers[active].name() != FALLBACK_CONTROLLER) else {
             return (self.controllers[active].act(input), false);
@@ -957,17 +950,24 @@ impl RtLoop {
             Err(why) => {
                 self.hang_guard = None;
                 let why = why.to_string();
-                let name = self.book.controller_name.to_string();
                 tracing::error!(
                     tick = self.book.tick,
-                    policy = %name,
+                    policy = &*self.book.controller_name,
                     "{why}: abandoned (its thread is left to it), the standing controller acts from this tick"
                 );
-                let hold = self.book.last_targets.unwrap_or(self.standing_pose);
-                self.controllers[active] = Box::new(guard::Abandoned { name, gains, hold, why });
-                (hold, true)
+                (self.abandon_active(gains, why), true)
             }
         }
+    }
+
+    /// Puts the stand-in of an abandoned inference ([`guard::Abandoned`]: the active
+    /// controller's name and `gains`, holding the last targets) in the active slot; returns
+    /// what it holds.
+    fn abandon_active(&mut self, gains: exbody_twin::Gains, why: String) -> [f64; ACTION_DIM] {
+        let hold = self.book.last_targets.unwrap_or(self.standing_pose);
+        let name = self.book.controller_name.to_string();
+        self.controllers[self.book.active_controller] = Box::new(guard::Abandoned { name, gains, hold, why });
+        hold
     }
 
     /// The inference watchdog ([`Self::set_policy_budget`]): once per overrunning controller.
