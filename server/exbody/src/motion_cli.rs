@@ -35,6 +35,22 @@ pub enum MotionCommand {
     /// (a `MotionFrame`, `seq` = k) behind its length (u32 little-endian). Writes until
     /// `--frames` or until the reader closes the pipe (the pipe paces it).
     Builtin(BuiltinArgs),
+    /// Write each human clip's canonical joint positions as the importer sees them (world
+    /// frame: metres, Z up, X forward; the source's own rate) to `<out>/<name>.human.json`,
+    /// for tools outside this project: the retargeting benchmark's metrics and its peer
+    /// retargeter read them.
+    ExportHuman(ExportHumanArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ExportHumanArgs {
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// Output folder.
+    #[arg(short, long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub source: SourceArgs,
 }
 
 #[derive(Debug, Args)]
@@ -159,6 +175,7 @@ pub fn run(cmd: &MotionCommand) -> Result<()> {
         MotionCommand::Inspect(a) => inspect(a),
         MotionCommand::Recognise(a) => recognise(a),
         MotionCommand::Builtin(a) => builtin(a),
+        MotionCommand::ExportHuman(a) => export_human(a),
     }
 }
 
@@ -497,6 +514,62 @@ fn import(a: &ImportArgs) -> Result<()> {
     }
     if failed > 0 {
         bail!("{failed} of {} files failed to import", a.files.len());
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------- export-human
+
+/// One clip's canonical joints per frame as JSON: `joints` names [`exbody_motion::Canon::ALL`]
+/// in order, `positions_m[frame][joint]` is `[x, y, z]` or `null` where the format lacks the
+/// joint (DeepMimic has no toes, spine or head).
+fn human_json(s: &Source, p: &HumanPositions) -> Result<serde_json::Value> {
+    let map = p.canonical();
+    let joints: Vec<&str> = exbody_motion::Canon::ALL.iter().map(|c| c.as_str()).collect();
+    let mut frames = Vec::with_capacity(p.num_frames());
+    for (k, frame) in p.positions_m.iter().enumerate() {
+        let mut row = Vec::with_capacity(joints.len());
+        for c in exbody_motion::Canon::ALL {
+            row.push(match map.get(c) {
+                Some(i) => {
+                    let v = frame.get(i).ok_or_else(|| anyhow!("{}: frame {k} has no joint {i}", s.path.display()))?;
+                    if !v.iter().all(|x| x.is_finite()) {
+                        bail!("{}: frame {k}: joint {} is not finite", s.path.display(), c.as_str());
+                    }
+                    serde_json::json!(v)
+                }
+                None => serde_json::Value::Null,
+            });
+        }
+        frames.push(serde_json::Value::Array(row));
+    }
+    Ok(serde_json::json!({
+        "name": s.name, "source": s.path.display().to_string(), "format": format_name(s.format),
+        "fps": p.fps, "label": s.label.as_str(), "joints": joints, "positions_m": frames,
+    }))
+}
+
+fn export_human(a: &ExportHumanArgs) -> Result<()> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut loader = Loader::new();
+    let mut failed = 0usize;
+    for path in &a.files {
+        let done = loader.load(path, &a.source).and_then(|s| {
+            let Loaded::Human(p) = &s.loaded else {
+                bail!("{}: robot-space motion ({}), no human joints to export", path.display(), format_name(s.format));
+            };
+            let out = a.out.join(format!("{}.human.json", s.name));
+            write_atomic(&out, serde_json::to_string(&human_json(&s, p)?)?.as_bytes())?;
+            println!("{}: {} frames at {:.2} fps -> {}", path.display(), p.num_frames(), p.fps, out.display());
+            Ok(())
+        });
+        if let Err(e) = done {
+            failed += 1;
+            eprintln!("error: {e:#}");
+        }
+    }
+    if failed > 0 {
+        bail!("{failed} of {} files failed to export", a.files.len());
     }
     Ok(())
 }
