@@ -33,7 +33,8 @@ pub fn find_g1_urdf(explicit: Option<&Path>) -> Result<PathBuf> {
     }
     bail!(
         "the G1 description was not found: run `./dev setup` (it installs the pinned holosoma \
-         wheel into .venv), or pass --g1-urdf / set EXBODY_G1_URDF to g1_29dof.urdf"
+         wheel into .venv), or pass the URDF with the command's flag (`--g1-urdf`; `--urdf` for the \
+         `exbody motion` commands) or set EXBODY_G1_URDF to g1_29dof.urdf"
     )
 }
 

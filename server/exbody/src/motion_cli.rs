@@ -11,7 +11,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use exbody_motion::retarget::Reference;
 use exbody_motion::retarget::metrics::{self, ClipMetrics};
 use exbody_motion::{
-    BvhOptions, CMU_FPS, ClipInfo, ClipMeta, HumanPositions, LAFAN1_G1_FPS, Label, RetargetConfig, RetargetedClip,
+    BvhOptions, CMU_FPS, ClipInfo, LengthUnit, UpAxis, ClipMeta, HumanPositions, LAFAN1_G1_FPS, Label, RetargetConfig, RetargetedClip,
     RobotModel, RobotMotion, SmplOptions, label_from_metadata, library,
 };
 use exbody_twin::{G1Model, Kinematics};
@@ -103,8 +103,7 @@ pub enum Format {
     Exmotion,
 }
 
-#[derive(Debug, Clone, Args)]
-#[derive(Default)]
+#[derive(Debug, Clone, Default, Args)]
 pub struct SourceArgs {
     /// Input format (auto: from the extension and content).
     #[arg(long, value_enum, default_value_t = Format::Auto)]
@@ -121,6 +120,26 @@ pub struct SourceArgs {
     /// CMU `clips.csv` for labels (default: a `clips.csv` found above a CMU clip).
     #[arg(long)]
     pub labels: Option<PathBuf>,
+    /// BVH length unit (default: guessed from the skeleton's size, and said so).
+    #[arg(long, value_enum)]
+    pub units: Option<Units>,
+    /// BVH up axis (default: guessed from the rest pose, and said so).
+    #[arg(long, value_enum)]
+    pub up_axis: Option<Up>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Units {
+    M,
+    Cm,
+    Mm,
+    In,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Up {
+    Y,
+    Z,
 }
 
 #[derive(Debug, Args)]
@@ -385,6 +404,9 @@ impl Loader {
         let mut name = stem(path);
         let mut label = label_from_metadata(None, None, &file_name);
         let mut all_bytes = vec![bytes.clone()];
+        if (a.units.is_some() || a.up_axis.is_some()) && format != Format::Bvh {
+            bail!("{src}: --units and --up-axis apply to BVH files; a {} file states its own", format_name(format));
+        }
         if a.labels.is_some() && format != Format::Cmu {
             bail!(
                 "{src}: --labels (a CMU clips.csv) applies to CMU clips only; a {} file's label is guessed from its name",
@@ -410,7 +432,31 @@ impl Loader {
                 Loaded::Human(m.to_positions())
             }
             Format::Bvh => {
-                let b = exbody_motion::parse_bvh(&text()?, &src, &BvhOptions::default())?;
+                let options = BvhOptions {
+                    units: a.units.map(|u| match u {
+                        Units::M => LengthUnit::Metres,
+                        Units::Cm => LengthUnit::Centimetres,
+                        Units::Mm => LengthUnit::Millimetres,
+                        Units::In => LengthUnit::Inches,
+                    }),
+                    up: a.up_axis.map(|u| match u {
+                        Up::Y => UpAxis::Y,
+                        Up::Z => UpAxis::Z,
+                    }),
+                };
+                let b = exbody_motion::parse_bvh(&text()?, &src, &options)?;
+                let guessed: Vec<String> = [
+                    a.units.is_none().then(|| format!("units {:?} (--units to set)", b.units)),
+                    a.up_axis.is_none().then(|| format!("up axis {:?} (--up-axis to set)", b.up)),
+                ]
+                .into_iter()
+                .flatten()
+                .collect();
+                if !guessed.is_empty() {
+                    eprintln!("{src}: guessed {}", guessed.join(", "));
+                }
+                // The conventions are part of what the clip means: a changed flag is another clip.
+                all_bytes.push(format!("bvh units={:?} up={:?}", b.units, b.up).into_bytes());
                 let mut p = b.motion.to_positions();
                 if let Some(f) = a.fps {
                     p.fps = f;
