@@ -30,7 +30,8 @@ linearly interpolated):
 * **Twisted feet**: share of frames where a robot foot's yaw relative to the pelvis heading
   differs from the human's by more than 45°.
 * **Root**: travel ratio (robot path length over ``s`` × the human's, clips where the human
-  travels ≥ 0.5 m); root position error after aligning the start position and heading (cm);
+  travels ≥ 0.5 m); root path error (cm) after aligning the start position and turning the
+  robot's path by the one yaw that fits it best to the scaled human's;
   bounce ratio (std of the mid-hip height, robot over ``s`` × human).
 * **Feet**, with contact decided from the human alone (a foot is down when its ankle or toe is
   within 5 cm of that point's lowest height in the clip, 2nd percentile, and moves slower than
@@ -426,8 +427,13 @@ def measure(g1: G1, human: Human, robot: RobotClip, excluded_pairs: np.ndarray) 
         np.degrees(np.abs(wrap(np.arctan2(foot_axis[s_][:, 1], foot_axis[s_][:, 0]) - r_yaw))).max() for s_ in FEET))
 
     # Root: travel, drift after aligning the start, bounce.
-    h_xy = rot_z(s * (h_mid - h_mid[0]), np.full(n, h_yaw[0]))[:, :2]
-    r_xy = rot_z(r_mid - r_mid[0], np.full(n, r_yaw[0]))[:, :2]
+    # Both paths from their start; the robot's turned by the one yaw that fits it best to the
+    # human's (a one-frame heading would make a few degrees of start yaw look like drift).
+    h_xy = s * (h_mid - h_mid[0])[:, :2]
+    r_xy = (r_mid - r_mid[0])[:, :2]
+    fit = math.atan2(float(np.sum(r_xy[:, 0] * h_xy[:, 1] - r_xy[:, 1] * h_xy[:, 0])),
+                     float(np.sum(r_xy[:, 0] * h_xy[:, 0] + r_xy[:, 1] * h_xy[:, 1])))
+    r_xy = rot_z(np.concatenate([r_xy, np.zeros((n, 1))], axis=1), np.full(n, -fit))[:, :2]
     h_path = float(np.sum(np.linalg.norm(np.diff(h_xy, axis=0), axis=1)))
     r_path = float(np.sum(np.linalg.norm(np.diff(r_xy, axis=0), axis=1)))
     out["human_travel_m"] = h_path
@@ -542,7 +548,7 @@ MEASURES = [
     ("twisted_share", "frames with a foot twisted > 45° from the human's", "low", 3),
     ("robot_foot_yaw_max_deg", "largest robot foot yaw from the pelvis heading (deg)", "low", 0),
     ("travel_ratio", "root travel / scaled human travel", "one", 2),
-    ("root_cm", "root path error after aligning the start (cm)", "low", 1),
+    ("root_cm", "root path error, start and best yaw aligned (cm)", "low", 1),
     ("bounce_ratio", "vertical bounce / scaled human bounce", "one", 2),
     ("skate_cmps", "foot skating during human contact (cm/s)", "low", 1),
     ("contact_height_mm", "sole height during human contact (mm)", "zero", 1),

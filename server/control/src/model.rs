@@ -63,7 +63,7 @@ pub struct G1Model {
     pub mass_kg: f64,
 }
 
-pub(crate) fn iso_from_urdf(p: &urdf_rs::Pose) -> Isometry3<f64> {
+pub fn iso_from_urdf(p: &urdf_rs::Pose) -> Isometry3<f64> {
     let [x, y, z] = p.xyz.0;
     let [r, pch, yw] = p.rpy.0;
     Isometry3::from_parts(

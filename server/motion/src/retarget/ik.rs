@@ -93,6 +93,13 @@ impl Normal {
         }
     }
 
+    /// One scalar residual `r` with Jacobian row `row`.
+    fn add_row(&mut self, row: &Gradient, r: f64, w: f64) {
+        self.cost += w * r * r;
+        self.g += row * (w * r);
+        self.h += row * row.transpose() * w;
+    }
+
     /// One row: component `axis` of a 3-row block.
     fn add_axis(&mut self, cols: &[(usize, Vector3<f64>)], axis: usize, r: f64, w: f64) {
         self.cost += w * r * r;
@@ -281,6 +288,42 @@ impl Solver {
             }
         }
 
+        // Self-clearance: each arm sphere at least `clearance_m` outside each trunk capsule
+        // (one-sided). The residual is the overlap; its row is the contact normal times the
+        // difference of the two points' Jacobians (the closest point moves with its capsule).
+        if w.self_clearance > 0.0 {
+            let shapes = &model.clearance;
+            let mut row_cols = Columns::new();
+            for (ai, ti) in model.clearance_pairs() {
+                let (arm_body, centre, r_arm) = shapes.arm_spheres[ai];
+                let cap = &shapes.trunk[ti];
+                let c = fk.world_from_body[arm_body].transform_point(&centre.into()).coords;
+                let pose = &fk.world_from_body[cap.body];
+                let a = pose.transform_point(&cap.a_m.into()).coords;
+                let b = pose.transform_point(&cap.b_m.into()).coords;
+                let ab = b - a;
+                let t = if ab.norm_squared() > 1e-12 { ((c - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0) } else { 0.0 };
+                let closest = a + ab * t;
+                let d = c - closest;
+                let dist = d.norm();
+                let overlap = r_arm + cap.radius_m + self.config.clearance_m - dist;
+                if overlap <= 0.0 || dist < 1e-9 {
+                    continue;
+                }
+                let normal = d / dist;
+                let mut row = Gradient::zeros();
+                point_columns(model, fk, arm_body, &c, &mut row_cols);
+                for (i, col) in row_cols.as_slice() {
+                    row[*i] -= normal.dot(col);
+                }
+                point_columns(model, fk, cap.body, &closest, &mut row_cols);
+                for (i, col) in row_cols.as_slice() {
+                    row[*i] += normal.dot(col);
+                }
+                n.add_row(&row, overlap, w.self_clearance);
+            }
+        }
+
         for j in 0..ACTION_DIM {
             let dp = s.q_rad[j] - q_prev[j];
             let dd = s.q_rad[j] - self.default_q[j];
@@ -462,13 +505,51 @@ mod tests {
         }
     }
 
+    /// The self-clearance rows are the gradient of their cost too: arms pressed into the
+    /// thighs (so that pairs are active), every unknown checked by finite differences.
+    #[test]
+    fn clearance_jacobian_matches_finite_differences() {
+        let model = g1_model();
+        let cfg = crate::retarget::RetargetConfig::default();
+        let mut weights = cfg.weights.clone();
+        weights.self_clearance = 1.0;
+        for w in [&mut weights.key_body, &mut weights.hand, &mut weights.contact_ankle, &mut weights.root_pos] {
+            *w = 0.0;
+        }
+        let mut solver = Solver::new(model, weights, cfg.ik.clone(), false, [0.0; ACTION_DIM]);
+        let mut rng = Rng::new(5);
+        let mut q = [0.0; ACTION_DIM];
+        q[16] = -0.25; // left shoulder roll, inwards
+        q[20] = 0.25;
+        q[18] = 0.1; // elbows nearly straight
+        q[22] = 0.1;
+        let s = IkState { root_pos_m: Vector3::new(0.0, 0.0, 0.8), root_rot: UnitQuaternion::identity(), q_rad: q };
+        let t = targets(&mut rng);
+        let q_prev = q;
+        let n = solver.assemble(model, &s, &t, &q_prev);
+        assert!(n.cost > 1e-4, "no clearance pair is active (cost {})", n.cost);
+        let eps = 1e-6;
+        for i in 0..DOF {
+            let mut d = Gradient::zeros();
+            d[i] = eps;
+            let plus = solver.assemble(model, &Solver::step(model, &s, &d), &t, &q_prev).cost;
+            d[i] = -eps;
+            let minus = solver.assemble(model, &Solver::step(model, &s, &d), &t, &q_prev).cost;
+            let fd = (plus - minus) / (2.0 * eps) / 2.0;
+            assert!((fd - n.g[i]).abs() < 1e-5 * (1.0 + fd.abs()), "unknown {i}: analytic {} vs numeric {fd}", n.g[i]);
+        }
+    }
+
     /// From a perturbed start the solver reaches a configuration's own key bodies (the targets
     /// are exactly reachable) and stays within limits.
     #[test]
     fn solver_converges_on_reachable_targets() {
         let model = g1_model();
         let cfg = crate::retarget::RetargetConfig::default();
-        let mut solver = Solver::new(model, cfg.weights.clone(), cfg.ik.clone(), false, [0.0; ACTION_DIM]);
+        // Random configurations put arms inside the body, where the clearance term rightly
+        // keeps the solver from the targets: here only convergence is tested.
+        let weights = crate::retarget::IkWeights { self_clearance: 0.0, ..cfg.weights.clone() };
+        let mut solver = Solver::new(model, weights, cfg.ik.clone(), false, [0.0; ACTION_DIM]);
         let mut rng = Rng::new(9);
         let mut fk = FkState::default();
         for _ in 0..10 {

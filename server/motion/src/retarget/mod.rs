@@ -59,7 +59,8 @@ pub use model::{G1Proportions, RobotModel};
 /// 2: SMPL sources lose their rest pose's pelvis and torso tilt ([`crate::CanonicalMap::rest_tilt_rad`]).
 /// 3: output joints move at most at their URDF velocity limits from one frame to the next.
 /// 4: BVH position channels below the root are applied (they were ignored: walks on the spot).
-pub const RETARGET_VERSION: u32 = 4;
+/// 5: the arms keep clear of the trunk and legs (a self-clearance term on the URDF's shapes).
+pub const RETARGET_VERSION: u32 = 5;
 
 /// The output rate of retargeted clips.
 pub const OUTPUT_FPS: f64 = 50.0;
@@ -136,6 +137,9 @@ pub struct IkConfig {
     /// need, zero-phase in batch (`filter::slew_limit_zero_phase`), causally live. Without
     /// it a joint could jump by radians in one frame (177 rad/s against a 37 rad/s limit).
     pub joint_speed_limit_scale: f64,
+    /// Gap the self-clearance term keeps between the arm and the trunk/leg collision shapes
+    /// (m; the URDF's shapes, see [`model::ClearanceShapes`]).
+    pub clearance_m: f64,
 }
 
 /// Weights of the IK's squared residuals (position residuals in metres, direction residuals
@@ -159,6 +163,9 @@ pub struct IkWeights {
     pub temporal: f64,
     /// Joint angles towards the default pose.
     pub posture: f64,
+    /// One-sided: arm collision shapes closer to the trunk and leg shapes than
+    /// [`IkConfig::clearance_m`] (metres of overlap).
+    pub self_clearance: f64,
 }
 
 /// Every choice of the retargeting; part of the cache key.
@@ -201,6 +208,7 @@ impl Default for RetargetConfig {
                 restart_error_m: 0.05,
                 restart_iters: 15,
                 joint_speed_limit_scale: 1.0,
+                clearance_m: 0.01,
             },
             weights: IkWeights {
                 key_body: 1.0,
@@ -214,6 +222,7 @@ impl Default for RetargetConfig {
                 ground: 200.0,
                 temporal: 1e-4,
                 posture: 1e-5,
+                self_clearance: 50.0,
             },
         }
     }
@@ -234,6 +243,8 @@ impl RetargetConfig {
             ("ik.initial_damping", self.ik.initial_damping),
             ("ik.restart_error_m", self.ik.restart_error_m),
             ("ik.joint_speed_limit_scale", self.ik.joint_speed_limit_scale),
+            ("ik.clearance_m", self.ik.clearance_m),
+            ("weights.self_clearance", self.weights.self_clearance),
             ("weights.key_body", self.weights.key_body),
             ("weights.hand", self.weights.hand),
             ("weights.contact_ankle", self.weights.contact_ankle),

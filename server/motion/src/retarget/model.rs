@@ -67,6 +67,28 @@ impl SoleBox {
     }
 }
 
+/// A capsule fixed in an IK body: a segment and a radius (a URDF sphere is a capsule of zero
+/// length; a URDF cylinder becomes the capsule around its axis).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Capsule {
+    pub body: usize,
+    pub a_m: Vector3<f64>,
+    pub b_m: Vector3<f64>,
+    pub radius_m: f64,
+}
+
+/// What the IK's self-clearance term keeps apart, from the URDF's collision shapes: spheres
+/// along the arm shapes (shoulder yaw, elbow and hand links; their ends and middle) against
+/// the trunk and leg shapes (pelvis, torso, thighs, shins). The arms are where retargeted
+/// human motion most often passes through the G1: its thighs and hips are wider than a
+/// person's relative to its arms.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ClearanceShapes {
+    /// (body, centre in the body frame, radius).
+    pub arm_spheres: Vec<(usize, Vector3<f64>, f64)>,
+    pub trunk: Vec<Capsule>,
+}
+
 /// A key body that is not fixed to its segment's base frame: the first joint of the limb (hip
 /// pitch, shoulder pitch) swings it about an axis through an offset pivot. Given the limb's
 /// direction, [`Swing::key_position`] estimates that joint's angle (the direction's rotation
@@ -137,6 +159,8 @@ pub struct RobotModel {
     pub torso_body: usize,
     /// Sole box of each foot (left, right) in the ankle roll body's frame.
     pub soles: [SoleBox; 2],
+    /// The arm and trunk collision shapes the IK keeps apart.
+    pub clearance: ClearanceShapes,
     /// For each body, a bit mask of the joints on its chain from the pelvis.
     pub ancestors: [u32; NUM_BODIES],
     pub proportions: G1Proportions,
@@ -283,11 +307,14 @@ impl RobotModel {
             };
         }
 
+        let clearance = clearance_shapes(model, &body_map, torso_body);
+
         let mut out = Self {
             joints,
             key_bodies,
             torso_body,
             soles,
+            clearance,
             ancestors,
             default_pose_rad,
             proportions: G1Proportions {
@@ -306,6 +333,12 @@ impl RobotModel {
         };
         out.proportions = out.measure();
         Ok(out)
+    }
+
+    /// Every arm sphere against every trunk capsule: (sphere, capsule) indices.
+    pub fn clearance_pairs(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        let n = self.clearance.trunk.len();
+        (0..self.clearance.arm_spheres.len()).flat_map(move |a| (0..n).map(move |t| (a, t)))
     }
 
     /// Proportions at the zero pose, pelvis at the origin.
@@ -377,4 +410,41 @@ impl RobotModel {
             *v = v.clamp(j.lower_rad, j.upper_rad);
         }
     }
+}
+
+/// IK bodies by what they carry (ExBody2 joint `i` moves body `i + 1`): the arms from the
+/// shoulder yaw joints down, and the trunk and legs the arms must clear.
+const ARM_BODIES: [usize; 4] = [18, 19, 22, 23];
+const LEG_BODIES: [usize; 4] = [2, 4, 8, 10];
+
+fn clearance_shapes(model: &G1Model, body_map: &[Option<usize>], torso_body: usize) -> ClearanceShapes {
+    let mut out = ClearanceShapes::default();
+    for link in &model.robot.links {
+        let Some((twin_body, body_from_link)) = model.frames.get(&link.name) else { continue };
+        let Some(body) = body_map.get(*twin_body).copied().flatten() else { continue };
+        let arm = ARM_BODIES.contains(&body);
+        let trunk = body == 0 || body == torso_body || LEG_BODIES.contains(&body);
+        if !(arm || trunk) {
+            continue;
+        }
+        for c in &link.collision {
+            let pose = body_from_link * exbody_control::model::iso_from_urdf(&c.origin);
+            let (half, radius) = match c.geometry {
+                Geometry::Cylinder { radius, length } => (0.5 * length, radius),
+                Geometry::Capsule { radius, length } => (0.5 * length, radius),
+                Geometry::Sphere { radius } => (0.0, radius),
+                _ => continue,
+            };
+            let a = pose.transform_point(&Point3::new(0.0, 0.0, -half)).coords;
+            let b = pose.transform_point(&Point3::new(0.0, 0.0, half)).coords;
+            if arm {
+                for t in [0.0, 0.5, 1.0] {
+                    out.arm_spheres.push((body, a + (b - a) * t, radius));
+                }
+            } else {
+                out.trunk.push(Capsule { body, a_m: a, b_m: b, radius_m: radius });
+            }
+        }
+    }
+    out
 }

@@ -355,6 +355,71 @@ fn the_g1_as_its_own_human_recovers_its_joint_angles() {
     }
 }
 
+/// Deepest overlap (m) of any arm sphere with any trunk or leg capsule of the model.
+fn deepest_arm_overlap(model: &RobotModel, root: &Isometry3<f64>, q: &[f64; ACTION_DIM]) -> f64 {
+    let mut fk = FkState::default();
+    model.forward(root, q, &mut fk);
+    let c = &model.clearance;
+    model
+        .clearance_pairs()
+        .map(|(ai, ti)| {
+            let (body, centre, r) = c.arm_spheres[ai];
+            let cap = &c.trunk[ti];
+            let p = fk.world_from_body[body].transform_point(&Point3::from(centre)).coords;
+            let a = fk.world_from_body[cap.body].transform_point(&Point3::from(cap.a_m)).coords;
+            let b = fk.world_from_body[cap.body].transform_point(&Point3::from(cap.b_m)).coords;
+            let t = ((p - a).dot(&(b - a)) / (b - a).norm_squared().max(1e-12)).clamp(0.0, 1.0);
+            r + cap.radius_m - (p - (a + (b - a) * t)).norm()
+        })
+        .fold(0.0, f64::max)
+}
+
+/// A "human" whose hands hang inside the G1's thighs (the G1's own pose with the arms pressed
+/// in): the retargeter keeps the arms clear of the body, and only as far as it must (the
+/// hands stay near their targets); without the term it reproduces the overlap.
+#[test]
+fn arms_against_the_body_are_kept_clear() {
+    let model = g1_model();
+    assert!(model.clearance.arm_spheres.len() >= 12 && model.clearance.trunk.len() >= 8, "{:?}", model.clearance);
+    let (mut h, map, mut qs, roots) = synthetic_clip(2.0, 50.0);
+    let mut fk = FkState::default();
+    for (i, (q, root)) in qs.iter_mut().zip(&roots).enumerate() {
+        q[16] = -0.4;
+        q[20] = 0.4;
+        q[15] = 0.0;
+        q[19] = 0.0;
+        q[18] = 0.05;
+        q[22] = 0.05;
+        model.forward(root, q, &mut fk);
+        let k = fk.key_positions(model);
+        for (slot, key_index) in [(12, key::LEFT_SHOULDER), (13, key::LEFT_ELBOW), (14, key::LEFT_HAND),
+            (15, key::RIGHT_SHOULDER), (16, key::RIGHT_ELBOW), (17, key::RIGHT_HAND)]
+        {
+            h.positions_m[i][slot] = [k[key_index].x, k[key_index].y, k[key_index].z];
+        }
+    }
+    let deepest_in = qs.iter().zip(&roots).map(|(q, r)| deepest_arm_overlap(model, r, q)).fold(0.0, f64::max);
+    assert!(deepest_in > 0.03, "the test pose should overlap: {deepest_in} m");
+    let base = RetargetConfig { smoothing_sigma_frames: 0.0, ..RetargetConfig::default() };
+    let run = |cfg: &RetargetConfig| {
+        let (clip, _, _) = metrics::retarget_and_evaluate(model, &h, &map, &info("arms", Label::Other), cfg).expect("retarget");
+        let deepest = clip.frames.iter().map(|f| deepest_arm_overlap(model, &f.root_pose(), &f.joint_pos_rad)).fold(0.0, f64::max);
+        (clip, deepest)
+    };
+    let (_, without) = run(&RetargetConfig { weights: IkWeights { self_clearance: 0.0, ..base.weights.clone() }, ..base.clone() });
+    let (clip, with) = run(&base);
+    eprintln!("deepest arm overlap: human pose {deepest_in:.3} m, without the term {without:.3} m, with it {with:.3} m");
+    assert!(without > 0.02, "without the term the overlap is reproduced: {without} m");
+    assert!(with < 0.005, "with the term the arms stay clear: {with} m");
+    // Clear, but not flung out: the hands stay within 10 cm of the scaled targets.
+    let mut fk = FkState::default();
+    let frame = &clip.frames[clip.frames.len() / 2];
+    model.forward(&frame.root_pose(), &frame.joint_pos_rad, &mut fk);
+    let hand_spread = (fk.key_position(model, key::LEFT_HAND) - fk.key_position(model, key::RIGHT_HAND)).norm();
+    let shoulder_spread = (fk.key_position(model, key::LEFT_SHOULDER) - fk.key_position(model, key::RIGHT_SHOULDER)).norm();
+    assert!(hand_spread < shoulder_spread + 0.25, "hands {hand_spread} m apart, shoulders {shoulder_spread} m");
+}
+
 #[test]
 fn bad_input_is_refused() {
     let (mut h, map, _, _) = synthetic_clip(0.2, 50.0);
