@@ -79,6 +79,8 @@ def spoiled(clip: rq.RobotClip, **changes) -> rq.RobotClip:
         joints["left_knee_joint"][N // 2] += 1.0
     if "twist" in changes:
         joints["left_hip_yaw_joint"][:] = changes["twist"]
+    if changes.get("straight"):
+        joints["left_knee_joint"][:] = 0.0
     return rq.RobotClip(fps=clip.fps, root_pos=root, root_quat=clip.root_quat.copy(), joints=joints)
 
 
@@ -105,6 +107,7 @@ def test_a_perfect_retarget_scores_zero(base):
     assert m["limb_mean_deg"] < 0.5
     assert m["foot_yaw_deg"] < 1.0
     assert m["twisted_share"] == 0.0
+    assert m["flipped_leg_share"] == 0.0
     assert abs(m["travel_ratio"] - 1.0) < 0.02
     assert m["root_cm"] < 0.5
     assert abs(m["bounce_ratio"] - 1.0) < 0.05
@@ -155,7 +158,9 @@ def test_a_leg_twisted_about_its_hip_yaw_shows_as_twisted_feet(g1, base):
     clip, human, excluded, _ = base
     m = rq.measure(g1, human, spoiled(clip, twist=2.0), excluded)
     assert m["twisted_share"] > 0.5
-    assert m["robot_foot_yaw_max_deg"] > 90
+    assert m["flipped_leg_share"] == 0.0  # the knee still bends like the human's
+    m = rq.measure(g1, human, spoiled(clip, twist=2.0, straight=True), excluded)
+    assert m["flipped_leg_share"] > 0.3
 
 
 def test_the_verdict_is_two_sided():

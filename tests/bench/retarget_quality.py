@@ -28,7 +28,11 @@ linearly interpolated):
   upper arm, forearm and torso (mid-hip → mid-shoulder), each in its heading frame; foot yaw
   (ankle → toe, horizontal) relative to the heading, robot minus human.
 * **Twisted feet**: share of frames where a robot foot's yaw relative to the pelvis heading
-  differs from the human's by more than 45°.
+  differs from the human's by more than 45°. Counted only
+  while the human's torso is within 45° of vertical (lying or flipping has no heading) and
+  the foot is not pointing steeply up or down; formats without toes (DeepMimic) get none.
+  And legs turned about their own axis: leg-frames with hip yaw beyond 1.5 rad on a straight
+  knee (< 0.2 rad) where the human's knee bends more than 0.5 rad.
 * **Root**: travel ratio (robot path length over ``s`` × the human's, clips where the human
   travels ≥ 0.5 m); root path error (cm) after aligning the start position and turning the
   robot's path by the one yaw that fits it best to the scaled human's;
@@ -340,12 +344,14 @@ def human_contacts(ankle: np.ndarray, toe: np.ndarray | None, fps: float) -> np.
 
 # ------------------------------------------------------------------ the measures
 
-def measure(g1: G1, human: Human, robot: RobotClip, excluded_pairs: np.ndarray) -> dict:
+def measure(g1: G1, human: Human, robot: RobotClip, excluded_pairs: np.ndarray, max_secs: float | None = None) -> dict:
     n = len(robot.root_pos)
     if n < 3:
         raise QualityError(f"{human.name}: the robot clip has {n} frames")
     times = np.arange(n) / robot.fps
     keep = times <= (len(human.points) - 1) / human.fps + 1e-9
+    if max_secs is not None:
+        keep &= times <= max_secs + 1e-9
     times = times[keep]
     n = len(times)
     hp = resample_human(human, times)
@@ -403,28 +409,41 @@ def measure(g1: G1, human: Human, robot: RobotClip, excluded_pairs: np.ndarray) 
     # Foot yaw relative to the heading, and twisted feet.
     # A foot's yaw is only defined while it is not pointing steeply up or down: frames where
     # either side's horizontal ankle -> toe length is under half its median are left out.
+    # Only while the human stands upright (torso within 45° of vertical: lying, rolling and
+    # flipping have no heading to measure a foot's yaw from) and only for formats with toes.
+    h_torso = h_sh - h_mid
+    upright = h_torso[:, 2] > np.cos(np.radians(45)) * np.linalg.norm(h_torso, axis=1)
     twisted = np.zeros(n, dtype=bool)
-    counted = np.ones(n, dtype=bool)
-    foot_yaw_err = []
+    foot_yaw_err, robot_yaw = [], []
+    toes = human.has("left_foot") and human.has("right_foot")
     for side in FEET:
         ax = foot_axis[side]
         r_foot_yaw = wrap(np.arctan2(ax[:, 1], ax[:, 0]) - r_yaw)
-        flat = np.linalg.norm(ax[:, :2], axis=1) > 0.5
-        if human.has(f"{side}_foot"):
-            d = hj[f"{side}_foot"] - hj[f"{side}_ankle"]
-            h_foot_yaw = wrap(np.arctan2(d[:, 1], d[:, 0]) - h_yaw)
-            horizontal = np.linalg.norm(d[:, :2], axis=1)
-            flat &= horizontal > 0.5 * np.median(horizontal)
-        else:
-            h_foot_yaw = np.zeros(n)  # no toes (DeepMimic): the foot is taken to point ahead
+        flat = upright & (np.linalg.norm(ax[:, :2], axis=1) > 0.5)
+        robot_yaw.append(np.degrees(np.abs(r_foot_yaw[flat])))
+        if not toes:
+            continue
+        d = hj[f"{side}_foot"] - hj[f"{side}_ankle"]
+        h_foot_yaw = wrap(np.arctan2(d[:, 1], d[:, 0]) - h_yaw)
+        horizontal = np.linalg.norm(d[:, :2], axis=1)
+        flat &= horizontal > 0.5 * np.median(horizontal)
         e = np.degrees(np.abs(wrap(r_foot_yaw - h_foot_yaw)))
         foot_yaw_err.append(e[flat])
         twisted |= flat & (e > TWIST_DEG)
-        counted &= flat
-    out["foot_yaw_deg"] = float(np.mean(np.concatenate(foot_yaw_err)))
-    out["twisted_share"] = float(np.mean(twisted))
-    out["robot_foot_yaw_max_deg"] = float(max(
-        np.degrees(np.abs(wrap(np.arctan2(foot_axis[s_][:, 1], foot_axis[s_][:, 0]) - r_yaw))).max() for s_ in FEET))
+    measured = np.concatenate(foot_yaw_err) if foot_yaw_err else np.zeros(0)
+    out["foot_yaw_deg"] = float(np.mean(measured)) if measured.size else None
+    out["twisted_share"] = float(np.mean(twisted)) if toes else None
+    # A leg turned about its own axis: hip yaw beyond 1.5 rad on a straight knee (< 0.2 rad)
+    # while the human's knee bends more than 0.5 rad (the bend went the wrong way round).
+    flipped = 0
+    for side in FEET:
+        th = hj[f"{side}_knee"] - hj[f"{side}_hip"]
+        sh = hj[f"{side}_ankle"] - hj[f"{side}_knee"]
+        bend = np.radians(angle_between(th, sh))
+        yaw = np.abs(robot.joints[f"{side}_hip_yaw_joint"][:n])
+        knee = robot.joints[f"{side}_knee_joint"][:n]
+        flipped += int(np.sum((yaw > 1.5) & (knee < 0.2) & (bend > 0.5)))
+    out["flipped_leg_share"] = flipped / (2 * n)
 
     # Root: travel, drift after aligning the start, bounce.
     # Both paths from their start; the robot's turned by the one yaw that fits it best to the
@@ -524,7 +543,7 @@ def cmd_measure(args) -> int:
             if rpath is None:
                 row["by"][name] = {"missing": f"no {h.name}.exmotion or .npz in {folder}"}
                 continue
-            row["by"][name] = measure(g1, h, load_robot(rpath), excluded)
+            row["by"][name] = measure(g1, h, load_robot(rpath), excluded, args.max_secs)
             row["by"][name]["file"] = str(rpath)
         clips.append(row)
         print(f"{h.name}: " + ", ".join(f"{n} key-body {r['by'][n].get('keybody_cm', float('nan')):.1f} cm"
@@ -546,7 +565,7 @@ MEASURES = [
     ("limb_mean_deg", "limb direction error, mean of 5 limbs (deg)", "low", 1),
     ("foot_yaw_deg", "foot yaw error vs the human (deg)", "low", 1),
     ("twisted_share", "frames with a foot twisted > 45° from the human's", "low", 3),
-    ("robot_foot_yaw_max_deg", "largest robot foot yaw from the pelvis heading (deg)", "low", 0),
+    ("flipped_leg_share", "leg-frames turned about the leg's axis (hip yaw > 1.5 rad, knee straight, human's bent)", "low", 4),
     ("travel_ratio", "root travel / scaled human travel", "one", 2),
     ("root_cm", "root path error, start and best yaw aligned (cm)", "low", 1),
     ("bounce_ratio", "vertical bounce / scaled human bounce", "one", 2),
@@ -563,6 +582,9 @@ MEASURES = [
 ]
 
 
+MAX_KEYS = ("penetration_max_mm", "self_max_cm", "speed_max_ratio")
+
+
 def aggregate(clips: list[dict], name: str, key: str) -> float | None:
     """Frame-weighted mean over the clips that have the measure (max for the max measures)."""
     vals, w = [], []
@@ -575,7 +597,7 @@ def aggregate(clips: list[dict], name: str, key: str) -> float | None:
         w.append(r["frames"])
     if not vals:
         return None
-    if key in ("penetration_max_mm", "self_max_cm", "speed_max_ratio"):
+    if key in MAX_KEYS:
         return float(max(vals))
     return float(np.average(vals, weights=w))
 
@@ -601,12 +623,13 @@ def fmt(v, digits: int) -> str:
     return f"{v:.{digits}f}"
 
 
-def render(report: dict, speed: dict | None = None, trackability: dict | None = None, command: str = "") -> str:
+def render(report: dict) -> str:
     names = report["retargeters"]
     clips = report["clips"]
+    speed, trackability, command = report.get("speed"), report.get("trackability"), report.get("command")
     lines = []
     if command:
-        lines += [f"Made by `{command}`.", ""]
+        lines += [f"Made by `{command}`" + (f" on {report['machine']}" if report.get("machine") else "") + ".", ""]
     lines += [f"{len(clips)} clips; robot bodies from {report['model']}; human from `exbody motion export-human`. "
               f"Self-penetration leaves out the pairs that touch in the default pose: "
               f"{', '.join(report['excluded_pairs']) or 'none'}.", ""]
@@ -639,6 +662,11 @@ def render(report: dict, speed: dict | None = None, trackability: dict | None = 
             lines.append(f"| loops without a fall, TWIST2 in the {'twin' if sim == 'twin' else 'MuJoCo'} | "
                          + " | ".join(fmt(None if x is None else 100 * x, 1) + ("%" if x is not None else "")
                                       for x in vals) + " | " + {"first": names[0], "second": names[1]}.get(v, v) + " |")
+    for n, detail in (report.get("speed_detail") or {}).items():
+        lines.append(f"\nSpeed, {n}: {detail}.")
+    if trackability:
+        lines.append(f"\nTrackability: TWIST2 (`{TWIST2_MANIFEST}`) tracking each retargeter's clips with "
+                     f"`exbody eval`, {report.get('loops', '?')} loops a clip in each simulator.")
     if len(names) == 2:
         lines += ["", f"**{names[0]} better on {verdicts['first']}, {names[1]} better on {verdicts['second']}, "
                       f"within 10% on {verdicts['within 10%'] + verdicts['equal']}** (frame-weighted means over the "
@@ -661,13 +689,23 @@ def render(report: dict, speed: dict | None = None, trackability: dict | None = 
     return "\n".join(lines) + "\n"
 
 
+TWIST2_MANIFEST = "policies/twist2_g1_29dof_tracker.toml"
+SECTION_INTRO = (
+    "Written by `tests/bench/retarget_bench.py` (`./dev bench-retarget-peer`); the tables above come from "
+    "another program and are kept. These measures do not come from either retargeter: the human's own key points "
+    "(one global scale, root position and heading aligned), MuJoCo's forward kinematics and collision capsules of "
+    "holosoma's G1 MJCF, contacts from the human's feet; their definitions are in "
+    "`tests/bench/retarget_quality.py` and `tests/test_retarget_quality.py` shows each can fail. The peer is "
+    "[holosoma-retargeting](https://pypi.org/project/holosoma-retargeting/) 0.1.0 in its own venv "
+    "(`tests/bench/retarget_peer/`), fed the same human joints. GMR publishes 35-70 frames/s; it was not run here.")
 MARK_BEGIN = "<!-- human-relative -->"
 MARK_END = "<!-- /human-relative -->"
 
 
 def write_section(doc: Path, body: str) -> None:
     text = doc.read_text() if doc.exists() else ""
-    section = f"{MARK_BEGIN}\n{body}{MARK_END}\n"
+    section = (f"{MARK_BEGIN}\n## Against the human, side by side with a peer retargeter (generated)\n\n"
+               f"{SECTION_INTRO}\n\n{body}{MARK_END}\n")
     if MARK_BEGIN in text and MARK_END in text:
         a = text.index(MARK_BEGIN)
         b = text.index(MARK_END) + len(MARK_END) + 1
@@ -679,7 +717,7 @@ def write_section(doc: Path, body: str) -> None:
 
 def cmd_report(args) -> int:
     report = json.loads(Path(args.json).read_text())
-    body = render(report, report.get("speed"), report.get("trackability"), report.get("command", ""))
+    body = render(report)
     if args.write:
         write_section(Path(args.write), body)
     else:
@@ -694,6 +732,7 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--human", required=True, help="folder of <clip>.human.json")
     m.add_argument("--robot", action="append", required=True, help="NAME=FOLDER of <clip>.exmotion / .npz")
     m.add_argument("--json", required=True)
+    m.add_argument("--max-secs", type=float, help="measure the first seconds of each clip only")
     r = sub.add_parser("report")
     r.add_argument("--json", required=True)
     r.add_argument("--write", help="a Markdown file whose human-relative section to (re)write")

@@ -454,6 +454,16 @@ fn main() -> Result<()> {
         config.fingerprint()
     );
 
+    // The human-relative section (against the human and the peer retargeter) is written by
+    // tests/bench/retarget_bench.py; keep it.
+    if let Ok(old) = std::fs::read_to_string(&args.out)
+        && let (Some(a), Some(b)) = (old.find(HUMAN_RELATIVE_BEGIN), old.find(HUMAN_RELATIVE_END))
+        && a < b
+    {
+        md.push('\n');
+        md.push_str(&old[a..b + HUMAN_RELATIVE_END.len()]);
+        md.push('\n');
+    }
     std::fs::write(&args.out, &md).with_context(|| format!("write {}", args.out.display()))?;
     eprintln!(
         "wrote {} ({} clips, walk error {} cm, {:.0} frames/s)",
@@ -466,3 +476,5 @@ fn main() -> Result<()> {
 }
 
 const METHOD: &str = include_str!("retarget_method.md");
+const HUMAN_RELATIVE_BEGIN: &str = "<!-- human-relative -->";
+const HUMAN_RELATIVE_END: &str = "<!-- /human-relative -->";
