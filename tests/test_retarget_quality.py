@@ -170,6 +170,9 @@ def test_the_verdict_is_two_sided():
     assert rq.judge(1.1, 1.5, "one") == "first"
     assert rq.judge(0.6, 1.2, "one") == "second"
     assert rq.judge(-3.0, 1.0, "zero") == "second"
+    assert rq.judge(4667.0, 1.5, "high") == "first"
+    assert rq.judge(0.75, 1.0, "high") == "second"
+    assert rq.judge(0.95, 1.0, "high") == "within 10%"
 
 
 def test_the_report_section_is_replaced_in_place(tmp_path, g1, base):

@@ -610,6 +610,11 @@ def judge(a: float | None, b: float | None, better: str) -> str:
         a, b = abs(a - 1), abs(b - 1)
     elif better == "zero":
         a, b = abs(a), abs(b)
+    elif better == "high":
+        a, b = -a, -b
+        if abs(a - b) <= 0.1 * max(abs(a), abs(b)):
+            return "within 10%"
+        return "first" if a < b else "second"
     if max(a, b) < 1e-9:
         return "equal"
     if abs(a - b) <= 0.1 * max(a, b):
@@ -648,7 +653,7 @@ def render(report: dict) -> str:
         lines.append(f"| {label} | " + " | ".join(fmt(x, digits) for x in vals) + f" | {verdict} |")
     if speed:
         vals = [speed.get(n) for n in names]
-        v = judge(*(None if x is None else -x for x in vals), "low") if len(names) == 2 else "-"
+        v = judge(*vals, "high") if len(names) == 2 else "-"
         if v in verdicts:
             verdicts[v] += 1
         lines.append("| frames/s on one core (output frames) | " + " | ".join(fmt(x, 1) for x in vals) + " | "
@@ -656,10 +661,10 @@ def render(report: dict) -> str:
     if trackability:
         for sim in ("twin", "mujoco"):
             vals = [trackability.get(n, {}).get(sim) for n in names]
-            v = judge(*(None if x is None else -x for x in vals), "low") if len(names) == 2 else "-"
+            v = judge(*vals, "high") if len(names) == 2 else "-"
             if v in verdicts:
                 verdicts[v] += 1
-            lines.append(f"| loops without a fall, TWIST2 in the {'twin' if sim == 'twin' else 'MuJoCo'} | "
+            lines.append(f"| loops without a fall, TWIST2 in {'the twin' if sim == 'twin' else 'MuJoCo'} | "
                          + " | ".join(fmt(None if x is None else 100 * x, 1) + ("%" if x is not None else "")
                                       for x in vals) + " | " + {"first": names[0], "second": names[1]}.get(v, v) + " |")
     for n, detail in (report.get("speed_detail") or {}).items():

@@ -117,6 +117,38 @@ pub struct ClipResult {
     /// a loop fell and the clip could be checked.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reference_at_fall: Option<String>,
+    /// Loops in which the twin's fall rule tripped while the reference itself was as low or as
+    /// tilted (a deep squat, a bow): not counted as falls ([`fell`]). Older reports: 0.
+    #[serde(default)]
+    pub reference_low_loops: usize,
+}
+
+/// How far below the reference's pelvis (m) and how much more tilted than it (rad) the robot
+/// may be before a trip of the twin's fall rule counts as a fall.
+pub const FALL_HEIGHT_MARGIN_M: f64 = 0.15;
+pub const FALL_TILT_MARGIN_RAD: f64 = 0.5;
+
+/// Whether the twin's fall rule tripped (`s.fallen`: pelvis below `fallen_height_m` or tilted
+/// beyond `fallen_tilt_rad`) and whether the reference explains it. A trip is a fall unless
+/// the reference's own pelvis is as low (within [`FALL_HEIGHT_MARGIN_M`]) where the height
+/// tripped it, and as tilted (within [`FALL_TILT_MARGIN_RAD`]) where the tilt did: a squat
+/// whose pelvis goes down to 0.40 m, tracked, is not a fall; 0.20 m below it still is.
+pub fn fall_check(s: &Sensors, reference: &MotionFrame, config: &TwinConfig) -> (bool, bool) {
+    if !s.fallen {
+        return (false, false);
+    }
+    let [_, x, y, _] = s.base_quat_wxyz;
+    let tilt = (1.0 - 2.0 * (x * x + y * y)).clamp(-1.0, 1.0).acos();
+    let [_, rx, ry, _] = reference.root_quat_wxyz;
+    let ref_tilt = (1.0 - 2.0 * (rx * rx + ry * ry)).clamp(-1.0, 1.0).acos();
+    let height = s.base_pos_m[2];
+    let ref_height = reference.root_pos_m[2];
+    let low = !(height >= config.sim.fallen_height_m);
+    let tilted = !(tilt <= config.sim.fallen_tilt_rad);
+    let low_unasked = low && !(height >= ref_height - FALL_HEIGHT_MARGIN_M);
+    let tilted_unasked = tilted && !(tilt <= ref_tilt + FALL_TILT_MARGIN_RAD);
+    let fell = low_unasked || tilted_unasked || !(low || tilted);
+    (fell, !fell)
 }
 
 /// A seeded ±`amp` perturbation (xorshift: no dependency, the same on every machine).
@@ -164,7 +196,7 @@ pub fn run_clip(
     loops: usize,
     mut trace: Option<(&mut dyn std::io::Write, usize)>,
     mut on_loop: impl FnMut(),
-) -> Result<(Vec<f64>, ErrorSums, Vec<StepErrors>)> {
+) -> Result<ClipRun> {
     let hz = config.control_hz();
     let dt = 1.0 / hz;
     let ticks = (player.pass_secs() * hz).floor() as u64;
@@ -175,7 +207,9 @@ pub fn run_clip(
     let mut falls = Vec::new();
     let mut total = ErrorSums::default();
     let mut per_loop = Vec::new();
+    let mut reference_low_loops = 0;
     for k in 0..loops {
+        let mut low_by_reference = false;
         let first = &frames[0];
         let mut q0 = [0.0; ACTION_DIM];
         q0.copy_from_slice(&first.joint_pos_rad[..ACTION_DIM]);
@@ -215,18 +249,31 @@ pub fn run_clip(
             }
             let wrists = policy.wrist_command();
             s = sim.step(&targets, wrists.as_ref())?;
-            if s.fallen {
+            let next = tick as usize + 1;
+            let (fell, asked) = fall_check(&s, &frames[next], config);
+            low_by_reference |= asked;
+            if fell {
                 falls.push((tick + 1) as f64 * dt);
                 break;
             }
-            let next = tick as usize + 1;
             sums.add(&errors_against(&s, &frames[next], &ref_keys[next], fk));
         }
         per_loop.push(sums.mean());
         total.merge(&sums);
+        reference_low_loops += usize::from(low_by_reference);
         on_loop();
     }
-    Ok((falls, total, per_loop))
+    Ok(ClipRun { falls, errors: total, loop_means: per_loop, reference_low_loops })
+}
+
+/// What [`run_clip`] measured.
+pub struct ClipRun {
+    /// Time of each loop's fall (seconds into the loop), for the loops that fell.
+    pub falls: Vec<f64>,
+    pub errors: ErrorSums,
+    pub loop_means: Vec<StepErrors>,
+    /// Loops in which the fall rule tripped as the reference asked ([`fall_check`]).
+    pub reference_low_loops: usize,
 }
 
 /// Every importable motion file under `paths` (folders searched recursively), sorted.
@@ -398,7 +445,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
                             }
                             mujoco.as_mut().context("mujoco")?
                         };
-                        let (falls, errors, loop_means) =
+                        let ClipRun { falls, errors, loop_means, reference_low_loops } =
                             run_clip(sim, policy, player, &fk, cfg, args.loops, None, || bar.inc(1))?;
                         if !falls.is_empty() {
                             say(bar, format!(
@@ -419,6 +466,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
                             loops: args.loops,
                             falls_at_secs: falls,
                             reference_at_fall: None,
+                            reference_low_loops,
                             errors,
                             loop_means,
                         });
@@ -608,7 +656,8 @@ mod tests {
         let mut sim = Oracle { player: clip(), config: config.clone(), tick: 0, offset_rad };
         let manifest = crate::assets::repo_file("policies/exbody2_student.toml");
         let mut policy = crate::assets::load_policy(&manifest).expect("policy");
-        let (falls, sums, per_loop) = run_clip(&mut sim, &mut policy, &clip(), &fk, &config, 2, None, || {}).expect("run");
+        let ClipRun { falls, errors: sums, loop_means: per_loop, .. } =
+            run_clip(&mut sim, &mut policy, &clip(), &fk, &config, 2, None, || {}).expect("run");
         assert!(falls.is_empty());
         assert_eq!(per_loop.len(), 2);
         assert_eq!(sums.steps, 2 * 100, "every step of both loops is counted (2 s at 50 Hz)");
@@ -633,6 +682,54 @@ mod tests {
         assert!(e.vel_mps < 1e-9, "the root did not move differently: {}", e.vel_mps);
     }
 
+    /// The fall rule against the reference: low or tilted as the reference asks is no fall;
+    /// lower or more tilted than it by more than the margins is; a standing reference makes
+    /// every trip a fall.
+    #[test]
+    fn a_squat_the_reference_asks_for_is_not_a_fall() {
+        let config = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+        let h = config.sim.fallen_height_m;
+        let tilt_quat = |a: f64| [(a / 2.0).cos(), (a / 2.0).sin(), 0.0, 0.0];
+        let state = |height: f64, tilt: f64| {
+            let raw = RawState {
+                sim_time_secs: 0.0,
+                base_pos_m: [0.0, 0.0, height],
+                base_quat_wxyz: tilt_quat(tilt),
+                base_lin_vel_world_mps: [0.0; 3],
+                base_ang_vel_body_radps: [0.0; 3],
+                joint_pos_rad: [0.0; ACTION_DIM],
+                joint_vel_radps: [0.0; ACTION_DIM],
+                joint_torque_nm: [0.0; ACTION_DIM],
+                foot_contact: [true; 2],
+                wrists: None,
+            };
+            Sensors::from_state(&raw, &config)
+        };
+        let reference = |height: f64, tilt: f64| {
+            let mut f = exbody_motion::BuiltinProgram::from_toml_with(
+                exbody_motion::BUILTIN_MOTIONS_TOML, config.default_pose(), config.sim.spawn_height_m, false)
+            .expect("program")
+            .frame("t", 0, 0.0);
+            f.root_pos_m[2] = height;
+            f.root_quat_wxyz = tilt_quat(tilt);
+            f
+        };
+        // Standing: no trip.
+        assert_eq!(fall_check(&state(0.75, 0.0), &reference(0.75, 0.0), &config), (false, false));
+        // Down to 0.40 m where the reference squats to 0.38 m: tripped, asked for, no fall.
+        assert_eq!(fall_check(&state(h - 0.05, 0.1), &reference(h - 0.07, 0.1), &config), (false, true));
+        // The same height while the reference stands, or squats 0.2 m less deep: a fall.
+        assert_eq!(fall_check(&state(h - 0.05, 0.1), &reference(0.75, 0.0), &config), (true, false));
+        assert_eq!(fall_check(&state(h - 0.05, 0.1), &reference(h - 0.05 + FALL_HEIGHT_MARGIN_M + 0.05, 0.1), &config), (true, false));
+        // Tilted 1.2 rad: a fall under an upright reference, not under a bow of 1.0 rad.
+        assert_eq!(fall_check(&state(0.6, 1.2), &reference(0.6, 0.0), &config), (true, false));
+        assert_eq!(fall_check(&state(0.6, 1.2), &reference(0.6, 1.0), &config), (false, true));
+        // Low as asked but tilted beyond the reference: a fall.
+        assert_eq!(fall_check(&state(h - 0.05, 1.3), &reference(h - 0.05, 0.2), &config), (true, false));
+        // A non-finite height is always a fall.
+        assert_eq!(fall_check(&state(f64::NAN, 0.0), &reference(0.3, 0.0), &config), (true, false));
+    }
+
     #[test]
     fn perturbations_are_small_seeded_and_differ() {
         let a = perturbation(1, 0.02);
@@ -652,6 +749,7 @@ mod tests {
             loops: 10,
             falls_at_secs: falls,
             reference_at_fall: None,
+            reference_low_loops: 0,
             errors: ErrorSums::default(),
             loop_means: vec![],
         };

@@ -86,10 +86,18 @@ impl EvalReport {
         }
         dt.sort_by(f64::total_cmp);
         let q = |p: f64| dt.get(((dt.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(f64::NAN);
+        let asked = |sim: &String| -> (usize, usize) {
+            let rs: Vec<&ClipResult> = self.results.iter().filter(|r| &r.sim == sim && r.reference_low_loops > 0).collect();
+            (rs.iter().map(|r| r.reference_low_loops).sum(), rs.len())
+        };
+        let ((asked_a, clips_a), (asked_b, clips_b)) = (asked(&sims[0]), asked(&sims[1]));
         format!(
-            "Falls, {a} vs {b}: {both} clips fall in both, {only_a} only in {a}, {only_b} only in {b}; falling loops {loops_a} vs {loops_b}; where both fall, the first falls are {:.2} s apart at the median, {:.2} s at the 90th percentile.\n\n",
+            "Falls, {a} vs {b}: {both} clips fall in both, {only_a} only in {a}, {only_b} only in {b}; falling loops {loops_a} vs {loops_b}; where both fall, the first falls are {:.2} s apart at the median, {:.2} s at the 90th percentile.\n\n\
+             Not counted as falls: loops where the twin's fall rule (pelvis below the fall height or tilted beyond the fall tilt) tripped while the reference's own pelvis was as low (within {:.2} m) or as tilted (within {:.1} rad), a squat or a bow tracked: {asked_a} loops of {clips_a} clips in {a}, {asked_b} loops of {clips_b} clips in {b}.\n\n",
             q(0.5),
             q(0.9),
+            super::FALL_HEIGHT_MARGIN_M,
+            super::FALL_TILT_MARGIN_RAD,
             a = sims[0],
             b = sims[1],
         )

@@ -117,14 +117,29 @@ pub(crate) fn build(model: &RobotModel, pose: &CanonPose, params: &ClipParams, s
         }
     }
 
+    let forward = flat(&(pelvis_rot * Vector3::x()));
     let foot_dir = std::array::from_fn(|side| {
         let d = human::toe_vector(pose, side)?;
-        let h = Vector3::new(d.x, d.y, 0.0).try_normalize(1e-6)?;
+        let h = steady_heading(&d, forward)?;
         let e = human::elevation(&d) + params.foot_pitch_rad;
         Some(h * e.cos() + Vector3::z() * e.sin())
     });
 
     FrameTargets { root_pos, pelvis_rot, torso_rot, key, foot_dir, contact: [false; 2], stance: [0.0; 2] }
+}
+
+/// The heading of a toe vector `d`, steadied where the toes point nearly straight down or up:
+/// there its horizontal part (the cosine of the elevation) shrinks and turns at random, and a
+/// toe passing under the ankle at push-off turns it half a turn, which made the G1's ankle
+/// flip by a radian within three frames. Below half its length the pelvis heading `forward`
+/// is mixed in, fully at vertical.
+pub(crate) fn steady_heading(d: &Vector3<f64>, forward: Option<Vector3<f64>>) -> Option<Vector3<f64>> {
+    let u = d.try_normalize(1e-9)?;
+    let horizontal = Vector3::new(u.x, u.y, 0.0);
+    match forward {
+        Some(f) if horizontal.norm() < 0.5 => (horizontal + f * (0.5 - horizontal.norm())).try_normalize(1e-6),
+        _ => flat(&horizontal),
+    }
 }
 
 /// The canonical joints of one side: hip, knee, ankle, shoulder, elbow, wrist.
