@@ -86,3 +86,39 @@ impl Sensors {
         }
     }
 }
+
+/// How far below the reference's pelvis (m) and how much more tilted than it (rad) the robot
+/// may be before a trip of the fall rule counts as a fall ([`fall_check`]).
+pub const FALL_HEIGHT_MARGIN_M: f64 = 0.15;
+pub const FALL_TILT_MARGIN_RAD: f64 = 0.5;
+
+/// What [`fall_check`] found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FallCheck {
+    /// A fall.
+    pub fell: bool,
+    /// The fall rule tripped, but the reference asked for it.
+    pub asked: bool,
+}
+
+/// Whether the fall rule's trip (`s.fallen`: pelvis below `fallen_height_m` or tilted beyond
+/// `fallen_tilt_rad`) is a fall, given what the tracked reference asks for. A trip is a fall
+/// unless the reference's own pelvis is as low (within [`FALL_HEIGHT_MARGIN_M`]) where the
+/// height tripped it, and as tilted (within [`FALL_TILT_MARGIN_RAD`]) where the tilt did: a
+/// squat whose pelvis goes down to 0.40 m, tracked, is not a fall; 0.20 m below it still is.
+/// Without a reference every trip is a fall.
+pub fn fall_check(s: &Sensors, reference: Option<&exbody_schema::MotionFrame>, config: &TwinConfig) -> FallCheck {
+    if !s.fallen {
+        return FallCheck::default();
+    }
+    let Some(r) = reference else { return FallCheck { fell: true, asked: false } };
+    let tilt_of = |q: [f64; 4]| (1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])).clamp(-1.0, 1.0).acos();
+    let (tilt, ref_tilt) = (tilt_of(s.base_quat_wxyz), tilt_of(r.root_quat_wxyz));
+    let height = s.base_pos_m[2];
+    let low = !(height >= config.sim.fallen_height_m);
+    let tilted = !(tilt <= config.sim.fallen_tilt_rad);
+    let low_unasked = low && !(height >= r.root_pos_m[2] - FALL_HEIGHT_MARGIN_M);
+    let tilted_unasked = tilted && !(tilt <= ref_tilt + FALL_TILT_MARGIN_RAD);
+    let fell = low_unasked || tilted_unasked || !(low || tilted);
+    FallCheck { fell, asked: !fell }
+}

@@ -9,7 +9,7 @@ pub mod twin;
 pub use exbody_control::{
     AnkleBalanceConfig, ControlInput, Controller, DEFAULT_CONFIG_TOML, G1Model, Gains, KeypointFk, Kinematics, RawState,
     ReferencePd, Sensors, TwinConfig, TwinError, WristCommand, WristState, config, control, heading_yaw, kinematics, model,
-    prepare_model,
+    prepare_model, sensors,
 };
 pub use twin::Twin;
 

@@ -118,38 +118,12 @@ pub struct ClipResult {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reference_at_fall: Option<String>,
     /// Loops in which the twin's fall rule tripped while the reference itself was as low or as
-    /// tilted (a deep squat, a bow): not counted as falls ([`fell`]). Older reports: 0.
+    /// tilted (a deep squat, a bow): not counted as falls ([`fall_check`]). Older reports: 0.
     #[serde(default)]
     pub reference_low_loops: usize,
 }
 
-/// How far below the reference's pelvis (m) and how much more tilted than it (rad) the robot
-/// may be before a trip of the twin's fall rule counts as a fall.
-pub const FALL_HEIGHT_MARGIN_M: f64 = 0.15;
-pub const FALL_TILT_MARGIN_RAD: f64 = 0.5;
-
-/// Whether the twin's fall rule tripped (`s.fallen`: pelvis below `fallen_height_m` or tilted
-/// beyond `fallen_tilt_rad`) and whether the reference explains it. A trip is a fall unless
-/// the reference's own pelvis is as low (within [`FALL_HEIGHT_MARGIN_M`]) where the height
-/// tripped it, and as tilted (within [`FALL_TILT_MARGIN_RAD`]) where the tilt did: a squat
-/// whose pelvis goes down to 0.40 m, tracked, is not a fall; 0.20 m below it still is.
-pub fn fall_check(s: &Sensors, reference: &MotionFrame, config: &TwinConfig) -> (bool, bool) {
-    if !s.fallen {
-        return (false, false);
-    }
-    let [_, x, y, _] = s.base_quat_wxyz;
-    let tilt = (1.0 - 2.0 * (x * x + y * y)).clamp(-1.0, 1.0).acos();
-    let [_, rx, ry, _] = reference.root_quat_wxyz;
-    let ref_tilt = (1.0 - 2.0 * (rx * rx + ry * ry)).clamp(-1.0, 1.0).acos();
-    let height = s.base_pos_m[2];
-    let ref_height = reference.root_pos_m[2];
-    let low = !(height >= config.sim.fallen_height_m);
-    let tilted = !(tilt <= config.sim.fallen_tilt_rad);
-    let low_unasked = low && !(height >= ref_height - FALL_HEIGHT_MARGIN_M);
-    let tilted_unasked = tilted && !(tilt <= ref_tilt + FALL_TILT_MARGIN_RAD);
-    let fell = low_unasked || tilted_unasked || !(low || tilted);
-    (fell, !fell)
-}
+pub use exbody_twin::sensors::{FALL_HEIGHT_MARGIN_M, FALL_TILT_MARGIN_RAD, fall_check};
 
 /// A seeded ±`amp` perturbation (xorshift: no dependency, the same on every machine).
 fn perturbation(seed: u64, amp: f64) -> [f64; ACTION_DIM] {
@@ -250,9 +224,9 @@ pub fn run_clip(
             let wrists = policy.wrist_command();
             s = sim.step(&targets, wrists.as_ref())?;
             let next = tick as usize + 1;
-            let (fell, asked) = fall_check(&s, &frames[next], config);
-            low_by_reference |= asked;
-            if fell {
+            let check = fall_check(&s, Some(&frames[next]), config);
+            low_by_reference |= check.asked;
+            if check.fell {
                 falls.push((tick + 1) as f64 * dt);
                 break;
             }
@@ -714,20 +688,24 @@ mod tests {
             f.root_quat_wxyz = tilt_quat(tilt);
             f
         };
+        let fc = |s: &Sensors, r: &MotionFrame, c: &TwinConfig| {
+            let f = fall_check(s, Some(r), c);
+            (f.fell, f.asked)
+        };
         // Standing: no trip.
-        assert_eq!(fall_check(&state(0.75, 0.0), &reference(0.75, 0.0), &config), (false, false));
+        assert_eq!(fc(&state(0.75, 0.0), &reference(0.75, 0.0), &config), (false, false));
         // Down to 0.40 m where the reference squats to 0.38 m: tripped, asked for, no fall.
-        assert_eq!(fall_check(&state(h - 0.05, 0.1), &reference(h - 0.07, 0.1), &config), (false, true));
+        assert_eq!(fc(&state(h - 0.05, 0.1), &reference(h - 0.07, 0.1), &config), (false, true));
         // The same height while the reference stands, or squats 0.2 m less deep: a fall.
-        assert_eq!(fall_check(&state(h - 0.05, 0.1), &reference(0.75, 0.0), &config), (true, false));
-        assert_eq!(fall_check(&state(h - 0.05, 0.1), &reference(h - 0.05 + FALL_HEIGHT_MARGIN_M + 0.05, 0.1), &config), (true, false));
+        assert_eq!(fc(&state(h - 0.05, 0.1), &reference(0.75, 0.0), &config), (true, false));
+        assert_eq!(fc(&state(h - 0.05, 0.1), &reference(h - 0.05 + FALL_HEIGHT_MARGIN_M + 0.05, 0.1), &config), (true, false));
         // Tilted 1.2 rad: a fall under an upright reference, not under a bow of 1.0 rad.
-        assert_eq!(fall_check(&state(0.6, 1.2), &reference(0.6, 0.0), &config), (true, false));
-        assert_eq!(fall_check(&state(0.6, 1.2), &reference(0.6, 1.0), &config), (false, true));
+        assert_eq!(fc(&state(0.6, 1.2), &reference(0.6, 0.0), &config), (true, false));
+        assert_eq!(fc(&state(0.6, 1.2), &reference(0.6, 1.0), &config), (false, true));
         // Low as asked but tilted beyond the reference: a fall.
-        assert_eq!(fall_check(&state(h - 0.05, 1.3), &reference(h - 0.05, 0.2), &config), (true, false));
+        assert_eq!(fc(&state(h - 0.05, 1.3), &reference(h - 0.05, 0.2), &config), (true, false));
         // A non-finite height is always a fall.
-        assert_eq!(fall_check(&state(f64::NAN, 0.0), &reference(0.3, 0.0), &config), (true, false));
+        assert_eq!(fc(&state(f64::NAN, 0.0), &reference(0.3, 0.0), &config), (true, false));
     }
 
     #[test]

@@ -1172,7 +1172,12 @@ impl RtLoop {
         let sensors = self.twin.sensors();
 
         // A fall: count it, and after a second on the ground put the twin back up.
-        if sensors.fallen {
+        let fallen = if self.options.falls_by_reference {
+            exbody_twin::sensors::fall_check(&sensors, tracked.as_deref(), self.twin.config()).fell
+        } else {
+            sensors.fallen
+        };
+        if fallen {
             if self.book.fallen_ticks == 0 {
                 self.book.falls += 1;
                 tracing::warn!(tick = self.book.tick, "the twin fell");

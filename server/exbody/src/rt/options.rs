@@ -28,6 +28,11 @@ pub struct LoopOptions {
     /// the PD targets the twin holds (false in recordings made before: they replay as made).
     #[serde(default)]
     pub warm_switch: bool,
+    /// A trip of the fall rule counts as a fall (and resets the twin after a second) only when
+    /// the tracked reference does not ask for it ([`exbody_twin::sensors::fall_check`]: a deep
+    /// squat goes below the fall height). False in recordings made before: every trip counted.
+    #[serde(default)]
+    pub falls_by_reference: bool,
 }
 
 /// The registry and the selector's timing ([`exbody_policy::selection`]).

@@ -355,6 +355,7 @@ pub fn serve(z: &ZenohArgs, args: &ServeArgs) -> Result<()> {
         switch_blend_secs: args.switch_blend_secs,
         selection,
         warm_switch: true,
+        falls_by_reference: true,
     };
     // The retargeter's G1 model, parsed once: file sources and human pose frames share it.
     let retarget_model = crate::motion_cli::robot_model(args.twin.urdf())?;

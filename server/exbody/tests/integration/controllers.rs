@@ -475,3 +475,55 @@ fn a_policy_that_does_not_match_its_manifest_is_refused_by_name() {
     let err = exbody::assets::load_policy(&path).err().expect("refused").to_string();
     assert!(err.contains("9") && err.contains("6"), "{err}");
 }
+
+/// A reference on the floor: the builtin program's pose with the pelvis at the floor, turned
+/// upside down (so that whatever way the falling twin lies, it is no more tilted than this).
+struct LyingReference(BuiltinProgram);
+
+impl exbody::rt::InputSource for LyingReference {
+    fn controls(&mut self, _tick: u64) -> Vec<Control> {
+        Vec::new()
+    }
+    fn reference(&mut self, tick: u64, sim_time_secs: f64, source: &str) -> (Option<Arc<exbody_schema::MotionFrame>>, bool) {
+        let mut f = self.0.frame(source, tick, sim_time_secs);
+        f.root_pos_m[2] = 0.1;
+        f.root_quat_wxyz = [0.0, 0.0, 1.0, 0.0];
+        (Some(Arc::new(f)), false)
+    }
+    fn velocity_cmd(&mut self, _tick: u64) -> [f64; 3] {
+        [0.0; 3]
+    }
+    fn rejected(&self) -> u64 {
+        0
+    }
+}
+
+/// A fall the reference asks for is not a fall: with a lying reference, the twin on the floor
+/// is not counted as fallen nor reset (`falls_by_reference`); recordings made before (the
+/// option off) count and reset it as they did. The random student takes the twin down.
+#[test]
+fn a_twin_on_the_floor_as_the_reference_asks_is_not_reset() {
+    let run = |by_reference: bool| {
+        let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+        let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+        let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+        let (ctrls, _) =
+            exbody::session::controllers(&cfg, &model, &[repo_root().join("policies/exbody2_student.toml")]).expect("controllers");
+        let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+        let sink = SinkQueue::new("t", 1600);
+        let rx = sink.receiver();
+        let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(LyingReference(builtin)), vec![sink]).expect("loop");
+        lp.set_options(exbody::rt::LoopOptions { falls_by_reference: by_reference, ..Default::default() }).expect("options");
+        lp.select_controller("exbody2_student").expect("student");
+        let summary = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(1500));
+        (summary.falls, rx.try_iter().collect::<Vec<_>>())
+    };
+    let (falls_before, recs_before) = run(false);
+    assert!(falls_before > 0, "the random student stood for 30 s: the test needs a twin on the floor");
+    let tripped = recs_before.iter().filter(|r| r.sensors.fallen).count();
+    let (falls, recs) = run(true);
+    let on_floor = recs.iter().filter(|r| r.sensors.fallen).count();
+    eprintln!("option off: {falls_before} falls, {tripped} ticks tripped; on: {falls} falls, {on_floor} ticks on the floor");
+    assert_eq!(falls, 0, "a twin lying as the reference lies was counted as fallen");
+    assert!(on_floor > 100, "the twin should lie on the floor, unreset, for seconds: {on_floor} ticks");
+}
