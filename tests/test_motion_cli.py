@@ -139,3 +139,51 @@ def test_labels_flag_errors_are_clear(clips: list[Path], tmp_path: Path) -> None
     assert missing.returncode != 0 and "nope.csv" in missing.stderr, missing.stderr
     dm = run("motion", "import", str(clips[3]), "--labels", str(tmp_path / "nope.csv"))
     assert dm.returncode != 0 and "CMU clips only" in dm.stderr, dm.stderr
+
+
+TWO_LEGS = REPO / "server" / "motion" / "tests" / "data" / "two_legs.bvh"
+CANON = ["pelvis", "spine", "chest", "neck", "head", "left_hip", "left_knee", "left_ankle", "left_foot",
+         "right_hip", "right_knee", "right_ankle", "right_foot", "left_shoulder", "left_elbow", "left_wrist",
+         "right_shoulder", "right_elbow", "right_wrist"]
+
+
+def test_export_human_writes_the_canonical_joints(clips: list[Path], tmp_path: Path) -> None:
+    import json
+    r = run("motion", "export-human", str(clips[0]), str(clips[3]), "--out", str(tmp_path / "h"))
+    assert r.returncode == 0, r.stderr
+    cmu = json.loads((tmp_path / "h" / "02_01.human.json").read_text())
+    dm = json.loads((tmp_path / "h" / "humanoid3d_walk.human.json").read_text())
+    imported = run("motion", "import", str(clips[0]))
+    frames = int(re.search(r"(\d+) frames", imported.stdout).group(1))
+    assert cmu["joints"] == CANON and len(cmu["positions_m"]) == frames and cmu["fps"] == 120.0
+    assert cmu["label"] == "walk" and cmu["format"] == "cmu"
+    assert all(p is not None and len(p) == 3 for row in cmu["positions_m"] for p in row)
+    start, end = cmu["positions_m"][0][0], cmu["positions_m"][-1][0]
+    assert ((end[0] - start[0]) ** 2 + (end[1] - start[1]) ** 2) ** 0.5 > 1.0, "a walk travels"
+    assert 0.7 < start[2] < 1.2, f"pelvis height {start[2]} m: metres, Z up"
+    missing = {CANON[j] for j, p in enumerate(dm["positions_m"][0]) if p is None}
+    assert missing == {"spine", "head", "left_foot", "right_foot"}, missing
+    # A robot-space clip has no human joints: refused by name, the others still written.
+    run("motion", "retarget", str(clips[0]), "--out", str(tmp_path / "lib"))
+    bad = run("motion", "export-human", str(tmp_path / "lib" / "02_01.exmotion"), str(clips[3]),
+              "--out", str(tmp_path / "h2"))
+    assert bad.returncode != 0 and "robot-space" in bad.stderr and "1 of 2" in bad.stderr, bad.stderr
+    assert (tmp_path / "h2" / "humanoid3d_walk.human.json").exists()
+
+
+def test_bvh_units_and_up_axis_are_said_when_guessed_and_can_be_set(tmp_path: Path) -> None:
+    import json
+    if not exbody_bin().exists():
+        pytest.fail(f"exbody binary not found at {exbody_bin()} (build it or set EXBODY_BIN)")
+    guessed = run("motion", "export-human", str(TWO_LEGS), "--out", str(tmp_path / "g"))
+    assert guessed.returncode == 0, guessed.stderr
+    assert "guessed units Centimetres (--units to set), up axis Y (--up-axis to set)" in guessed.stderr, guessed.stderr
+    told = run("motion", "export-human", str(TWO_LEGS), "--units", "m", "--up-axis", "y", "--out", str(tmp_path / "m"))
+    assert told.returncode == 0 and "guessed" not in told.stderr, told.stderr
+    hip = lambda d: json.loads((tmp_path / d / "two_legs.human.json").read_text())["positions_m"][0][CANON.index("left_hip")]
+    assert abs(hip("m")[2] - 100 * hip("g")[2]) < 1e-9, (hip("m"), hip("g"))
+    # The flags belong to BVH: a CMU clip states its own units (refused before it is read).
+    amc = tmp_path / "clip.amc"
+    amc.write_text(":FULLY-SPECIFIED\n")
+    r = run("motion", "import", str(amc), "--units", "cm")
+    assert r.returncode != 0 and "apply to BVH files" in r.stderr, r.stderr

@@ -126,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shared", type=Path, default=Path(os.environ.get("EXBODY_SHARED_DIR", REPO.parent / "shared")))
     ap.add_argument("--max-secs", type=float, default=6.0)
     ap.add_argument("--loops", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs of our retargeter")
     ap.add_argument("--rerun-peer", action="store_true")
     ap.add_argument("--write", type=Path)
     args = ap.parse_args(argv)
@@ -139,12 +140,16 @@ def main(argv: list[str] | None = None) -> int:
     run([exbody_bin(), "motion", "export-human", *files, "--out", out / "human"], stdout=subprocess.DEVNULL)
     humans = [out / "human" / f"{n}.human.json" for n in names]
 
-    t0 = time.perf_counter()
-    run(["taskset", "-c", "0", exbody_bin(), "motion", "retarget", *files, "--out", out / "ours",
-         "--cache-dir", out / "ours" / ".fresh-cache"], stdout=subprocess.DEVNULL)
-    ours_wall = time.perf_counter() - t0
+    walls = []
+    for rep in range(args.repeats):
+        shutil.rmtree(out / "ours" / ".fresh-cache", ignore_errors=True)
+        t0 = time.perf_counter()
+        run(["taskset", "-c", "0", exbody_bin(), "motion", "retarget", *files, "--out", out / "ours",
+             "--cache-dir", out / "ours" / ".fresh-cache"], stdout=subprocess.DEVNULL)
+        walls.append(time.perf_counter() - t0)
     ours_frames = sum(len(rq.load_robot(out / "ours" / f"{n}.exmotion").root_pos) for n in names)
     ours_load = os.getloadavg()[0]
+    ours_fps = sorted(ours_frames / w for w in walls)
 
     peer = run_peer(peer_python(), humans, out, args.max_secs, args.rerun_peer)
     missing = [n for n in names if n not in peer]
@@ -165,12 +170,16 @@ def main(argv: list[str] | None = None) -> int:
              "--robot", f"holosoma-retargeting={out / 'peer'}", "--max-secs", str(args.max_secs),
              "--json", str(report_json)])
     report = json.loads(report_json.read_text())
-    report["speed"] = {"ours": ours_frames / ours_wall, "holosoma-retargeting": peer_frames / peer_wall}
+    peer_fps = sorted(peer[n]["frames"] / peer[n]["wall_secs"] for n in names)
+    report["speed"] = {"ours": ours_fps[len(ours_fps) // 2], "holosoma-retargeting": peer_frames / peer_wall}
     report["speed_detail"] = {
-        "ours": f"{ours_frames} frames (50 Hz, whole clips) in {ours_wall:.2f} s wall, process start and import "
-                f"included, load average {ours_load:.2f}",
-        "holosoma-retargeting": f"{peer_frames} frames (30 Hz, first {args.max_secs:g} s) in {peer_wall:.1f} s of "
-                                "solve (the peer runner's timer), one process per core",
+        "ours": f"{ours_frames} frames (50 Hz, whole clips) per run, {args.repeats} runs: median "
+                f"{ours_fps[len(ours_fps) // 2]:.0f} frames/s, range {ours_fps[0]:.0f}-{ours_fps[-1]:.0f}, wall time of "
+                f"`exbody motion retarget` on one core (process start and import included), load average "
+                f"{ours_load:.2f} after",
+        "holosoma-retargeting": f"{peer_frames} frames (30 Hz, first {args.max_secs:g} s of each clip) in "
+                                f"{peer_wall:.1f} s of solve (the peer runner's timer, import excluded), one process "
+                                f"per core; per clip {peer_fps[0]:.2f}-{peer_fps[-1]:.2f} frames/s",
     }
     report["trackability"] = track
     report["loops"] = args.loops
