@@ -52,7 +52,8 @@ def test_import(clips: list[Path]) -> None:
     assert len(lines) == 4, r.stdout
     for p, line in zip(clips, lines):
         assert str(p) in line
-    assert "format cmu" in lines[0] and "label walk" in lines[0], lines[0]
+    assert "format cmu" in lines[0] and "label walk (from clips.csv)" in lines[0], lines[0]
+    assert "(guessed from the file name)" in lines[3], lines[3]
     assert "format deepmimic" in lines[3], lines[3]
     for line in lines:
         m = re.search(r"(\d+) frames, ([\d.]+) fps", line)

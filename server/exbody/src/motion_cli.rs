@@ -294,6 +294,8 @@ struct Source {
     format: Format,
     name: String,
     label: Label,
+    /// Where the label came from: a CMU `clips.csv`, a library clip, or the file name (a guess).
+    label_from: &'static str,
     loaded: Loaded,
     /// Every input byte stream (clip plus skeleton/character): the cache key's sources.
     bytes: Vec<Vec<u8>>,
@@ -403,6 +405,7 @@ impl Loader {
         let file_name = path.file_name().and_then(|n| n.to_str()).unwrap_or("").to_owned();
         let mut name = stem(path);
         let mut label = label_from_metadata(None, None, &file_name);
+        let mut label_from = "guessed from the file name";
         let mut all_bytes = vec![bytes.clone()];
         if (a.units.is_some() || a.up_axis.is_some()) && format != Format::Bvh {
             bail!("{src}: --units and --up-axis apply to BVH files; a {} file states its own", format_name(format));
@@ -428,6 +431,7 @@ impl Loader {
                 all_bytes.push(asf_bytes);
                 if let Some(meta) = cmu_labels(path, a.labels.as_deref(), &mut self.labels)? {
                     label = meta.label();
+                    label_from = "from clips.csv";
                 }
                 Loaded::Human(m.to_positions())
             }
@@ -493,10 +497,11 @@ impl Loader {
                 let c = library::decode(&bytes).map_err(|e| anyhow!("{src}: {e}"))?;
                 name = c.name.clone();
                 label = c.label;
+                label_from = "from the library clip";
                 Loaded::Library(c)
             }
         };
-        Ok(Source { path: path.to_path_buf(), format, name, label, loaded, bytes: all_bytes })
+        Ok(Source { path: path.to_path_buf(), format, name, label, label_from, loaded, bytes: all_bytes })
     }
 }
 
@@ -542,14 +547,15 @@ fn import(a: &ImportArgs) -> Result<()> {
                 let fps = s.fps();
                 let n = s.frames();
                 println!(
-                    "{}: format {}, {} frames, {:.2} fps, {:.2} s, {} joints, label {}",
+                    "{}: format {}, {} frames, {:.2} fps, {:.2} s, {} joints, label {} ({})",
                     s.path.display(),
                     format_name(s.format),
                     n,
                     fps,
                     if fps > 0.0 { n as f64 / fps } else { 0.0 },
                     s.joints(),
-                    s.label.as_str()
+                    s.label.as_str(),
+                    s.label_from
                 );
             }
             Err(e) => {
@@ -591,7 +597,7 @@ fn human_json(s: &Source, p: &HumanPositions) -> Result<serde_json::Value> {
     }
     Ok(serde_json::json!({
         "name": s.name, "source": s.path.display().to_string(), "format": format_name(s.format),
-        "fps": p.fps, "label": s.label.as_str(), "joints": joints, "positions_m": frames,
+        "fps": p.fps, "label": s.label.as_str(), "label_from": s.label_from, "joints": joints, "positions_m": frames,
     }))
 }
 
