@@ -32,6 +32,55 @@ pub struct RunMetrics {
     /// The command the policy was given (after the manifest's own clip).
     pub command: [f64; 3],
     pub samples: usize,
+    /// Where the robot was after every tick (from the first, settle time included), for
+    /// comparing two simulators' runs directly ([`agreement`]).
+    pub trajectory: Vec<TrajPoint>,
+}
+
+/// The robot after one tick of a scenario.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrajPoint {
+    pub base_xy_m: [f64; 2],
+    pub yaw_rad: f64,
+    pub joint_pos_rad: [f64; ACTION_DIM],
+}
+
+/// How far apart two runs of one scenario went, tick by tick, over the ticks both ran.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Agreement {
+    pub secs: f64,
+    /// Horizontal distance between the two bases at the last common tick, and the largest.
+    pub base_apart_end_m: f64,
+    pub base_apart_max_m: f64,
+    /// Heading difference at the last common tick (rad, wrapped to ±π).
+    pub heading_apart_end_rad: f64,
+    /// RMS of the joint-angle differences over every common tick and joint.
+    pub joint_rms_rad: f64,
+}
+
+/// The two runs compared directly (both start from the same reset): `None` when they share
+/// no tick.
+pub fn agreement(a: &RunMetrics, b: &RunMetrics, control_hz: f64) -> Option<Agreement> {
+    let n = a.trajectory.len().min(b.trajectory.len());
+    if n == 0 {
+        return None;
+    }
+    let (mut max, mut sq) = (0.0_f64, 0.0);
+    for (p, q) in a.trajectory[..n].iter().zip(&b.trajectory[..n]) {
+        let d = ((p.base_xy_m[0] - q.base_xy_m[0]).powi(2) + (p.base_xy_m[1] - q.base_xy_m[1]).powi(2)).sqrt();
+        max = max.max(d);
+        sq += p.joint_pos_rad.iter().zip(&q.joint_pos_rad).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
+    }
+    let (p, q) = (&a.trajectory[n - 1], &b.trajectory[n - 1]);
+    let end = ((p.base_xy_m[0] - q.base_xy_m[0]).powi(2) + (p.base_xy_m[1] - q.base_xy_m[1]).powi(2)).sqrt();
+    let dyaw = (p.yaw_rad - q.yaw_rad + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    Some(Agreement {
+        secs: n as f64 / control_hz,
+        base_apart_end_m: end,
+        base_apart_max_m: max,
+        heading_apart_end_rad: dyaw,
+        joint_rms_rad: (sq / (n * ACTION_DIM) as f64).sqrt(),
+    })
 }
 
 impl RunMetrics {

@@ -174,6 +174,11 @@ pub fn run_scenario(
         // end up after the step.
         let tracked = controller.tracked_joint_pos();
         s = sim.step(&targets, wrists.as_ref())?;
+        m.trajectory.push(TrajPoint {
+            base_xy_m: [s.base_pos_m[0], s.base_pos_m[1]],
+            yaw_rad: s.roll_pitch_yaw_rad[2],
+            joint_pos_rad: s.joint_pos_rad,
+        });
         if s.fallen {
             m.fell = true;
             m.survived_secs = (tick + 1) as f64 / control_hz;
@@ -319,7 +324,7 @@ pub fn check_args(args: &FidelityArgs) -> Result<()> {
     Ok(())
 }
 
-fn table(name: &str, args: &FidelityArgs, rows: &[Row], mujoco: Option<&str>, cfg_label: &str) -> String {
+fn table(name: &str, args: &FidelityArgs, rows: &[Row], mujoco: Option<&str>, cfg_label: &str, control_hz: f64) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "<!-- fidelity:{name} -->");
     let _ = writeln!(out, "### `{name}`\n");
@@ -346,7 +351,17 @@ fn table(name: &str, args: &FidelityArgs, rows: &[Row], mujoco: Option<&str>, cf
             let _ = writeln!(out, "{}", fmt_run("", "MuJoCo", mj));
             let (ok, why) = verdict(&r.rapier, mj);
             all_ok &= ok;
-            verdicts.push(format!("{}: {why}", r.scenario.name));
+            let apart = agreement(&r.rapier, mj, control_hz).map_or_else(String::new, |a| {
+                format!(
+                    "; the two runs side by side over {:.1} s: bases {:.3} m apart at the end (at most {:.3}), headings {:.1}° apart, joints {:.3} rad RMS apart",
+                    a.secs,
+                    a.base_apart_end_m,
+                    a.base_apart_max_m,
+                    a.heading_apart_end_rad.to_degrees(),
+                    a.joint_rms_rad
+                )
+            });
+            verdicts.push(format!("{}: {why}{apart}", r.scenario.name));
         }
     }
     if !verdicts.is_empty() {
@@ -441,7 +456,7 @@ pub fn fidelity(args: &FidelityArgs) -> Result<()> {
     if cfg.model.wrists == WristMode::Pd {
         key.push_str(" (wrists pd)");
     }
-    let md = table(&key, args, &rows, mujoco_label.as_deref(), &cfg_label);
+    let md = table(&key, args, &rows, mujoco_label.as_deref(), &cfg_label, hz);
     print!("{md}");
     if let Some(path) = &args.write {
         write_section(path, &key, &md)?;

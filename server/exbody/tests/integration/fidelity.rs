@@ -293,3 +293,45 @@ fn fidelity_runs_a_skill_to_the_end_of_its_phase() {
     let (pass, why) = fidelity::verdict(&r, &cut);
     assert!(!pass && why.contains("one simulator only"), "{why}");
 }
+
+/// The direct comparison of two runs can fail: holosoma's walking policy at 0.5 m/s for 6 s in
+/// the twin and in MuJoCo, once with the shipped twin and once with its feet made slippery
+/// (friction 0.05, where it falls, and 0.3, where it walks). The slippery twin's trajectory
+/// parts from MuJoCo's: its base ends more than twice as far from MuJoCo's as the shipped
+/// twin's (3.4 cm, measured: 9.7 cm at 0.3), or it falls, which fails the verdict on its own.
+#[test]
+fn slippery_feet_in_the_twin_break_the_trajectory_agreement() {
+    let manifest = repo_root().join("policies/holosoma_g1_29dof_loco_ppo.toml");
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let mut slippery = cfg.clone();
+    let run = |sim: &mut dyn fidelity::Sim| {
+        let mut policy = exbody::assets::load_policy(&manifest).expect("policy");
+        let eff = fidelity::effective_command(policy.manifest(), [0.5, 0.0, 0.0]);
+        let initial = policy.fallback_targets();
+        fidelity::run_scenario(sim, &mut policy, &initial, [0.5, 0.0, 0.0], eff, 6.0, 1.0, cfg.control_hz()).expect("run")
+    };
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let shipped = run(&mut RapierSim::new(Arc::clone(&model), cfg.clone()));
+    let mut mj = MujocoSim::spawn(&python(), Some("implicitfast"), cfg.clone()).expect("the MuJoCo peer starts");
+    let reference = run(&mut mj);
+    assert!(!shipped.fell && !reference.fell, "the shipped twin and MuJoCo walk: {} / {}", shipped.survived_secs, reference.survived_secs);
+    let good = fidelity::agreement(&shipped, &reference, cfg.control_hz()).expect("common ticks");
+    eprintln!("shipped twin vs MuJoCo: {good:?}");
+    assert!(good.secs > 5.9 && good.base_apart_end_m < 0.5, "{good:?}");
+    for friction in [SLIPPERY, SLICK] {
+        slippery.contact.friction = friction;
+        let (slip_model, _, _) = exbody::session::load_model(&slippery, None).expect("model");
+        let slip = run(&mut RapierSim::new(slip_model, slippery.clone()));
+        let bad = fidelity::agreement(&slip, &reference, cfg.control_hz()).expect("common ticks");
+        eprintln!("twin with friction {friction} vs MuJoCo: {bad:?} (fell: {})", slip.fell);
+        if slip.fell {
+            assert!(!fidelity::verdict(&slip, &reference).0, "a fall in the twin only must fail the verdict");
+        } else {
+            assert!(bad.base_apart_end_m > 2.0 * good.base_apart_end_m.max(0.025), "friction {friction}: {bad:?} vs shipped {good:?}");
+        }
+    }
+}
+
+/// Feet friction for the agreement test: one that takes the walk down, one it walks on.
+const SLIPPERY: f64 = 0.05;
+const SLICK: f64 = 0.3;
