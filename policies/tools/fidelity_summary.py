@@ -36,7 +36,8 @@ def summary(text: str) -> str:
         twin = [r for r in runs if r[1] == "rapier"]
         mj = [r for r in runs if r[1] == "MuJoCo"]
         survived = f"{sum(not r[3] for r in twin)}/{len(twin)} / {sum(not r[3] for r in mj)}/{len(mj)}"
-        scen = SCENARIO.findall(body)
+        # The side-by-side comparison after the verdict's reason is not part of the summary.
+        scen = [(n, w, why.split("; the two runs side by side")[0]) for n, w, why in SCENARIO.findall(body)]
         errs = []
         for name, word, why in scen:
             ratio = re.search(r"= ([\d.]+)", why)
