@@ -188,3 +188,18 @@ def test_bvh_units_and_up_axis_are_said_when_guessed_and_can_be_set(tmp_path: Pa
     amc.write_text(":FULLY-SPECIFIED\n")
     r = run("motion", "import", str(amc), "--units", "cm")
     assert r.returncode != 0 and "apply to BVH files" in r.stderr, r.stderr
+
+
+def test_printing_into_a_closed_pipe_ends_quietly(tmp_path: Path) -> None:
+    """`exbody motion import ... | head -1`: no panic, the process ends on SIGPIPE as `ls` does."""
+    if not exbody_bin().exists():
+        pytest.fail(f"exbody binary not found at {exbody_bin()} (build it or set EXBODY_BIN)")
+    files = [str(TWO_LEGS)] * 3000
+    p = subprocess.Popen([str(exbody_bin()), "motion", "import", *files], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, cwd=REPO)
+    first = p.stdout.readline()
+    p.stdout.close()
+    _, err = p.communicate(timeout=60)
+    assert b"two_legs.bvh: format bvh" in first, first
+    assert b"panicked" not in err, err.decode(errors="replace")[-2000:]
+    assert p.returncode in (-13, 0), (p.returncode, err.decode(errors="replace")[-500:])

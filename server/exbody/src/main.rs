@@ -53,6 +53,18 @@ fn main() -> std::process::ExitCode {
         .with_writer(log_writer)
         .init();
     let cli = Cli::parse();
+    if let Command::Motion(cmd) = &cli.command
+        && cmd.only_prints()
+    {
+        // Rust ignores SIGPIPE, so printing into a closed pipe (`exbody motion import ... |
+        // head`) would panic; a command that only prints ends quietly instead, as `ls` does.
+        // Not for commands that serve or talk to child processes: a broken pipe there is an
+        // error to report, not a reason to die.
+        // SAFETY: setting a signal disposition to its default before any thread is started.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     let result = match &cli.command {
         Command::Serve(args) => session::serve(&cli.zenoh, args),
         Command::Bench(args) => bench::bench(args),

@@ -187,6 +187,17 @@ pub struct InspectArgs {
     pub source: SourceArgs,
 }
 
+impl MotionCommand {
+    /// Reads files and prints (no server, no child process): a closed stdout may end it.
+    pub fn only_prints(&self) -> bool {
+        match self {
+            MotionCommand::Import(_) | MotionCommand::Retarget(_) | MotionCommand::Recognise(_) | MotionCommand::ExportHuman(_) => true,
+            MotionCommand::Inspect(a) => !a.viewer,
+            MotionCommand::Builtin(_) => false, // it handles a closed pipe itself (the reader is done)
+        }
+    }
+}
+
 pub fn run(cmd: &MotionCommand) -> Result<()> {
     match cmd {
         MotionCommand::Import(a) => import(a),
