@@ -203,3 +203,18 @@ def test_printing_into_a_closed_pipe_ends_quietly(tmp_path: Path) -> None:
     assert b"two_legs.bvh: format bvh" in first, first
     assert b"panicked" not in err, err.decode(errors="replace")[-2000:]
     assert p.returncode in (-13, 0), (p.returncode, err.decode(errors="replace")[-500:])
+
+
+def test_an_implausible_root_position_is_refused_at_import(tmp_path: Path) -> None:
+    """A root at 1e30 (a corrupt number, or wrong units) is refused by the importer, naming the
+    frame and joint, not later by a field deep in the retargeter."""
+    if not exbody_bin().exists():
+        pytest.fail(f"exbody binary not found at {exbody_bin()} (build it or set EXBODY_BIN)")
+    lines = TWO_LEGS.read_text().rstrip("\n").split("\n")
+    values = lines[-1].split()
+    values[0] = "1e30"
+    bad = tmp_path / "huge.bvh"
+    bad.write_text("\n".join(lines[:-1] + [" ".join(values)]) + "\n")
+    r = run("motion", "import", str(bad))
+    assert r.returncode != 0, r.stdout
+    assert "frame 1: joint `Hips`" in r.stderr and "not a plausible position" in r.stderr, r.stderr

@@ -512,6 +512,9 @@ impl Loader {
                 Loaded::Library(c)
             }
         };
+        if let Loaded::Human(p) = &loaded {
+            p.check_plausible().map_err(|e| anyhow!("{src}: {e}"))?;
+        }
         Ok(Source { path: path.to_path_buf(), format, name, label, label_from, loaded, bytes: all_bytes })
     }
 }

@@ -207,9 +207,29 @@ impl HumanMotion {
     }
 }
 
+/// Joint positions farther than this from the origin (m) are refused as implausible: a file
+/// in the wrong units or a corrupt number, not a motion.
+pub const MAX_PLAUSIBLE_POSITION_M: f64 = 10_000.0;
+
 impl HumanPositions {
     pub fn num_frames(&self) -> usize {
         self.positions_m.len()
+    }
+
+    /// Every position finite and within [`MAX_PLAUSIBLE_POSITION_M`] of the origin; the first
+    /// offender is named (frame, joint, value).
+    pub fn check_plausible(&self) -> Result<(), String> {
+        for (k, frame) in self.positions_m.iter().enumerate() {
+            for (j, p) in frame.iter().enumerate() {
+                if let Some(v) = p.iter().find(|v| !(v.abs() <= MAX_PLAUSIBLE_POSITION_M)) {
+                    let name = self.joint_names.get(j).map_or("?", String::as_str);
+                    return Err(format!(
+                        "frame {k}: joint `{name}` at {v:e} m: not a plausible position (beyond {MAX_PLAUSIBLE_POSITION_M} m, or not finite)"
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Index of the joint named `name` (exact match).
