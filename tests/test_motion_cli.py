@@ -218,3 +218,12 @@ def test_an_implausible_root_position_is_refused_at_import(tmp_path: Path) -> No
     r = run("motion", "import", str(bad))
     assert r.returncode != 0, r.stdout
     assert "frame 1: joint `Hips`" in r.stderr and "not a plausible position" in r.stderr, r.stderr
+
+
+def test_a_json_that_is_not_a_deepmimic_motion_is_not_taken_for_one(tmp_path: Path) -> None:
+    if not exbody_bin().exists():
+        pytest.fail(f"exbody binary not found at {exbody_bin()} (build it or set EXBODY_BIN)")
+    ann = tmp_path / "annotations.json"
+    ann.write_text('{"annotations": [{"t": 1.0, "label": "wave"}]}')
+    r = run("motion", "import", str(ann))
+    assert r.returncode != 0 and "not a DeepMimic motion" in r.stderr and "character" not in r.stderr, r.stderr

@@ -363,11 +363,17 @@ fn detect(path: &Path, bytes: &[u8]) -> Result<Format> {
             }
         }
         "txt" | "json" => {
-            let head = String::from_utf8_lossy(&bytes[..bytes.len().min(4096)]).to_string();
-            if head.trim_start().starts_with('{') {
-                Format::Deepmimic
-            } else {
-                bail!("{}: cannot tell the format (pass --format)", path.display())
+            // A DeepMimic motion is a JSON object with a `Frames` array; other JSON (an
+            // annotation file, a config) is not taken for one.
+            let text = String::from_utf8_lossy(bytes);
+            let json: Option<serde_json::Value> = serde_json::from_str(&text).ok();
+            match json.as_ref().and_then(|v| v.get("Frames")) {
+                Some(serde_json::Value::Array(_)) => Format::Deepmimic,
+                _ if text.trim_start().starts_with('{') => bail!(
+                    "{}: JSON without a `Frames` array: not a DeepMimic motion (pass --format for another format)",
+                    path.display()
+                ),
+                _ => bail!("{}: cannot tell the format (pass --format)", path.display()),
             }
         }
         _ => bail!("{}: cannot tell the format from the extension `{ext}` (pass --format)", path.display()),
