@@ -140,13 +140,22 @@ impl Registry {
 pub struct SelectorConfig {
     /// A specialist's label must hold this long before it takes over (s).
     pub dwell_secs: f64,
-    /// Another label (or none) must hold this long before a specialist hands back (s).
+    /// No label must hold this long before a specialist hands back (s); so must another label
+    /// when `other_label_release_secs` is `None`.
     pub release_secs: f64,
+    /// A label the specialist does not serve must hold this long before it hands back (s):
+    /// a motion named as something else is as much evidence as a specialist needs to take
+    /// over (the dwell), while a missing label waits the longer release. `None` in
+    /// recordings made before (they replay as made: `release_secs`). Measured: a walk
+    /// specialist kept on a run for the 1 s release cost a fall 2 s later that neither the
+    /// generalist alone nor a 0.5 s hand-back had (`tests/selection.rs`, the recognised clips).
+    #[serde(default)]
+    pub other_label_release_secs: Option<f64>,
 }
 
 impl Default for SelectorConfig {
     fn default() -> Self {
-        Self { dwell_secs: 0.5, release_secs: 1.0 }
+        Self { dwell_secs: 0.5, release_secs: 1.0, other_label_release_secs: Some(0.5) }
     }
 }
 
@@ -232,6 +241,15 @@ impl Selector {
         }
     }
 
+    /// How long a label without a specialist (`named`) or no label must hold before a
+    /// specialist hands back.
+    fn release_for(&self, named: bool) -> f64 {
+        match (named, self.config.other_label_release_secs) {
+            (true, Some(s)) => s,
+            _ => self.config.release_secs,
+        }
+    }
+
     /// The decision of this tick: `Some` when the wanted policy changes.
     pub fn decide(&mut self, tick: u64, label: Option<&str>) -> Option<Decision> {
         if label != self.label.as_deref() {
@@ -250,7 +268,7 @@ impl Selector {
             // A specialist's label is new: wait out the dwell on the current policy.
             Some(_) => return None,
             None if self.chosen == generalist => return None,
-            None if held_secs + 1e-9 >= self.config.release_secs => generalist,
+            None if held_secs + 1e-9 >= self.release_for(self.label.is_some()) => generalist,
             None => return None,
         };
         let reason = match (&serving, self.label.as_deref()) {
@@ -288,7 +306,11 @@ labels = ["dance"]
 "#;
 
     fn selector() -> Selector {
-        Selector::new(Registry::parse(REG).expect("registry"), SelectorConfig { dwell_secs: 0.5, release_secs: 1.0 }, 50.0)
+        Selector::new(
+            Registry::parse(REG).expect("registry"),
+            SelectorConfig { dwell_secs: 0.5, release_secs: 1.0, other_label_release_secs: None },
+            50.0,
+        )
     }
 
     /// Runs `labels` (one per tick from `start`) and returns the (tick, policy) changes.
@@ -391,5 +413,20 @@ labels = ["dance"]
             let e = Registry::parse(&text).expect_err(why).to_string();
             assert!(e.contains(why), "{why}: {e}");
         }
+    }
+
+    /// With `other_label_release_secs`, a label the specialist does not serve hands it back
+    /// after that (here the dwell), while no label still waits the release.
+    #[test]
+    fn another_named_label_hands_back_after_the_dwell_no_label_after_the_release() {
+        let cfg = SelectorConfig { dwell_secs: 0.5, release_secs: 1.0, other_label_release_secs: Some(0.5) };
+        let mut s = Selector::new(Registry::parse(REG).expect("registry"), cfg, 50.0);
+        let mut labels = vec![Some("walk"); 40];
+        labels.extend(vec![Some("jump"); 60]);
+        assert_eq!(run(&mut s, 0, &labels), vec![(25, "walker".to_owned()), (65, "gen".to_owned())]);
+        let mut s = Selector::new(Registry::parse(REG).expect("registry"), cfg, 50.0);
+        let mut labels = vec![Some("walk"); 40];
+        labels.extend(vec![None; 60]);
+        assert_eq!(run(&mut s, 0, &labels), vec![(25, "walker".to_owned()), (90, "gen".to_owned())]);
     }
 }

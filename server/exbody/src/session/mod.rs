@@ -87,7 +87,8 @@ pub struct ServeArgs {
     /// A specialist's label must hold this long before it takes over (s).
     #[arg(long, default_value_t = 0.5)]
     pub select_dwell_secs: f64,
-    /// Another label must hold this long before a specialist hands back (s).
+    /// No label must hold this long before a specialist hands back (s); a label the
+    /// specialist does not serve hands it back after the dwell.
     #[arg(long, default_value_t = 1.0)]
     pub select_release_secs: f64,
     /// The action recogniser that labels references without a label of their own (with

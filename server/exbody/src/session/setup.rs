@@ -79,7 +79,8 @@ pub fn load_registry(path: &std::path::Path, dwell_secs: f64, release_secs: f64)
     let text = assets::read_text(path)?;
     let registry = exbody_policy::Registry::parse(&text).with_context(|| format!("registry {}", path.display()))?;
     let manifests = registry.entries.iter().map(|e| PathBuf::from(&e.manifest)).collect();
-    let selector = exbody_policy::SelectorConfig { dwell_secs, release_secs };
+    // Another named label hands a specialist back after the dwell (see the field's doc).
+    let selector = exbody_policy::SelectorConfig { dwell_secs, release_secs, other_label_release_secs: Some(dwell_secs) };
     Ok((Some(crate::rt::SelectionOptions { registry_toml: text, selector, recogniser: None, guards: Some(Default::default()) }), manifests))
 }
 

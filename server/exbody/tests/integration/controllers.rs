@@ -134,25 +134,34 @@ fn a_policy_trained_at_another_rate_is_refused() {
     assert!(e.contains("100 Hz") && e.contains("50 Hz") && e.contains(&m.name), "{e}");
 }
 
+/// The random-weight ExBody2 student (it cannot stand) in a loop for 30 s on the inputs
+/// `inputs` makes from the builtin program, with `options`: its summary and records.
+fn student_run(
+    inputs: impl FnOnce(BuiltinProgram) -> Box<dyn exbody::rt::InputSource>,
+    options: exbody::rt::LoopOptions,
+) -> (exbody::rt::LoopSummary, Vec<Arc<exbody::rt::TickRecord>>) {
+    let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
+    let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
+    let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
+    let (ctrls, _) =
+        exbody::session::controllers(&cfg, &model, &[repo_root().join("policies/exbody2_student.toml")]).expect("controllers");
+    let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
+    let sink = SinkQueue::new("t", 1600);
+    let rx = sink.receiver();
+    let mut lp = RtLoop::new(twin, ctrls, "builtin", inputs(builtin), vec![sink]).expect("loop");
+    lp.set_options(options).expect("options");
+    lp.select_controller("exbody2_student").expect("student");
+    let summary = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(1500));
+    (summary, rx.try_iter().collect())
+}
+
 #[test]
 fn a_balance_controller_takes_over_before_a_fall_and_hands_back() {
     // The random-weight ExBody2 student cannot stand: it tips the twin over within seconds.
     let run = |balance: Option<&str>| {
-        let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
-        let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
-        let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
-        let (ctrls, _) =
-            exbody::session::controllers(&cfg, &model, &[repo_root().join("policies/exbody2_student.toml")]).expect("controllers");
-        let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
-        let sink = SinkQueue::new("t", 1600);
-        let rx = sink.receiver();
-        let live = LiveInputs::new(Arc::new(Inputs::default()), builtin);
-        let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(live), vec![sink]).expect("loop");
-        lp.set_options(exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: balance.map(str::to_owned), ..Default::default() })
-            .expect("options");
-        lp.select_controller("exbody2_student").expect("student");
-        let summary = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(1500));
-        (summary, rx.try_iter().collect::<Vec<_>>())
+        let options =
+            exbody::rt::LoopOptions { shaper: Some(Default::default()), balance_controller: balance.map(str::to_owned), ..Default::default() };
+        student_run(|builtin| Box::new(LiveInputs::new(Arc::new(Inputs::default()), builtin)), options)
     };
     let (alone, recs_alone) = run(None);
     assert!(alone.falls > 0, "the random student stood for 30 s: the test needs a policy that falls");
@@ -504,19 +513,9 @@ impl exbody::rt::InputSource for LyingReference {
 #[test]
 fn a_twin_on_the_floor_as_the_reference_asks_is_not_reset() {
     let run = |by_reference: bool| {
-        let cfg = TwinConfig::from_toml(exbody_twin::DEFAULT_CONFIG_TOML).expect("config");
-        let (model, _, _) = exbody::session::load_model(&cfg, None).expect("model");
-        let twin = Twin::new(Arc::clone(&model), cfg.clone()).expect("twin");
-        let (ctrls, _) =
-            exbody::session::controllers(&cfg, &model, &[repo_root().join("policies/exbody2_student.toml")]).expect("controllers");
-        let builtin = BuiltinProgram::embedded(cfg.default_pose(), cfg.sim.spawn_height_m).expect("builtin");
-        let sink = SinkQueue::new("t", 1600);
-        let rx = sink.receiver();
-        let mut lp = RtLoop::new(twin, ctrls, "builtin", Box::new(LyingReference(builtin)), vec![sink]).expect("loop");
-        lp.set_options(exbody::rt::LoopOptions { falls_by_reference: by_reference, ..Default::default() }).expect("options");
-        lp.select_controller("exbody2_student").expect("student");
-        let summary = lp.run(&mut SimClock::default(), &AtomicBool::new(false), Some(1500));
-        (summary.falls, rx.try_iter().collect::<Vec<_>>())
+        let options = exbody::rt::LoopOptions { falls_by_reference: by_reference, ..Default::default() };
+        let (summary, recs) = student_run(|builtin| Box::new(LyingReference(builtin)), options);
+        (summary.falls, recs)
     };
     let (falls_before, recs_before) = run(false);
     assert!(falls_before > 0, "the random student stood for 30 s: the test needs a twin on the floor");

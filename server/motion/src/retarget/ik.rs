@@ -487,21 +487,22 @@ mod tests {
                 q_rad: q,
             };
             let q_prev = [0.05; ACTION_DIM];
-            let n = solver.assemble(model, &s, &t, &q_prev);
-            let eps = 1e-6;
-            for i in 0..DOF {
-                let mut d = Gradient::zeros();
-                d[i] = eps;
-                let plus = solver.assemble(model, &Solver::step(model, &s, &d), &t, &q_prev).cost;
-                d[i] = -eps;
-                let minus = solver.assemble(model, &Solver::step(model, &s, &d), &t, &q_prev).cost;
-                let fd = (plus - minus) / (2.0 * eps) / 2.0;
-                assert!(
-                    (fd - n.g[i]).abs() < 1e-5 * (1.0 + fd.abs()),
-                    "unknown {i}: analytic {} vs numeric {fd}",
-                    n.g[i]
-                );
-            }
+            check_gradient(&mut solver, model, &s, &t, &q_prev);
+        }
+    }
+
+    /// JᵀWr against half the central finite-difference gradient of the cost, every unknown.
+    fn check_gradient(solver: &mut Solver, model: &RobotModel, s: &IkState, t: &FrameTargets, q_prev: &[f64; ACTION_DIM]) {
+        let n = solver.assemble(model, s, t, q_prev);
+        let eps = 1e-6;
+        for i in 0..DOF {
+            let mut d = Gradient::zeros();
+            d[i] = eps;
+            let plus = solver.assemble(model, &Solver::step(model, s, &d), t, q_prev).cost;
+            d[i] = -eps;
+            let minus = solver.assemble(model, &Solver::step(model, s, &d), t, q_prev).cost;
+            let fd = (plus - minus) / (2.0 * eps) / 2.0;
+            assert!((fd - n.g[i]).abs() < 1e-5 * (1.0 + fd.abs()), "unknown {i}: analytic {} vs numeric {fd}", n.g[i]);
         }
     }
 
@@ -528,16 +529,7 @@ mod tests {
         let q_prev = q;
         let n = solver.assemble(model, &s, &t, &q_prev);
         assert!(n.cost > 1e-4, "no clearance pair is active (cost {})", n.cost);
-        let eps = 1e-6;
-        for i in 0..DOF {
-            let mut d = Gradient::zeros();
-            d[i] = eps;
-            let plus = solver.assemble(model, &Solver::step(model, &s, &d), &t, &q_prev).cost;
-            d[i] = -eps;
-            let minus = solver.assemble(model, &Solver::step(model, &s, &d), &t, &q_prev).cost;
-            let fd = (plus - minus) / (2.0 * eps) / 2.0;
-            assert!((fd - n.g[i]).abs() < 1e-5 * (1.0 + fd.abs()), "unknown {i}: analytic {} vs numeric {fd}", n.g[i]);
-        }
+        check_gradient(&mut solver, model, &s, &t, &q_prev);
     }
 
     /// From a perturbed start the solver reaches a configuration's own key bodies (the targets
