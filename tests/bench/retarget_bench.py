@@ -38,7 +38,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests" / "bench"))
 
+sys.path.insert(0, str(REPO / "motion_sources"))
+
 import retarget_quality as rq  # noqa: E402
+from builtin_motion import exbody_bin  # noqa: E402  (the one lookup of the server binary)
 
 # One clip per CMU category, two where the category is large; 16_55 and 05_02 are where this
 # project's retargeter turned a leg about its axis before (the twisted-feet row).
@@ -49,11 +52,6 @@ TWIST2 = "policies/twist2_g1_29dof_tracker.toml"
 
 def log(msg: str) -> None:
     print(f"[retarget-bench {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
-
-
-def exbody_bin() -> str:
-    return os.environ.get("EXBODY_BIN") or str(Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
-                                               / "release" / "exbody")
 
 
 def clip_file(shared: Path, name: str) -> Path:

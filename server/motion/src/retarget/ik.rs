@@ -158,6 +158,8 @@ pub struct Solver {
     fk: FkState,
     /// Frames each limb waits before restarts are tried again (after restarts that failed).
     cooldown: [usize; 2],
+    /// Scratch: the clearance shapes in the world (arm sphere centres, trunk capsule ends).
+    clearance_world: (Vec<Vector3<f64>>, Vec<(Vector3<f64>, Vector3<f64>)>),
 }
 
 /// Frames without restarts for a limb after its restarts did not help.
@@ -205,7 +207,7 @@ impl Solver {
     ) -> Self {
         let mut default_q = default_q;
         model.clamp(&mut default_q);
-        Self { weights, config, ground, default_q, fk: FkState::default(), cooldown: [0; 2] }
+        Self { weights, config, ground, default_q, fk: FkState::default(), cooldown: [0; 2], clearance_world: Default::default() }
     }
 
     pub fn default_q(&self) -> [f64; ACTION_DIM] {
@@ -293,14 +295,23 @@ impl Solver {
         // difference of the two points' Jacobians (the closest point moves with its capsule).
         if w.self_clearance > 0.0 {
             let shapes = &model.clearance;
+            // Every shape in the world once (scratch reused, nothing allocated after the
+            // first frame), then every pair.
+            let spheres = &mut self.clearance_world.0;
+            spheres.clear();
+            spheres.extend(shapes.arm_spheres.iter().map(|(b, c, _)| fk.world_from_body[*b].transform_point(&(*c).into()).coords));
+            let capsules = &mut self.clearance_world.1;
+            capsules.clear();
+            capsules.extend(shapes.trunk.iter().map(|cap| {
+                let pose = &fk.world_from_body[cap.body];
+                (pose.transform_point(&cap.a_m.into()).coords, pose.transform_point(&cap.b_m.into()).coords)
+            }));
             let mut row_cols = Columns::new();
             for (ai, ti) in model.clearance_pairs() {
-                let (arm_body, centre, r_arm) = shapes.arm_spheres[ai];
+                let (arm_body, _, r_arm) = shapes.arm_spheres[ai];
                 let cap = &shapes.trunk[ti];
-                let c = fk.world_from_body[arm_body].transform_point(&centre.into()).coords;
-                let pose = &fk.world_from_body[cap.body];
-                let a = pose.transform_point(&cap.a_m.into()).coords;
-                let b = pose.transform_point(&cap.b_m.into()).coords;
+                let c = self.clearance_world.0[ai];
+                let (a, b) = self.clearance_world.1[ti];
                 let ab = b - a;
                 let t = if ab.norm_squared() > 1e-12 { ((c - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0) } else { 0.0 };
                 let closest = a + ab * t;
