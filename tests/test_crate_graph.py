@@ -28,6 +28,9 @@ FORBIDDEN = {
     "exbody-twin": IO_STACKS | {"tract-onnx"},
     "exbody-motion": IO_STACKS | {"tract-onnx", "rapier3d", "rapier3d-urdf"},
     "exbody-policy": IO_STACKS | {"rapier3d", "rapier3d-urdf"},
+    # The recording format: the loop options it records name the policy crate's selector
+    # settings, so it reaches tract through it, never the physics or an I/O stack.
+    "exbody-recording": IO_STACKS | {"rapier3d", "rapier3d-urdf"},
     # The fuzz targets' bodies (every decoder and importer of the core crates) and the smoke.
     "exbody-fuzz-targets": IO_STACKS | {"rapier3d", "rapier3d-urdf"},
 }

@@ -3,13 +3,20 @@ inputs of every format, made here or taken from this repository's own files (nev
 ../shared), so libFuzzer starts from inputs that reach deep into each parser.
 
     .venv/bin/python server/fuzz/seed_corpus.py
+
+The recording seeds come from a 10-tick session of the built server ($EXBODY_BIN, default
+$CARGO_TARGET_DIR/release/exbody).
 """
 
 from __future__ import annotations
 
 import io
 import math
+import os
+import struct
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +129,27 @@ def write(target: str, name: str, data: bytes) -> None:
     (d / name).write_bytes(data)
 
 
+def recording_seeds() -> None:
+    """A real 10-tick recording: whole (mode 0), cut inside its last block (mode 0), and as
+    its blocks without length and checksum (mode 1: the target frames them)."""
+    exe = Path(os.environ.get("EXBODY_BIN") or Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "release/exbody")
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run([str(exe), "serve", "--no-viewer", "--fast", "--duration-secs", "0.2", "--recordings-dir", tmp],
+                       check=True, capture_output=True, timeout=120)
+        (rec,) = Path(tmp).glob("*.exrec")
+        raw = rec.read_bytes()
+    magic = b"EXREC\0v1"
+    assert raw.startswith(magic), "not a recording"
+    blocks, pos = bytearray(), len(magic)
+    while pos < len(raw):
+        kind, length = raw[pos], struct.unpack_from("<I", raw, pos + 1)[0]
+        blocks += bytes([kind]) + struct.pack("<I", length) + raw[pos + 9:pos + 9 + length]
+        pos += 9 + length
+    write("recording", "whole", b"\x00" + raw)
+    write("recording", "cut", b"\x00" + raw[:len(raw) - 40])
+    write("recording", "blocks", b"\x01" + bytes(blocks))
+
+
 def main() -> int:
     # wire: the Rust samples' encodings (tests/golden/schema_rust.txt).
     for i, line in enumerate((REPO / "tests/golden/schema_rust.txt").read_text().splitlines()):
@@ -158,6 +186,7 @@ def main() -> int:
     write("manifests", "registry", b"\x01" + (REPO / "policies/registry.toml").read_bytes())
     write("manifests", "recogniser", b"\x02" + (REPO / "policies/recogniser/recogniser.toml").read_bytes())
     write("manifests", "twin", b"\x03" + (REPO / "server/config/g1_twin.toml").read_bytes())
+    recording_seeds()
     print(f"seed corpus in {CORPUS}: " + ", ".join(f"{d.name} {len(list(d.iterdir()))}" for d in sorted(CORPUS.iterdir())))
     return 0
 

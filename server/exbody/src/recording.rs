@@ -1,10 +1,6 @@
-//! Session recordings (`.exrec`): self-describing, append-only, crash-tolerant.
-//!
-//! Layout: the magic `EXREC\0v1`, then blocks `[kind u8][len u32 LE][crc32 u32 LE][CBOR body]`:
-//! one header block (schema version, full twin config, model hash, controllers, start time,
-//! host), then tick blocks (about one second of [`TickEntry`] each: every control applied,
-//! every reference frame used, the velocity command and the twin state), then a footer when
-//! the session ends cleanly. Each block is flushed to the OS when written, so a crash
+//! Session recordings (`.exrec`) on disk: the recorder sink, whole-file writes and reads, clips,
+//! and the replay of a recording's inputs. The format itself (records, blocks, the reader of
+//! bytes) is `exbody-recording`'s. Each block is flushed to the OS when written, so a crash
 //! (even `kill -9`) loses at most the last second; the reader stops at the first truncated or
 //! corrupt block and says so.
 
@@ -16,157 +12,31 @@ use std::thread::JoinHandle;
 
 use anyhow::{Context, Result, bail};
 use crossbeam_channel::Receiver;
-use exbody_schema::{Control, MotionFrame, TwinState};
-use serde::{Deserialize, Serialize};
+use exbody_schema::{Control, MotionFrame};
+pub use exbody_recording::{
+    BLOCK_FOOTER, BLOCK_HEADER, BLOCK_TICKS, ControllerInfo, Dump, FORMAT_VERSION, MAGIC, Recording, RecordingFooter, RecordingHeader,
+    TICKS_PER_BLOCK, TickEntry, encode_block, encode_body, encode_recording, fnv1a64, parse_recording,
+};
+use serde::Serialize;
 
 use crate::rt::{InputSource, TickRecord};
 
-pub const MAGIC: &[u8; 8] = b"EXREC\0v1";
-pub const FORMAT_VERSION: u32 = 1;
-/// Tick entries per block: one second at 50 Hz.
-pub const TICKS_PER_BLOCK: usize = 50;
-
-const BLOCK_HEADER: u8 = 1;
-const BLOCK_TICKS: u8 = 2;
-const BLOCK_FOOTER: u8 = 3;
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RecordingHeader {
-    pub format_version: u32,
-    pub schema_version: u16,
-    pub exbody_version: String,
-    pub session_id: String,
-    pub started_unix_secs: f64,
-    /// The twin config TOML exactly as used.
-    pub twin_config_toml: String,
-    /// FNV-1a 64 of the URDF text the model was built from.
-    pub urdf_hash: String,
-    /// Controllers available, in order (the first is the default), with content hashes.
-    pub controllers: Vec<ControllerInfo>,
-    pub initial_source: String,
-    /// The controller selected at the start (`serve --controller`); `None`: the default.
-    #[serde(default)]
-    pub initial_controller: Option<String>,
-    pub control_hz: f64,
-    pub physics_hz: f64,
-    /// What the recording machine was (replays are bit-exact on the same build and machine).
-    pub host: String,
-    /// Set when this file was cut from a longer recording.
-    pub trimmed_from: Option<String>,
-    /// Set in a clip (`start_recording` … `stop_recording`): the clip starts at this tick. The
-    /// file still holds every tick from 0 (the twin cannot be restored mid-run), so a replay
-    /// steps to here without showing anything, then plays.
-    #[serde(default)]
-    pub clip_from_tick: Option<u64>,
-    /// Reference shaping and balance takeover as the session ran (absent in recordings made
-    /// before them: replayed without).
-    #[serde(default)]
-    pub loop_options: crate::rt::LoopOptions,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ControllerInfo {
-    pub name: String,
-    pub hash: String,
-    /// The policy manifest it was loaded from (`None`: built in).
-    #[serde(default)]
-    pub manifest: Option<String>,
-}
-
-/// Everything that entered the loop in one tick, and what came out.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TickEntry {
-    pub tick: u64,
-    pub controls: Vec<Control>,
-    /// The reference when it changed this tick (`reference_changed`), else `None`.
-    pub reference: Option<MotionFrame>,
-    pub reference_changed: bool,
-    pub reference_stale: bool,
-    pub velocity_cmd: [f64; 3],
-    /// The base height command given with it; absent: none.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub base_height_cmd: Option<f64>,
-    pub state: TwinState,
-    pub compute_us: f64,
-    /// Age of the reference at this tick: the server's Unix time less the frame's capture
-    /// stamp, ms, for live bus sources (camera or headset to the loop; `None` otherwise).
-    #[serde(default)]
-    pub reference_age_ms: Option<f64>,
-    /// The active controller's inference was abandoned here (the hang guard); absent: no.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub inference_abandoned: bool,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RecordingFooter {
-    pub ticks: u64,
-    pub ended_unix_secs: f64,
-    /// Records the recorder's queue had to drop (0 means the recording is complete).
-    pub dropped_records: u64,
-}
-
-/// A recording read back.
-#[derive(Debug, Clone)]
-pub struct Recording {
-    pub path: PathBuf,
-    pub header: RecordingHeader,
-    pub ticks: Vec<TickEntry>,
-    pub footer: Option<RecordingFooter>,
-    /// Why reading stopped early (a crash-truncated tail), if it did.
-    pub truncated: Option<String>,
-}
-
-/// A recording as `exbody recordings dump` writes it: one CBOR map of what
-/// [`parse_recording`] read.
-#[derive(Debug, Serialize)]
-pub struct Dump<'a> {
-    pub header: &'a RecordingHeader,
-    pub ticks: &'a [TickEntry],
-    pub footer: Option<&'a RecordingFooter>,
-    pub truncated: Option<&'a str>,
-}
-
-impl<'a> Dump<'a> {
-    pub fn of(rec: &'a Recording) -> Self {
-        Dump { header: &rec.header, ticks: &rec.ticks, footer: rec.footer.as_ref(), truncated: rec.truncated.as_deref() }
-    }
-}
-
-impl Recording {
-    pub fn duration_secs(&self) -> f64 {
-        self.ticks.len() as f64 / self.header.control_hz
-    }
-}
-
-/// FNV-1a 64-bit, for content hashes in headers (not cryptographic).
-pub fn fnv1a64(bytes: &[u8]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in bytes {
-        h ^= u64::from(*b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    format!("{h:016x}")
-}
-
 fn cbor<T: Serialize>(value: &T) -> Result<Vec<u8>> {
-    let mut out = Vec::new();
-    ciborium::into_writer(value, &mut out).context("encoding a recording block")?;
-    Ok(out)
+    Ok(encode_body(value)?)
 }
 
+/// Writes one block and flushes it to the OS (a crash loses at most the block being made).
 fn write_block(w: &mut impl Write, kind: u8, body: &[u8]) -> Result<()> {
-    let len = u32::try_from(body.len()).context("recording block over 4 GiB")?;
-    w.write_all(&[kind])?;
-    w.write_all(&len.to_le_bytes())?;
-    w.write_all(&crc32fast::hash(body).to_le_bytes())?;
-    w.write_all(body)?;
+    w.write_all(&encode_block(kind, body)?)?;
     w.flush()?;
     Ok(())
 }
 
-impl TickEntry {
-    pub fn from_record(r: &TickRecord) -> Self {
-        Self {
+impl TickRecord {
+    /// What the recording keeps of this tick.
+    pub fn entry(&self) -> TickEntry {
+        let r = self;
+        TickEntry {
             tick: r.tick,
             controls: r.controls.clone(),
             reference: if r.reference_changed { r.reference.as_deref().cloned() } else { None },
@@ -295,7 +165,7 @@ pub fn spawn_recorder(
             }
             clip_from = r.clip_from_tick;
             last_tick = Some(r.tick);
-            buf.push(TickEntry::from_record(&r));
+            buf.push(r.entry());
             ticks += 1;
             if buf.len() >= TICKS_PER_BLOCK
                 && let Err(e) = flush(&mut buf, &mut w).with_context(|| format!("writing {}", path.display()))
@@ -336,16 +206,7 @@ pub fn spawn_recorder(
 
 /// Writes a whole recording at once (trim, tests).
 pub fn write_recording(path: &Path, rec: &Recording) -> Result<()> {
-    let mut w = BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
-    w.write_all(MAGIC)?;
-    write_block(&mut w, BLOCK_HEADER, &cbor(&rec.header)?)?;
-    for chunk in rec.ticks.chunks(TICKS_PER_BLOCK) {
-        write_block(&mut w, BLOCK_TICKS, &cbor(&chunk)?)?;
-    }
-    if let Some(f) = &rec.footer {
-        write_block(&mut w, BLOCK_FOOTER, &cbor(f)?)?;
-    }
-    Ok(())
+    std::fs::write(path, encode_recording(rec)?).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Reads a recording; a truncated or corrupt tail ends the read with `truncated` set.
@@ -354,65 +215,7 @@ pub fn read_recording(path: &Path) -> Result<Recording> {
     File::open(path)
         .and_then(|mut f| f.read_to_end(&mut bytes))
         .with_context(|| format!("reading {}", path.display()))?;
-    parse_recording(path, &bytes)
-}
-
-pub fn parse_recording(path: &Path, bytes: &[u8]) -> Result<Recording> {
-    let name = path.display();
-    if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
-        bail!("{name}: not an exbody recording (bad magic)");
-    }
-    let mut pos = MAGIC.len();
-    let mut header: Option<RecordingHeader> = None;
-    let mut ticks: Vec<TickEntry> = Vec::new();
-    let mut footer = None;
-    let mut truncated = None;
-    let mut block_index = 0usize;
-    while pos < bytes.len() {
-        if bytes.len() - pos < 9 {
-            truncated = Some(format!("block {block_index} at byte {pos}: incomplete block header"));
-            break;
-        }
-        let kind = bytes[pos];
-        let len = u32::from_le_bytes([bytes[pos + 1], bytes[pos + 2], bytes[pos + 3], bytes[pos + 4]]) as usize;
-        let crc = u32::from_le_bytes([bytes[pos + 5], bytes[pos + 6], bytes[pos + 7], bytes[pos + 8]]);
-        let start = pos + 9;
-        if bytes.len() - start < len {
-            truncated = Some(format!("block {block_index} at byte {pos}: {} of {len} bytes present", bytes.len() - start));
-            break;
-        }
-        let body = &bytes[start..start + len];
-        if crc32fast::hash(body) != crc {
-            truncated = Some(format!("block {block_index} at byte {pos}: checksum mismatch"));
-            break;
-        }
-        let decoded: Result<()> = (|| {
-            match kind {
-                BLOCK_HEADER => header = Some(ciborium::from_reader(body).context("header")?),
-                BLOCK_TICKS => {
-                    let mut entries: Vec<TickEntry> = ciborium::from_reader(body).context("ticks")?;
-                    ticks.append(&mut entries);
-                }
-                BLOCK_FOOTER => footer = Some(ciborium::from_reader(body).context("footer")?),
-                other => bail!("unknown block kind {other}"),
-            }
-            Ok(())
-        })();
-        if let Err(e) = decoded {
-            truncated = Some(format!("block {block_index} at byte {pos}: {e:#}"));
-            break;
-        }
-        if header.is_none() {
-            bail!("{name}: the first block is not a header");
-        }
-        pos = start + len;
-        block_index += 1;
-    }
-    let header = header.with_context(|| format!("{name}: no header (file truncated at {} bytes)", bytes.len()))?;
-    if header.format_version != FORMAT_VERSION {
-        bail!("{name}: recording format {} is not supported (this build reads {FORMAT_VERSION})", header.format_version);
-    }
-    Ok(Recording { path: path.to_path_buf(), header, ticks, footer, truncated })
+    Ok(parse_recording(path, &bytes)?)
 }
 
 /// Replays a recording's inputs into the loop: a source with the recording's clock. Copies

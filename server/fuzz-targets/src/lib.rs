@@ -91,13 +91,52 @@ pub fn manifests(data: &[u8]) {
     }
 }
 
+/// Session recordings (`.exrec`). The first byte picks how the rest is read:
+/// - even: as a file, as it is (the reader must refuse or stop cleanly on any damage);
+/// - odd: as blocks `[kind u8][len u32 LE][body]` that are framed here with the right length
+///   and checksum after the magic, so that the mutations reach the CBOR decoding of the
+///   header, ticks and footer rather than dying at the first checksum.
+///
+/// What it reads must write back and read again to the same bytes (a recording that replays
+/// differently from how it reads would break bit-exact replay).
+pub fn recording(data: &[u8]) {
+    use exbody_recording::{MAGIC, encode_block, encode_recording, parse_recording};
+    let Some((&mode, rest)) = data.split_first() else { return };
+    let bytes = if mode % 2 == 0 {
+        rest.to_vec()
+    } else {
+        let mut out = MAGIC.to_vec();
+        let mut pos = 0;
+        while rest.len() - pos >= 5 {
+            let kind = rest[pos];
+            let len = u32::from_le_bytes([rest[pos + 1], rest[pos + 2], rest[pos + 3], rest[pos + 4]]) as usize;
+            let body = &rest[pos + 5..(pos + 5).saturating_add(len).min(rest.len())];
+            pos += 5 + body.len();
+            match encode_block(kind, body) {
+                Ok(block) => out.extend(block),
+                Err(_) => return,
+            }
+        }
+        out
+    };
+    let path = std::path::Path::new("fuzz.exrec");
+    let Ok(first) = parse_recording(path, &bytes) else { return };
+    let Ok(written) = encode_recording(&first) else { return };
+    let again = parse_recording(path, &written).unwrap_or_else(|e| panic!("a recording read back does not read again: {e}"));
+    let rewritten = encode_recording(&again).unwrap_or_else(|e| panic!("a recording read back does not write again: {e}"));
+    assert!(written == rewritten, "a recording read back writes different bytes the second time");
+    assert_eq!(again.ticks.len(), first.ticks.len(), "ticks lost between two reads");
+    assert!(again.truncated.is_none(), "a recording written whole reads as truncated: {:?}", again.truncated);
+}
+
 /// The targets by the names of their cargo-fuzz binaries and corpus folders.
-pub const TARGETS: [(&str, fn(&[u8])); 5] = [
+pub const TARGETS: [(&str, fn(&[u8])); 6] = [
     ("wire", wire),
     ("text_importers", text_importers),
     ("npz_importers", npz_importers),
     ("library", library),
     ("manifests", manifests),
+    ("recording", recording),
 ];
 
 /// A small deterministic generator (SplitMix64): the smoke's mutations are the same every run.

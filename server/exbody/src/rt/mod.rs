@@ -5,19 +5,20 @@
 //! to bounded per-sink queues that drop their oldest entry when full (and count it). The clock
 //! is injected: the same loop runs live (wall clock) or headless (simulated clock).
 //!
-//! Rooms: [`options`] (how the loop treats references, falls and selection), [`inputs`] (the
+//! Rooms: [`inputs`] (the
 //! bus's slots and the sources the loop reads), [`clock`] (real or simulated time), [`sink`]
-//! (the tick record and the sinks' queues); the loop itself is here.
+//! (the tick record and the sinks' queues); the loop itself is here. How the loop treats
+//! references, falls and selection ([`LoopOptions`]) is recorded in a recording's header, so
+//! it lives with the format in `exbody-recording`.
 
 mod clock;
 mod guard;
 mod inputs;
-mod options;
 mod sink;
 
 pub use clock::*;
 pub use inputs::*;
-pub use options::*;
+pub use exbody_recording::{LabelFrom, LoopOptions, RecogniserOptions, SelectionOptions, SwitchGuards};
 pub use sink::*;
 
 use std::collections::BTreeMap;
@@ -28,7 +29,7 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 use exbody_motion::BuiltinProgram;
 use exbody_motion::player::ClipPlayer;
-use exbody_motion::shaper::{ReferenceShaper, ShaperConfig, ShaperEvent};
+use exbody_motion::shaper::{ReferenceShaper, ShaperEvent};
 use exbody_schema::{
     ACTION_DIM, Control, ControlCommand, MotionFrame, SchemaError, TwinState, VelocityCommand, decode,
 };

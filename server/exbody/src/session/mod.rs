@@ -107,9 +107,9 @@ pub struct ServeArgs {
     /// No action recogniser: only the sources' own labels select.
     #[arg(long, conflicts_with = "recogniser")]
     pub no_recogniser: bool,
-    /// Whose label selects: the source's when its frames carry one (else the recogniser's),
-    /// or the recogniser's alone.
-    #[arg(long, value_enum, default_value_t = crate::rt::LabelFrom::Source)]
+    /// Whose label selects: `source`, the source's when its frames carry one (else the
+    /// recogniser's), or `recogniser`, the recogniser's alone.
+    #[arg(long, default_value_t = crate::rt::LabelFrom::Source)]
     pub label_from: crate::rt::LabelFrom,
     /// Stop after this much simulated time (default: run until Ctrl-C).
     #[arg(long)]

@@ -357,7 +357,7 @@ fn a_base_height_command_is_recorded_and_replayed() {
     let recs: Vec<_> = rx.try_iter().collect();
     let heights: Vec<_> = recs.iter().map(|r| r.base_height_cmd).collect();
     assert_eq!(heights, [None, None, None, Some(0.65), Some(0.65), Some(0.65)]);
-    let entries: Vec<_> = recs.iter().map(|r| exbody::recording::TickEntry::from_record(r)).collect();
+    let entries: Vec<_> = recs.iter().map(|r| r.entry()).collect();
     // Through the recording's encoding too.
     let mut bytes = Vec::new();
     ciborium::into_writer(&entries, &mut bytes).expect("encode");

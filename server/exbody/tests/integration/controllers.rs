@@ -392,7 +392,7 @@ fn an_inference_that_never_returns_is_abandoned_and_the_replay_matches() {
             assert!(waited < Duration::from_secs(2), "{what}: the loop waited {waited:?} for it");
         }
         // The replay: the recorded inputs, the same controllers, no guard.
-        let entries: Vec<_> = recs.iter().map(|r| exbody::recording::TickEntry::from_record(r)).collect();
+        let entries: Vec<_> = recs.iter().map(|r| r.entry()).collect();
         let sink = SinkQueue::new("r", 500);
         let rx = sink.receiver();
         let mut replay = make(hang, Box::new(exbody::recording::ReplayInputs::from_ticks(entries)), sink);

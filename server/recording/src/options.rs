@@ -1,13 +1,13 @@
 //! How the loop treats references, falls, controller switches and automatic selection
 //! (recorded in a recording's header).
 
-use super::*;
+use exbody_motion::shaper::ShaperConfig;
 
 /// How the loop treats references and falls (recorded in the header; a recording without
 /// them replays with neither, as it was made).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, Default)]
 pub struct LoopOptions {
-    /// Blend, guard and stand ([`ReferenceShaper`]); `None`: the source's frames as they are.
+    /// Blend, guard and stand ([`exbody_motion::shaper::ReferenceShaper`]); `None`: the source's frames as they are.
     #[serde(default)]
     pub shaper: Option<ShaperConfig>,
     /// A controller that takes over while a tracking policy is about to fall, then hands
@@ -24,12 +24,12 @@ pub struct LoopOptions {
     /// makes the same decisions.
     #[serde(default)]
     pub selection: Option<SelectionOptions>,
-    /// A switched-to controller starts warm ([`exbody_twin::Controller::warm_start`]) from
+    /// A switched-to controller starts warm (`Controller::warm_start`) from
     /// the PD targets the twin holds (false in recordings made before: they replay as made).
     #[serde(default)]
     pub warm_switch: bool,
     /// A trip of the fall rule counts as a fall (and resets the twin after a second) only when
-    /// the tracked reference does not ask for it ([`exbody_twin::sensors::fall_check`]: a deep
+    /// the tracked reference does not ask for it (`exbody_control::sensors::fall_check`: a deep
     /// squat goes below the fall height). False in recordings made before: every trip counted.
     #[serde(default)]
     pub falls_by_reference: bool,
@@ -98,7 +98,7 @@ pub struct RecogniserOptions {
 }
 
 /// Where the selector's label comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum LabelFrom {
     /// The source's label when its frames carry one, the recogniser's otherwise.
@@ -106,4 +106,33 @@ pub enum LabelFrom {
     Source,
     /// The recogniser's alone (the source's labels are ignored).
     Recogniser,
+}
+
+impl LabelFrom {
+    pub const NAMES: [&str; 2] = ["source", "recogniser"];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            LabelFrom::Source => "source",
+            LabelFrom::Recogniser => "recogniser",
+        }
+    }
+}
+
+impl std::fmt::Display for LabelFrom {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for LabelFrom {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "source" => Ok(LabelFrom::Source),
+            "recogniser" => Ok(LabelFrom::Recogniser),
+            other => Err(format!("{other:?} is not a label source (one of: {})", LabelFrom::NAMES.join(", "))),
+        }
+    }
 }
