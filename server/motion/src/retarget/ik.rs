@@ -158,6 +158,8 @@ pub struct Solver {
     fk: FkState,
     /// Frames each limb waits before restarts are tried again (after restarts that failed).
     cooldown: [usize; 2],
+    /// Restarts tried so far (seeds solved from), for tests and diagnostics.
+    pub(crate) restarts_tried: u64,
     /// Scratch: the clearance shapes in the world (arm sphere centres, trunk capsule ends).
     clearance_world: (Vec<Vector3<f64>>, Vec<(Vector3<f64>, Vector3<f64>)>),
 }
@@ -207,7 +209,7 @@ impl Solver {
     ) -> Self {
         let mut default_q = default_q;
         model.clamp(&mut default_q);
-        Self { weights, config, ground, default_q, fk: FkState::default(), cooldown: [0; 2], clearance_world: Default::default() }
+        Self { weights, config, ground, default_q, fk: FkState::default(), cooldown: [0; 2], restarts_tried: 0, clearance_world: Default::default() }
     }
 
     pub fn default_q(&self) -> [f64; ACTION_DIM] {
@@ -420,14 +422,22 @@ impl Solver {
         if self.config.restart_error_m <= 0.0 {
             return best;
         }
+        let w_clearance = self.weights.self_clearance;
         for (li, limb) in LIMBS.iter().enumerate() {
             if self.cooldown[li] > 0 {
                 self.cooldown[li] -= 1;
                 continue;
             }
+            let reach_m = self.config.restart_error_m;
             let fk = self.fk(model, state);
-            let err = limb.distal.iter().map(|k| (fk.key_position(model, *k) - t.key[*k]).norm()).fold(0.0, f64::max);
-            if err <= self.config.restart_error_m {
+            let far = limb.distal.map(|k| (fk.key_position(model, k) - t.key[k]).norm() > reach_m);
+            if !far.contains(&true) {
+                continue;
+            }
+            // A target inside the trunk or a thigh (grown by the clearance) is out of reach by
+            // design: the clearance holds the arm off it (and the rest of the arm compromises
+            // with it), and no seed does better.
+            if w_clearance > 0.0 && limb.distal.iter().zip(far).any(|(k, far)| far && self.inside_body(model, limb, &t.key[*k])) {
                 continue;
             }
             let mut improved = false;
@@ -437,6 +447,7 @@ impl Solver {
                     s.q_rad[*j] = *v * limb.mirror_sign(*j);
                 }
                 model.clamp(&mut s.q_rad);
+                self.restarts_tried += 1;
                 let stats = self.solve(model, &mut s, t, q_prev, self.config.restart_iters);
                 if stats.cost < best.cost * (1.0 - 1e-3) {
                     best = IkStats { iterations: best.iterations + stats.iterations, cost: stats.cost };
@@ -450,6 +461,27 @@ impl Solver {
             }
         }
         best
+    }
+
+    /// Whether `p` lies within a trunk or leg shape grown by the clearance and by the largest
+    /// of `limb`'s arm spheres: where the clearance keeps that limb's key bodies from going
+    /// (in the pose of the last [`Solver::fk`]).
+    fn inside_body(&self, model: &RobotModel, limb: &Limb, p: &Vector3<f64>) -> bool {
+        let shapes = &model.clearance;
+        let r_arm = shapes
+            .arm_spheres
+            .iter()
+            .filter(|(b, _, _)| model.ancestors[*b] & (1 << limb.joints[0]) != 0)
+            .map(|(_, _, r)| *r)
+            .fold(0.0, f64::max);
+        shapes.trunk.iter().any(|cap| {
+            let pose = &self.fk.world_from_body[cap.body];
+            let a = pose.transform_point(&cap.a_m.into()).coords;
+            let b = pose.transform_point(&cap.b_m.into()).coords;
+            let ab = b - a;
+            let u = if ab.norm_squared() > 1e-12 { ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0) } else { 0.0 };
+            (p - (a + ab * u)).norm() < cap.radius_m + self.config.clearance_m + r_arm
+        })
     }
 
     /// The forward kinematics of `state` (into the solver's scratch state).
@@ -588,5 +620,45 @@ mod tests {
                 assert!(*v >= j.lower_rad && *v <= j.upper_rad);
             }
         }
+    }
+
+    /// An arm whose hand target lies inside its thigh is held off by the clearance (its elbow
+    /// compromises too): no restart can reach it, so none is tried (they made the live retargeter's p99 17x its p50). A
+    /// target as far from the hand but in the open air is still restarted for.
+    #[test]
+    fn no_restarts_for_a_target_inside_the_body() {
+        let model = g1_model();
+        let cfg = crate::retarget::RetargetConfig::default();
+        assert!(cfg.weights.self_clearance > 0.0 && cfg.ik.restart_error_m > 0.0);
+        let mut fk = FkState::default();
+        let root = IkState { root_pos_m: Vector3::new(0.0, 0.0, 0.78), root_rot: UnitQuaternion::identity(), q_rad: model.default_pose_rad };
+        model.forward(&root.root_pose(), &root.q_rad, &mut fk);
+        let base = FrameTargets {
+            root_pos: root.root_pos_m,
+            pelvis_rot: root.root_rot,
+            torso_rot: fk.world_from_body[model.torso_body].rotation,
+            key: fk.key_positions(model),
+            foot_dir: [None, None],
+            contact: [true, true],
+            stance: [1.0, 1.0],
+        };
+        // The middle of the left thigh: between the hip pitch and knee joints.
+        let thigh = 0.5 * (fk.joint_origin_world[0] + fk.joint_origin_world[3]);
+        let hand = base.key[key::LEFT_HAND];
+        let away = hand + Vector3::new(0.0, 1.0, 0.0) * (thigh - hand).norm();
+        let mut restarts = |target: Vector3<f64>| {
+            let mut t = base.clone();
+            t.key[key::LEFT_HAND] = target;
+            let mut solver = Solver::new(model, cfg.weights.clone(), cfg.ik.clone(), true, model.default_pose_rad);
+            let mut s = root.clone();
+            solver.solve_robust(model, &mut s, &t, &root.q_rad, cfg.ik.first_frame_iters);
+            let f = solver.fk(model, &s);
+            ((f.key_position(model, key::LEFT_HAND) - target).norm(), solver.restarts_tried)
+        };
+        let (inside_err, inside) = restarts(thigh);
+        let (away_err, away) = restarts(away);
+        assert!(inside_err > cfg.ik.restart_error_m, "the hand reached its target inside the thigh ({inside_err} m)?");
+        assert_eq!(inside, 0, "restarts tried for a target inside the thigh");
+        assert!(away_err > cfg.ik.restart_error_m && away > 0, "the open-air target: {away_err} m from the hand, {away} restarts");
     }
 }

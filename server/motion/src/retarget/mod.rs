@@ -63,7 +63,11 @@ pub use model::{G1Proportions, RobotModel};
 ///    a contact blends in over 10 frames (was 4), and the toe heading is steadied where the
 ///    toes point nearly straight down (TWIST2 fell on fewer of the retargeted clips: 91.7% of
 ///    loops without a fall in the twin on the retargeting benchmark's 12 clips, was 77.8%).
-pub const RETARGET_VERSION: u32 = 5;
+/// 6: no arm restarts for a key body whose target lies inside the trunk or a thigh (the
+///    clearance holds it off; restarts only moved the arm elsewhere): the live retargeter's p99
+///    per frame 2.8 ms → 0.25 ms; on 40 CMU clips, 15 changed, the human-relative measures
+///    within 10% (the deepest floor penetration 50 → 29 mm).
+pub const RETARGET_VERSION: u32 = 6;
 
 /// The output rate of retargeted clips.
 pub const OUTPUT_FPS: f64 = 50.0;
@@ -130,7 +134,8 @@ pub struct IkConfig {
     /// Initial damping λ (added to the diagonal of JᵀWJ).
     pub initial_damping: f64,
     /// An arm whose elbow or hand ends farther than this from its target is re-solved from a
-    /// few seed poses (0 = never).
+    /// few seed poses (0 = never), unless every such target lies inside the trunk or a thigh,
+    /// where the clearance holds the arm off by design.
     pub restart_error_m: f64,
     /// Iterations per restart.
     pub restart_iters: usize,
