@@ -65,7 +65,7 @@ pub use model::{G1Proportions, RobotModel};
 ///    loops without a fall in the twin on the retargeting benchmark's 12 clips, was 77.8%).
 /// 6: no arm restarts for a key body whose target lies inside the trunk or a thigh (the
 ///    clearance holds it off; restarts only moved the arm elsewhere): the live retargeter's p99
-///    per frame 2.8 ms → 0.25 ms; on 40 CMU clips, 15 changed, the human-relative measures
+///    per frame 2.8 ms → 0.25 ms; on 40 CMU clips, 16 changed, the human-relative measures
 ///    within 10% (the deepest floor penetration 50 → 29 mm).
 pub const RETARGET_VERSION: u32 = 6;
 
