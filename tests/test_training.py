@@ -605,7 +605,10 @@ def _result(clip: str, sim: str, loops: int, falls: int, steps: int, kp_lower: f
             "falls_at_secs": [1.5] * falls,
             "errors": {"steps": steps, "sum": {"vel_mps": 0.3 * steps, "mpkpe_upper_m": 0.5 * steps,
                                                 "mpkpe_lower_m": kp_lower * steps, "mpjpe_upper_rad": 0.7 * steps,
-                                                "mpjpe_lower_rad": jp_lower * steps}}}
+                                                "mpjpe_lower_rad": jp_lower * steps},
+                       # whole body: the mean of upper and lower key bodies; 11 upper and 12 lower joints
+                       "combined": {"mpkpe_m": 0.5 * (0.5 + kp_lower) * steps,
+                                    "mpjpe_rad": (0.7 * 11 + jp_lower * 12) / 23 * steps}}}
 
 
 def test_curate_scores_and_excludes(tmp_path):
@@ -801,3 +804,9 @@ def test_compare_pools_steps_and_judges_against_the_baseline(tmp_path, capsys):
                   "--max-mpkpe-ratio", "1.2"])
     far_tight = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| all | far |")][0]
     assert "fail" in far_tight, far_tight
+    # A report from before the whole-body sums is refused with the command that rewrites it.
+    old = {"results": [{**r, "errors": {k: v for k, v in r["errors"].items() if k != "combined"}} for r in base["results"]]}
+    paths["old"] = tmp_path / "old.json"
+    paths["old"].write_text(json.dumps(old))
+    with pytest.raises(SystemExit, match="--report-from"):
+        compare.main([f"--report=old={paths['old']}", f"--report=base={paths['base']}", "--sims", "twin"])

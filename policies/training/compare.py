@@ -23,8 +23,9 @@ import json
 import sys
 from pathlib import Path
 
-KEYS = ("vel_mps", "mpkpe_upper_m", "mpkpe_lower_m", "mpjpe_upper_rad", "mpjpe_lower_rad")
-UPPER_JOINTS, LOWER_JOINTS = 11, 12  # waist + arms, legs (the 23 body joints)
+# The whole-body MPKPE and MPJPE sums come from the report (`errors.combined`, summed per step
+# by exbody eval): how upper and lower combine is the server's alone.
+COMBINED = ("mpkpe_m", "mpjpe_rad")
 
 
 def load(spec: str) -> tuple[str, dict]:
@@ -77,12 +78,15 @@ def summarise(results: list[dict]) -> dict:
     steps = sum(r["errors"]["steps"] for r in results)
     loops = sum(r["loops"] for r in results)
     fell = sum(len(r["falls_at_secs"]) for r in results)
-    s = {k: sum(r["errors"]["sum"][k] for r in results) for k in KEYS}
-    m = {k: s[k] / steps if steps else float("nan") for k in KEYS}
+    for r in results:
+        if not r["errors"].get("combined"):
+            raise SystemExit(f"{r['clip']} ({r['sim']}): the report has no whole-body sums (errors.combined); "
+                             "rewrite it with `exbody eval --report-from REPORT --json REPORT`")
+    mean = lambda total: total / steps if steps else float("nan")  # noqa: E731
     return {
         "clips": len(results), "loops": loops, "no_fall": 1.0 - fell / loops if loops else float("nan"),
-        "e_vel": m["vel_mps"], "mpkpe": 0.5 * (m["mpkpe_upper_m"] + m["mpkpe_lower_m"]),
-        "mpjpe": (m["mpjpe_upper_rad"] * UPPER_JOINTS + m["mpjpe_lower_rad"] * LOWER_JOINTS) / (UPPER_JOINTS + LOWER_JOINTS),
+        "e_vel": mean(sum(r["errors"]["sum"]["vel_mps"] for r in results)),
+        **{k.split("_")[0]: mean(sum(r["errors"]["combined"][k] for r in results)) for k in COMBINED},
     }
 
 

@@ -87,15 +87,40 @@ pub fn step_errors(s: &Sensors, f: &MotionFrame, fk: &KeypointFk, config: &TwinC
     errors_against(s, f, &reference_keypoints(f, fk, config), fk)
 }
 
+/// Sums of the paper's whole-body errors per step (MPKPE over every key body, MPJPE over every
+/// joint), written beside the upper and lower sums so that tools outside (`compare.py`) add
+/// them up without knowing how upper and lower combine.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct CombinedSums {
+    pub mpkpe_m: f64,
+    pub mpjpe_rad: f64,
+}
+
 /// Sums of step errors.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct ErrorSums {
     pub steps: u64,
     pub sum: StepErrors,
+    /// Absent in reports written before it: [`ErrorSums::with_combined`] fills it in.
+    #[serde(default)]
+    pub combined: Option<CombinedSums>,
 }
 
 impl ErrorSums {
+    /// `combined` for a report written before it, from the upper and lower sums: exact, as
+    /// both combinations are linear.
+    pub fn with_combined(mut self) -> Self {
+        if self.combined.is_none() {
+            self.combined = Some(CombinedSums { mpkpe_m: self.sum.mpkpe_m(), mpjpe_rad: self.sum.mpjpe_rad() });
+        }
+        self
+    }
+
     pub fn add(&mut self, e: &StepErrors) {
+        *self = self.with_combined();
+        let c = self.combined.get_or_insert_with(CombinedSums::default);
+        c.mpkpe_m += e.mpkpe_m();
+        c.mpjpe_rad += e.mpjpe_rad();
         self.steps += 1;
         self.sum.vel_mps += e.vel_mps;
         self.sum.mpkpe_upper_m += e.mpkpe_upper_m;
@@ -104,6 +129,9 @@ impl ErrorSums {
         self.sum.mpjpe_lower_rad += e.mpjpe_lower_rad;
     }
     pub fn merge(&mut self, o: &ErrorSums) {
+        let oc = o.with_combined().combined.unwrap_or_default();
+        let mine = self.with_combined().combined.unwrap_or_default();
+        self.combined = Some(CombinedSums { mpkpe_m: mine.mpkpe_m + oc.mpkpe_m, mpjpe_rad: mine.mpjpe_rad + oc.mpjpe_rad });
         self.steps += o.steps;
         self.sum.vel_mps += o.sum.vel_mps;
         self.sum.mpkpe_upper_m += o.sum.mpkpe_upper_m;
@@ -120,5 +148,44 @@ impl ErrorSums {
             mpjpe_upper_rad: self.sum.mpjpe_upper_rad / n,
             mpjpe_lower_rad: self.sum.mpjpe_lower_rad / n,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The whole-body sums added step by step equal what an old report's upper and lower sums
+    /// give (the combinations are linear), and merging keeps them.
+    #[test]
+    fn combined_sums_match_the_upper_and_lower_sums() {
+        let steps: Vec<StepErrors> = (0..50)
+            .map(|i| {
+                let x = i as f64;
+                StepErrors {
+                    vel_mps: 0.01 * x,
+                    mpkpe_upper_m: 0.1 + 0.003 * x,
+                    mpkpe_lower_m: 0.05 + 0.001 * (x * 1.7).sin().abs(),
+                    mpjpe_upper_rad: 0.2 + 0.01 * (x * 0.3).cos().abs(),
+                    mpjpe_lower_rad: 0.15 + 0.002 * x,
+                }
+            })
+            .collect();
+        let (mut a, mut b) = (ErrorSums::default(), ErrorSums::default());
+        for (i, e) in steps.iter().enumerate() {
+            if i < 20 { a.add(e) } else { b.add(e) }
+        }
+        let mut all = a;
+        all.merge(&b);
+        let by_step: f64 = steps.iter().map(StepErrors::mpkpe_m).sum();
+        let by_step_j: f64 = steps.iter().map(StepErrors::mpjpe_rad).sum();
+        let c = all.combined.expect("combined sums");
+        assert!((c.mpkpe_m - by_step).abs() < 1e-12 && (c.mpjpe_rad - by_step_j).abs() < 1e-12, "{c:?}");
+        let old = ErrorSums { combined: None, ..all }.with_combined().combined.expect("filled in");
+        assert!((old.mpkpe_m - by_step).abs() < 1e-12 && (old.mpjpe_rad - by_step_j).abs() < 1e-12, "{old:?}");
+        // An old report merged into a new one counts its steps too.
+        let mut mixed = a;
+        mixed.merge(&ErrorSums { combined: None, ..b });
+        assert!((mixed.combined.expect("merged").mpkpe_m - by_step).abs() < 1e-12);
     }
 }

@@ -118,9 +118,10 @@ pub struct ClipResult {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reference_at_fall: Option<String>,
     /// Loops in which the twin's fall rule tripped while the reference itself was as low or as
-    /// tilted (a deep squat, a bow): not counted as falls ([`fall_check`]). Older reports: 0.
-    #[serde(default)]
-    pub reference_low_loops: usize,
+    /// tilted (a deep squat, a bow): not counted as falls ([`fall_check`]). Older reports did
+    /// not count them: `None`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_low_loops: Option<usize>,
 }
 
 pub use exbody_twin::sensors::{FALL_HEIGHT_MARGIN_M, FALL_TILT_MARGIN_RAD, fall_check};
@@ -328,7 +329,10 @@ struct Job {
 pub fn eval(args: &EvalArgs) -> Result<()> {
     if let Some(path) = &args.report_from {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let report: EvalReport = serde_json::from_str(&text).with_context(|| format!("{}: not an eval report", path.display()))?;
+        let mut report: EvalReport = serde_json::from_str(&text).with_context(|| format!("{}: not an eval report", path.display()))?;
+        for r in &mut report.results {
+            r.errors = r.errors.with_combined();
+        }
         return write_outputs(args, &report, Some(path));
     }
     anyhow::ensure!(args.loops >= 1, "--loops must be at least 1");
@@ -440,7 +444,7 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
                             loops: args.loops,
                             falls_at_secs: falls,
                             reference_at_fall: None,
-                            reference_low_loops,
+                            reference_low_loops: Some(reference_low_loops),
                             errors,
                             loop_means,
                         });
@@ -727,7 +731,7 @@ mod tests {
             loops: 10,
             falls_at_secs: falls,
             reference_at_fall: None,
-            reference_low_loops: 0,
+            reference_low_loops: Some(0),
             errors: ErrorSums::default(),
             loop_means: vec![],
         };

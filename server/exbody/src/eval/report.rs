@@ -87,8 +87,8 @@ impl EvalReport {
         dt.sort_by(f64::total_cmp);
         let q = |p: f64| dt.get(((dt.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(f64::NAN);
         let asked = |sim: &String| -> (usize, usize) {
-            let rs: Vec<&ClipResult> = self.results.iter().filter(|r| &r.sim == sim && r.reference_low_loops > 0).collect();
-            (rs.iter().map(|r| r.reference_low_loops).sum(), rs.len())
+            let rs: Vec<&ClipResult> = self.results.iter().filter(|r| &r.sim == sim && r.reference_low_loops.unwrap_or(0) > 0).collect();
+            (rs.iter().filter_map(|r| r.reference_low_loops).sum(), rs.len())
         };
         let ((asked_a, clips_a), (asked_b, clips_b)) = (asked(&sims[0]), asked(&sims[1]));
         format!(
