@@ -1,6 +1,6 @@
 """Reads exbody session recordings (``.exrec``) from Python, for tests and benchmarks.
 
-There is one reader of the block format, the server's (``server/exbody/src/recording.rs``):
+There is one reader of the block format, the server's (``server/recording/src/lib.rs``):
 this runs ``exbody recordings dump`` and decodes the one CBOR map it writes (``header``,
 ``ticks``, ``footer``, ``truncated``), so the checksums, the cut at a truncated tail and the
 version check are the Rust reader's. Tick entries' ``state`` is a ``TwinState`` body (the
