@@ -41,6 +41,11 @@ class Exrec:
         """Each tick's loop compute time (µs), as the loop measured it."""
         return [float(t["compute_us"]) for t in self.ticks]
 
+    def start_late_us(self) -> list[float | None]:
+        """How late each tick started against its schedule (µs, the loop's wall clock); None
+        where not measured (replays, headless runs, older recordings)."""
+        return [None if t.get("start_late_us") is None else float(t["start_late_us"]) for t in self.ticks]
+
 
 def read(path: Path) -> Exrec:
     """The recording at ``path`` as the server's reader reads it; ``ValueError`` with the

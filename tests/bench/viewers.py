@@ -10,7 +10,13 @@ tick's compute time itself (`TickRecord.compute_us`: controls, reference, contro
 physics steps, record; not the sleep); this reads it back from the session's `.exrec` over
 the same window length in both runs (the first `--warmup` seconds, and in the viewer run
 everything before all pages show the twin, are left out) and prints p50/p99/max and the
-ratio of the p99s. `--pin` puts the server on CPU 0 and everything else (the viewer, the
+ratio of the p99s, and likewise how late each tick started against its 50 Hz schedule
+(`start_late_us`, the loop's wall clock after its sleep: jitter, what a viewer's load does to
+a real-time loop). With `--repeats` (no-viewer and viewer runs alternated) it also prints the
+noise band, the ratios between the no-viewer runs themselves, and a two-sided verdict per
+measure: "within 10%" only when every repeat's ratio and the noise band are within 10%;
+"higher"/"lower" only when every repeat's ratio is outside the noise band; otherwise "not
+distinguishable from the noise". `--pin` puts the server on CPU 0 and everything else (the viewer, the
 browsers, this script) on the other CPUs. `--rt` runs the whole server under `chrt -f 50`;
 `--rt-loop` uses the server's own `--rt-priority 50` (only the loop thread; with `--pin`,
 `--loop-cpu 0` instead of pinning the whole server). Nothing here is asserted: it is a
@@ -62,8 +68,27 @@ def window_stats(rec_dir: Path, first_tick: int, n: int) -> dict:
     c = np.array(rec.compute_us()[first_tick:first_tick + n])
     if len(c) < n:
         raise SystemExit(f"{path}: only {len(c)} of {n} ticks after tick {first_tick}")
+    late = [v for v in rec.start_late_us()[first_tick:first_tick + n] if v is not None]
+    if len(late) < n:
+        raise SystemExit(f"{path}: {len(late)} of {n} ticks have a start lateness (a build before it?)")
+    lt = np.array(late)
     return {"ticks": len(c), "p50": float(np.percentile(c, 50)), "p99": float(np.percentile(c, 99)),
-            "max": float(c.max()), "mean": float(c.mean())}
+            "max": float(c.max()), "mean": float(c.mean()),
+            "late_p50": float(np.percentile(lt, 50)), "late_p99": float(np.percentile(lt, 99)),
+            "late_max": float(lt.max()), "late_over_1ms": int((lt > 1000.0).sum())}
+
+
+def verdict(ratios: list[float], noise: list[float]) -> str:
+    """Two-sided: the viewer runs' ratios against the spread of the no-viewer runs' own."""
+    lo, hi = min(noise), max(noise)
+    band = f"noise band {lo:.2f}-{hi:.2f}"
+    if all(abs(r - 1) <= 0.1 for r in ratios) and all(abs(r - 1) <= 0.1 for r in noise):
+        return f"within 10% ({band})"
+    if min(ratios) > hi:
+        return f"higher with viewers, beyond the noise ({band})"
+    if max(ratios) < lo:
+        return f"lower with viewers, beyond the noise ({band})"
+    return f"not distinguishable from the noise ({band})"
 
 
 def run(args, viewers: int, tmp: Path) -> dict:
@@ -141,14 +166,24 @@ def main() -> int:
     for k, (base, loaded) in enumerate(pairs):
         for name, st in (("no viewer", base), (f"{args.viewers} viser pages (headless Chromium)", loaded)):
             print(f"| {k + 1} | {name} | {st['ticks']} | {st['p50']:.0f} | {st['p99']:.0f} | {st['max']:.0f} | {st['mean']:.0f} |")
+    print("\ntick start lateness against the 50 Hz schedule (the loop's wall clock after its sleep), same windows:")
+    print("| repeat | run | p50 µs | p99 µs | max µs | ticks > 1 ms late |")
+    print("|---|---|---|---|---|---|")
+    for k, (base, loaded) in enumerate(pairs):
+        for name, st in (("no viewer", base), (f"{args.viewers} viser pages (headless Chromium)", loaded)):
+            print(f"| {k + 1} | {name} | {st['late_p50']:.0f} | {st['late_p99']:.0f} | {st['late_max']:.0f} | {st['late_over_1ms']} |")
     for k, (base, loaded) in enumerate(pairs):
         print(f"repeat {k + 1}: p99 ratio (viewers / none) {loaded['p99'] / base['p99']:.2f}; "
-              f"p50 ratio {loaded['p50'] / base['p50']:.2f}")
+              f"p50 ratio {loaded['p50'] / base['p50']:.2f}; lateness p99 ratio {loaded['late_p99'] / base['late_p99']:.2f}")
         for name, st in (("no viewer", base), ("viewers", loaded)):
             print(f"  {name}: {st['server']}")
     if len(pairs) > 1:
-        ratios = sorted(lo["p99"] / b["p99"] for b, lo in pairs)
-        print(f"p99 ratio, median of {len(pairs)}: {ratios[len(ratios) // 2]:.2f} (range {ratios[0]:.2f}-{ratios[-1]:.2f})")
+        for key, what in (("p99", "compute p99"), ("late_p99", "start lateness p99")):
+            ratios = sorted(lo[key] / b[key] for b, lo in pairs)
+            bases = [b[key] for b, _ in pairs]
+            noise = [x / y for i, x in enumerate(bases) for j, y in enumerate(bases) if i != j]
+            print(f"{what}: ratio viewers / none, median of {len(pairs)} {ratios[len(ratios) // 2]:.2f} "
+                  f"(range {ratios[0]:.2f}-{ratios[-1]:.2f}); verdict: {verdict(ratios, noise)}")
     return 0
 
 

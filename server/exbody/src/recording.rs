@@ -46,6 +46,7 @@ impl TickRecord {
             base_height_cmd: r.base_height_cmd,
             state: r.twin_state(),
             compute_us: r.compute_us,
+            start_late_us: r.start_late_us,
             reference_age_ms: r.reference_age_ms,
             inference_abandoned: r.inference_abandoned,
         }

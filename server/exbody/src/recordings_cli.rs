@@ -292,6 +292,7 @@ mod tests {
                 base_height_cmd: None,
                 state: exbody_schema::samples::twin_state(),
                 compute_us: u,
+                start_late_us: None,
                 reference_age_ms: None,
                 inference_abandoned: false,
             })

@@ -92,6 +92,10 @@ pub struct TickEntry {
     pub base_height_cmd: Option<f64>,
     pub state: TwinState,
     pub compute_us: f64,
+    /// How late the tick started against its schedule (µs, wall clock), in live sessions;
+    /// absent in replays, headless runs and recordings made before it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_late_us: Option<f64>,
     /// Age of the reference at this tick: the server's Unix time less the frame's capture
     /// stamp, ms, for live bus sources (camera or headset to the loop; `None` otherwise).
     #[serde(default)]

@@ -8,6 +8,10 @@ pub trait Clock: Send {
     fn wait_until(&mut self, deadline_secs: f64);
     /// Seconds since the loop's start.
     fn now_secs(&self) -> f64;
+    /// A wall clock: how late a tick starts is measured (and recorded) only on one.
+    fn is_wall(&self) -> bool {
+        false
+    }
 }
 
 /// Wall-clock pacing.
@@ -30,6 +34,9 @@ impl Clock for RealClock {
     }
     fn now_secs(&self) -> f64 {
         self.start.elapsed().as_secs_f64()
+    }
+    fn is_wall(&self) -> bool {
+        true
     }
 }
 

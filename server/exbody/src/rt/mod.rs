@@ -160,6 +160,8 @@ struct Bookkeeping {
     falls: u64,
     fallen_ticks: u32,
     late_ticks: u64,
+    /// The next tick's start against its schedule (µs), set by [`Loop::run`].
+    start_late_us: Option<f64>,
     shutdown_requested: bool,
     clip_from: Option<u64>,
     shaper: Option<ReferenceShaper>,
@@ -262,6 +264,7 @@ impl RtLoop {
             falls: 0,
             fallen_ticks: 0,
             late_ticks: 0,
+            start_late_us: None,
             shutdown_requested: false,
             clip_from: None,
             shaper: None,
@@ -437,6 +440,7 @@ impl RtLoop {
                 self.book.late_ticks += 1;
             }
             clock.wait_until(deadline);
+            self.book.start_late_us = clock.is_wall().then(|| (clock.now_secs() - deadline).max(0.0) * 1e6);
             self.step_once();
         }
         LoopSummary {
@@ -1209,6 +1213,7 @@ impl RtLoop {
             paused: self.book.paused,
             rejected_msgs: self.inputs.rejected(),
             compute_us: t0.elapsed().as_secs_f64() * 1e6,
+            start_late_us: self.book.start_late_us.take(),
             inference_abandoned,
             reference_age_ms: self.book.last_reference.as_deref().and_then(|r| self.inputs.reference_age_ms(r)),
             controls,

@@ -28,6 +28,9 @@ pub struct TickRecord {
     pub rejected_msgs: u64,
     /// Wall time spent computing this tick (µs).
     pub compute_us: f64,
+    /// How late this tick started against its schedule (µs, wall clock; `None` off the
+    /// real-time [`Loop::run`], e.g. a replay stepping).
+    pub start_late_us: Option<f64>,
     /// The active controller's inference was abandoned in this tick (the hang guard: it did
     /// not return in time, or panicked); a replay abandons it at the same tick.
     pub inference_abandoned: bool,
