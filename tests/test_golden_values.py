@@ -3,7 +3,10 @@ implementations), so a golden constant is never just what the code under test on
 
 - the Isaac Lab velocity policy's action on a hand-made observation
   (`tests/golden/isaaclab_velocity_action.py`: the ONNX read by the `onnx` package, evaluated in
-  numpy) equals the `GOLDEN` array of `server/policy/src/tests.rs` within 1e-6.
+  numpy) equals the `GOLDEN` array of `server/policy/src/tests.rs` within 1e-6;
+- the same policy's observation after two steps (`tests/golden/isaaclab_velocity_obs.py`: the
+  layout read from the policy's `deploy.yaml` and the URDF's joint order, in numpy) equals the
+  committed `tests/golden/isaaclab_velocity_obs.json` the Rust test compares against.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "golden"))
 
 import isaaclab_velocity_action as golden  # noqa: E402
+import isaaclab_velocity_obs as golden_obs  # noqa: E402
 
 
 def rust_constant(name: str, path: Path) -> np.ndarray:
@@ -46,3 +50,30 @@ def test_isaaclab_velocity_golden_action_is_reproduced():
     other = golden.observation()
     other[30] = 0.0
     assert np.abs(golden.forward(golden.DEFAULT_ONNX, other) - rust).max() > 1e-3
+
+
+def test_isaaclab_velocity_golden_observation_is_reproduced():
+    if not golden_obs.DEFAULT_DEPLOY.exists():
+        msg = f"{golden_obs.DEFAULT_DEPLOY} not found (../shared)"
+        if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    import json
+
+    ours = golden_obs.observation(golden_obs.DEFAULT_DEPLOY)
+    committed = np.array(json.loads(golden_obs.OUT.read_text())["obs"])
+    assert ours.shape == committed.shape == (480,)
+    worst = float(np.abs(ours - committed).max())
+    assert worst < 1e-8, f"the script no longer makes the committed observation: max diff {worst}"
+    # It can fail: the deploy file's joint order reversed gives another observation.
+    text = golden_obs.DEFAULT_DEPLOY.read_text()
+    ids, _ = golden_obs.flow_list(text, "joint_ids_map")
+    import re
+    swapped = re.sub(r"joint_ids_map:\s*\[.*?\]", "joint_ids_map: [" + ", ".join(str(int(i)) for i in reversed(ids)) + "]",
+                     text, count=1, flags=re.S)
+    tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"deploy_swapped_{os.getpid()}.yaml"
+    tmp.write_text(swapped)
+    try:
+        assert np.abs(golden_obs.observation(tmp) - committed).max() > 1e-3
+    finally:
+        tmp.unlink()

@@ -347,6 +347,14 @@ fn isaaclab_term_major_history_5_after_two_steps() {
         want.extend_from_slice(&t2[term]);
     }
     assert_close(&obs, &want, "isaaclab obs");
+    // And against numpy's, made from the policy's own deploy.yaml rather than from the
+    // manifest (`tests/golden/isaaclab_velocity_obs.py`; `tests/test_golden_values.py` checks
+    // that the script still makes this file).
+    let golden = std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/isaaclab_velocity_obs.json"))
+        .expect("tests/golden/isaaclab_velocity_obs.json");
+    let list = golden.split("\"obs\": [").nth(1).and_then(|r| r.split(']').next()).expect("an obs list");
+    let numpy: Vec<f64> = list.split(',').map(|v| v.trim().parse().expect("a number")).collect();
+    assert_close(&obs, &numpy, "isaaclab obs against numpy's from deploy.yaml");
 
     // Spot checks written out by hand.
     assert!((obs[0] - 0.02).abs() < 1e-7, "gyro x of step 1 x 0.2");
