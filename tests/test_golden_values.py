@@ -35,12 +35,17 @@ def rust_constant(name: str, path: Path) -> np.ndarray:
     return np.array(values)
 
 
-def test_isaaclab_velocity_golden_action_is_reproduced():
-    if not golden.DEFAULT_ONNX.exists():
-        msg = f"{golden.DEFAULT_ONNX} not found (../shared)"
+def needs_shared(path: Path) -> None:
+    """Skip (with the path) without ../shared; fail where it is required (CI)."""
+    if not path.exists():
+        msg = f"{path} not found (../shared)"
         if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
             pytest.fail(msg)
         pytest.skip(msg)
+
+
+def test_isaaclab_velocity_golden_action_is_reproduced():
+    needs_shared(golden.DEFAULT_ONNX)
     ours = golden.forward(golden.DEFAULT_ONNX, golden.observation())
     rust = rust_constant("GOLDEN", REPO / "server" / "policy" / "src" / "tests.rs")
     assert ours.shape == rust.shape == (29,)
@@ -53,11 +58,7 @@ def test_isaaclab_velocity_golden_action_is_reproduced():
 
 
 def test_isaaclab_velocity_golden_observation_is_reproduced():
-    if not golden_obs.DEFAULT_DEPLOY.exists():
-        msg = f"{golden_obs.DEFAULT_DEPLOY} not found (../shared)"
-        if os.environ.get("EXBODY_REQUIRE_SHARED") == "1":
-            pytest.fail(msg)
-        pytest.skip(msg)
+    needs_shared(golden_obs.DEFAULT_DEPLOY)
     import json
 
     ours = golden_obs.observation(golden_obs.DEFAULT_DEPLOY)
