@@ -154,6 +154,29 @@ def test_a_one_frame_jump_shows_in_joint_speed(g1, base):
     assert m["speed_max_ratio"] > 1.5
 
 
+def test_joint_acceleration_compares_on_a_common_grid(g1, base):
+    """The same motion with the same jitter, output at 50 and at 30 Hz: the acceleration at the
+    output rate differs with the rate (second differences of noise grow with its square); on
+    the common grid it does not. And the grid still sees jitter (a clean motion is lower)."""
+    clip, human, excluded, m0 = base
+    rng = np.random.default_rng(3)
+
+    def at(fps: float, noise: float) -> rq.RobotClip:
+        t_out = np.arange(0.0, (N - 1) / FPS + 1e-9, 1.0 / fps)
+        t_in = np.arange(N) / FPS
+        joints = {j: np.interp(t_out, t_in, v) + noise * rng.standard_normal(len(t_out)) for j, v in clip.joints.items()}
+        root = np.stack([np.interp(t_out, t_in, clip.root_pos[:, i]) for i in range(3)], axis=1)
+        quat = np.stack([np.interp(t_out, t_in, clip.root_quat[:, i]) for i in range(4)], axis=1)
+        quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+        return rq.RobotClip(fps=fps, root_pos=root, root_quat=quat, joints=joints)
+
+    fast, slow = (rq.measure(g1, human, at(fps, 0.01), excluded) for fps in (50.0, 30.0))
+    assert fast["acc_p99"] > 2.0 * slow["acc_p99"], (fast["acc_p99"], slow["acc_p99"])
+    assert 0.6 < fast["acc_p99_common"] / slow["acc_p99_common"] < 1.6, (fast["acc_p99_common"], slow["acc_p99_common"])
+    clean = rq.measure(g1, human, at(30.0, 0.0), excluded)
+    assert clean["acc_p99_common"] < 0.5 * slow["acc_p99_common"]
+
+
 def test_a_leg_twisted_about_its_hip_yaw_shows_as_twisted_feet(g1, base):
     clip, human, excluded, _ = base
     m = rq.measure(g1, human, spoiled(clip, twist=2.0), excluded)

@@ -49,8 +49,11 @@ linearly interpolated):
   out (listed in the output). Share of frames with a pair more than 1 cm deep, and the deepest.
   Wrist joints are set to zero for every retargeter (this project's clips carry 23 joints).
 * **Joint motion**: max and p99 joint speed over the URDF velocity limit (23 body joints,
-  finite differences at the output rate), p99 joint acceleration (rad/s²), share of
-  joint-frames within 0.01 rad of a joint range end (a clamp at work: a symptom).
+  finite differences at the output rate), p99 joint acceleration (rad/s²) at the output rate
+  and on a common 30 Hz grid (each trajectory linearly interpolated there first: second
+  differences of the same motion's noise grow with the square of the rate, so outputs at 50
+  and 30 Hz compare only on one grid), share of joint-frames within 0.01 rad of a joint range
+  end (a clamp at work: a symptom).
 
 ``report`` turns the JSON into Markdown tables (per clip and a summary with, for every measure,
 which retargeter did better and by how much). Tests: ``tests/test_retarget_quality.py``.
@@ -111,6 +114,8 @@ TWIST_DEG = 45.0
 SELF_DEEP_M = 0.01
 PENETRATION_M = 0.005
 LIMIT_NEAR_RAD = 0.01
+# The grid joint accelerations of every retargeter are compared on (the peer's output rate).
+COMMON_FPS = 30.0
 TRAVEL_MIN_M = 0.5
 
 
@@ -500,6 +505,11 @@ def measure(g1: G1, human: Human, robot: RobotClip, excluded_pairs: np.ndarray, 
     out["speed_p99_ratio"] = float(np.percentile(ratio, 99))
     acc = np.abs(np.diff(q, n=2, axis=0)) * robot.fps ** 2
     out["acc_p99"] = float(np.percentile(acc, 99))
+    t = np.arange(len(q)) / robot.fps
+    grid = np.arange(0.0, t[-1] + 1e-9, 1.0 / COMMON_FPS)
+    if len(grid) >= 3:
+        qg = np.stack([np.interp(grid, t, q[:, j]) for j in range(q.shape[1])], axis=1)
+        out["acc_p99_common"] = float(np.percentile(np.abs(np.diff(qg, n=2, axis=0)) * COMMON_FPS ** 2, 99))
     lo = np.array([g1.range[j][0] for j in EXBODY2_JOINTS])
     hi = np.array([g1.range[j][1] for j in EXBODY2_JOINTS])
     out["near_limit_share"] = float(np.mean((q - lo < LIMIT_NEAR_RAD) | (hi - q < LIMIT_NEAR_RAD)))
@@ -577,7 +587,8 @@ MEASURES = [
     ("self_max_cm", "deepest self-penetration (cm)", "low", 1),
     ("speed_max_ratio", "max joint speed / URDF limit", "low", 2),
     ("speed_p99_ratio", "p99 joint speed / URDF limit", "low", 3),
-    ("acc_p99", "p99 joint acceleration (rad/s²)", "low", 0),
+    ("acc_p99", "p99 joint acceleration at the output rate (rad/s²)", "low", 0),
+    ("acc_p99_common", "p99 joint acceleration on a common 30 Hz grid (rad/s²)", "low", 0),
     ("near_limit_share", "joint-frames within 0.01 rad of a range end", "low", 4),
 ]
 
