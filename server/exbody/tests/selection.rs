@@ -727,8 +727,8 @@ fn a_hundred_automatic_switches() {
     let (tat, taway) = torque_jumps(&auto, &switches);
     let (pa, pg) = (paper_metrics(&auto), paper_metrics(&generalist));
     eprintln!(
-        "| run ({ticks} ticks) | switches | falls | max one-tick target change after a switch / elsewhere (rad) | torque, same (N m) | mean |q - tracked| (rad) | MPKPE (m) | MPJPE (rad) | E_vel (m/s) |\n\
-         |---|---:|---:|---:|---:|---:|---:|---:|---:|\n\
+        "| run ({ticks} ticks) | switches | falls | max one-tick target change after a switch / elsewhere (rad) | torque, same (N m) | mean joint error to the tracked reference (rad) | MPKPE (m) | MPJPE (rad) | E_vel (m/s) |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n\
          | automatic selection | {} | {auto_falls} | {at:.3} / {away:.3} | {tat:.1} / {taway:.1} | {:.4} | {:.4} | {:.4} | {:.4} |\n\
          | generalist only | 0 | {gen_falls} | - | - | {:.4} | {:.4} | {:.4} | {:.4} |",
         switches.len(),
