@@ -136,3 +136,21 @@ impl std::str::FromStr for LabelFrom {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `serve --label-from` parses through `FromStr`: every name round-trips through
+    /// `Display`, and anything else is refused naming the choices.
+    #[test]
+    fn label_from_names_round_trip_and_others_are_refused() {
+        for name in LabelFrom::NAMES {
+            let v: LabelFrom = name.parse().expect("a listed name parses");
+            assert_eq!(v.to_string(), name);
+        }
+        assert_eq!("source".parse::<LabelFrom>(), Ok(LabelFrom::default()));
+        let e = "Recogniser".parse::<LabelFrom>().expect_err("names are exact");
+        assert!(e.contains("source, recogniser"), "{e}");
+    }
+}
