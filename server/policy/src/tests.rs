@@ -803,9 +803,7 @@ fn isaaclab_manifest_matches_deploy_yaml() {
 
 #[test]
 fn isaaclab_velocity_policy_from_shared_builds_the_hand_computed_obs_and_acts() {
-    let Some(path) = shared("data/policies/unitree_rl_lab_g1_29dof_velocity/policy.onnx") else { return };
     let m = manifest("policies/unitree_rl_lab_g1_29dof_velocity.toml");
-    let mut p = OnnxPolicy::load(&read_bytes(&path), m.clone()).expect("loads");
     // Standing at the policy's own default pose, upright, zero command: first obs by hand.
     let mut s = sensors(0.0);
     s.base_ang_vel_radps = [0.0; 3];
@@ -829,6 +827,9 @@ fn isaaclab_velocity_policy_from_shared_builds_the_hand_computed_obs_and_acts() 
     }
     assert_close(&obs, &want, "standing obs");
 
+    // The rest needs the policy's ONNX file (../shared): the observation above does not.
+    let Some(path) = shared("data/policies/unitree_rl_lab_g1_29dof_velocity/policy.onnx") else { return };
+    let mut p = OnnxPolicy::load(&read_bytes(&path), m.clone()).expect("loads");
     // Golden action for that observation: a numpy forward pass of the same ONNX weights
     // (Gemm/Elu), computed once outside Rust.
     const GOLDEN: [f64; 29] = [
