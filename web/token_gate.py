@@ -28,6 +28,7 @@ import ipaddress
 import logging
 import os
 import secrets
+import signal
 import sys
 import threading
 from pathlib import Path
@@ -212,8 +213,6 @@ def main(argv: list[str] | None = None) -> int:
     gate = Gate(host, int(port), args.upstream, read_token(args.token_file)).start()
     print(f"token gate: http://{host}:{gate.port}/?token=<the token in {args.token_file}> -> {args.upstream}", flush=True)
     stop = threading.Event()
-    import signal
-
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     stop.wait()

@@ -17,13 +17,8 @@ pub use exbody_recording::{
     BLOCK_FOOTER, BLOCK_HEADER, BLOCK_TICKS, ControllerInfo, Dump, FORMAT_VERSION, MAGIC, Recording, RecordingFooter, RecordingHeader,
     TICKS_PER_BLOCK, TickEntry, encode_block, encode_body, encode_recording, fnv1a64, parse_recording,
 };
-use serde::Serialize;
 
 use crate::rt::{InputSource, TickRecord};
-
-fn cbor<T: Serialize>(value: &T) -> Result<Vec<u8>> {
-    Ok(encode_body(value)?)
-}
 
 /// Writes one block and flushes it to the OS (a crash loses at most the block being made).
 fn write_block(w: &mut impl Write, kind: u8, body: &[u8]) -> Result<()> {
@@ -116,7 +111,7 @@ pub fn spawn_recorder(
     w.write_all(MAGIC)
         .and_then(|()| w.flush())
         .map_err(anyhow::Error::from)
-        .and_then(|()| write_block(&mut w, BLOCK_HEADER, &cbor(header)?))
+        .and_then(|()| write_block(&mut w, BLOCK_HEADER, &encode_body(header)?))
         .with_context(|| format!("writing the recording header to {} (is its disk full?)", path.display()))?;
     let path = path.to_path_buf();
     let session_id = header.session_id.clone();
@@ -129,7 +124,7 @@ pub fn spawn_recorder(
         let mut last_tick = None;
         let flush = |buf: &mut Vec<TickEntry>, w: &mut BufWriter<File>| -> Result<()> {
             if !buf.is_empty() {
-                write_block(w, BLOCK_TICKS, &cbor(&*buf)?)?;
+                write_block(w, BLOCK_TICKS, &encode_body(&*buf)?)?;
                 buf.clear();
             }
             Ok(())
@@ -189,7 +184,7 @@ pub fn spawn_recorder(
                 .unwrap_or_default(),
             dropped_records: dropped(),
         };
-        write_block(&mut w, BLOCK_FOOTER, &cbor(&footer)?)?;
+        write_block(&mut w, BLOCK_FOOTER, &encode_body(&footer)?)?;
         w.into_inner().map_err(|e| anyhow::anyhow!("closing {}: {e}", path.display()))?.sync_all()?;
         // A clip still recording when the session ends ends with it.
         if let (Some(from), Some(on_clip), Some(last)) = (clip_from, on_clip.as_ref(), last_tick) {

@@ -89,38 +89,39 @@ pub fn step_errors(s: &Sensors, f: &MotionFrame, fk: &KeypointFk, config: &TwinC
 
 /// Sums of the paper's whole-body errors per step (MPKPE over every key body, MPJPE over every
 /// joint), written beside the upper and lower sums so that tools outside (`compare.py`) add
-/// them up without knowing how upper and lower combine.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+/// them up without knowing how upper and lower combine. Derived from those sums (both
+/// combinations are linear), never stored: a report read back writes them again.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct CombinedSums {
     pub mpkpe_m: f64,
     pub mpjpe_rad: f64,
 }
 
-/// Sums of step errors.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+/// Sums of step errors. Written with their [`CombinedSums`] (`combined`); reading ignores it.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
 pub struct ErrorSums {
     pub steps: u64,
     pub sum: StepErrors,
-    /// Absent in reports written before it: [`ErrorSums::with_combined`] fills it in.
-    #[serde(default)]
-    pub combined: Option<CombinedSums>,
+}
+
+impl Serialize for ErrorSums {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeStruct as _;
+        let mut st = s.serialize_struct("ErrorSums", 3)?;
+        st.serialize_field("steps", &self.steps)?;
+        st.serialize_field("sum", &self.sum)?;
+        st.serialize_field("combined", &self.combined())?;
+        st.end()
+    }
 }
 
 impl ErrorSums {
-    /// `combined` for a report written before it, from the upper and lower sums: exact, as
-    /// both combinations are linear.
-    pub fn with_combined(mut self) -> Self {
-        if self.combined.is_none() {
-            self.combined = Some(CombinedSums { mpkpe_m: self.sum.mpkpe_m(), mpjpe_rad: self.sum.mpjpe_rad() });
-        }
-        self
+    /// The whole-body sums, from the upper and lower ones.
+    pub fn combined(&self) -> CombinedSums {
+        CombinedSums { mpkpe_m: self.sum.mpkpe_m(), mpjpe_rad: self.sum.mpjpe_rad() }
     }
 
     pub fn add(&mut self, e: &StepErrors) {
-        *self = self.with_combined();
-        let c = self.combined.get_or_insert_with(CombinedSums::default);
-        c.mpkpe_m += e.mpkpe_m();
-        c.mpjpe_rad += e.mpjpe_rad();
         self.steps += 1;
         self.sum.vel_mps += e.vel_mps;
         self.sum.mpkpe_upper_m += e.mpkpe_upper_m;
@@ -129,9 +130,6 @@ impl ErrorSums {
         self.sum.mpjpe_lower_rad += e.mpjpe_lower_rad;
     }
     pub fn merge(&mut self, o: &ErrorSums) {
-        let oc = o.with_combined().combined.unwrap_or_default();
-        let mine = self.with_combined().combined.unwrap_or_default();
-        self.combined = Some(CombinedSums { mpkpe_m: mine.mpkpe_m + oc.mpkpe_m, mpjpe_rad: mine.mpjpe_rad + oc.mpjpe_rad });
         self.steps += o.steps;
         self.sum.vel_mps += o.sum.vel_mps;
         self.sum.mpkpe_upper_m += o.sum.mpkpe_upper_m;
@@ -155,8 +153,8 @@ impl ErrorSums {
 mod tests {
     use super::*;
 
-    /// The whole-body sums added step by step equal what an old report's upper and lower sums
-    /// give (the combinations are linear), and merging keeps them.
+    /// The whole-body sums written beside the upper and lower ones equal the per-step
+    /// whole-body errors added up, after merging too, and a report read back writes them again.
     #[test]
     fn combined_sums_match_the_upper_and_lower_sums() {
         let steps: Vec<StepErrors> = (0..50)
@@ -179,13 +177,15 @@ mod tests {
         all.merge(&b);
         let by_step: f64 = steps.iter().map(StepErrors::mpkpe_m).sum();
         let by_step_j: f64 = steps.iter().map(StepErrors::mpjpe_rad).sum();
-        let c = all.combined.expect("combined sums");
+        let c = all.combined();
         assert!((c.mpkpe_m - by_step).abs() < 1e-12 && (c.mpjpe_rad - by_step_j).abs() < 1e-12, "{c:?}");
-        let old = ErrorSums { combined: None, ..all }.with_combined().combined.expect("filled in");
-        assert!((old.mpkpe_m - by_step).abs() < 1e-12 && (old.mpjpe_rad - by_step_j).abs() < 1e-12, "{old:?}");
-        // An old report merged into a new one counts its steps too.
-        let mut mixed = a;
-        mixed.merge(&ErrorSums { combined: None, ..b });
-        assert!((mixed.combined.expect("merged").mpkpe_m - by_step).abs() < 1e-12);
+        // Written with them; a report without them (written before) reads, and writes them.
+        let json = serde_json::to_value(all).expect("json");
+        assert!((json["combined"]["mpkpe_m"].as_f64().expect("written") - by_step).abs() < 1e-12, "{json}");
+        let mut old = json.clone();
+        old.as_object_mut().expect("an object").remove("combined");
+        let back: ErrorSums = serde_json::from_value(old).expect("an old report reads");
+        let again = serde_json::to_value(back).expect("json");
+        assert!((again["combined"]["mpjpe_rad"].as_f64().expect("written again") - by_step_j).abs() < 1e-12, "{again}");
     }
 }

@@ -329,10 +329,7 @@ struct Job {
 pub fn eval(args: &EvalArgs) -> Result<()> {
     if let Some(path) = &args.report_from {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let mut report: EvalReport = serde_json::from_str(&text).with_context(|| format!("{}: not an eval report", path.display()))?;
-        for r in &mut report.results {
-            r.errors = r.errors.with_combined();
-        }
+        let report: EvalReport = serde_json::from_str(&text).with_context(|| format!("{}: not an eval report", path.display()))?;
         return write_outputs(args, &report, Some(path));
     }
     anyhow::ensure!(args.loops >= 1, "--loops must be at least 1");

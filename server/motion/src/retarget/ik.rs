@@ -164,6 +164,13 @@ pub struct Solver {
     clearance_world: (Vec<Vector3<f64>>, Vec<(Vector3<f64>, Vector3<f64>)>),
 }
 
+/// The point of the segment `a`-`b` closest to `p`.
+fn closest_on_segment(a: &Vector3<f64>, b: &Vector3<f64>, p: &Vector3<f64>) -> Vector3<f64> {
+    let ab = b - a;
+    let t = if ab.norm_squared() > 1e-12 { ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0) } else { 0.0 };
+    a + ab * t
+}
+
 /// Frames without restarts for a limb after its restarts did not help.
 const RESTART_COOLDOWN_FRAMES: usize = 10;
 
@@ -314,9 +321,7 @@ impl Solver {
                 let cap = &shapes.trunk[ti];
                 let c = self.clearance_world.0[ai];
                 let (a, b) = self.clearance_world.1[ti];
-                let ab = b - a;
-                let t = if ab.norm_squared() > 1e-12 { ((c - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0) } else { 0.0 };
-                let closest = a + ab * t;
+                let closest = closest_on_segment(&a, &b, &c);
                 let d = c - closest;
                 let dist = d.norm();
                 let overlap = r_arm + cap.radius_m + self.config.clearance_m - dist;
@@ -422,13 +427,12 @@ impl Solver {
         if self.config.restart_error_m <= 0.0 {
             return best;
         }
-        let w_clearance = self.weights.self_clearance;
+        let (w_clearance, reach_m) = (self.weights.self_clearance, self.config.restart_error_m);
         for (li, limb) in LIMBS.iter().enumerate() {
             if self.cooldown[li] > 0 {
                 self.cooldown[li] -= 1;
                 continue;
             }
-            let reach_m = self.config.restart_error_m;
             let fk = self.fk(model, state);
             let far = limb.distal.map(|k| (fk.key_position(model, k) - t.key[k]).norm() > reach_m);
             if !far.contains(&true) {
@@ -478,9 +482,7 @@ impl Solver {
             let pose = &self.fk.world_from_body[cap.body];
             let a = pose.transform_point(&cap.a_m.into()).coords;
             let b = pose.transform_point(&cap.b_m.into()).coords;
-            let ab = b - a;
-            let u = if ab.norm_squared() > 1e-12 { ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0) } else { 0.0 };
-            (p - (a + ab * u)).norm() < cap.radius_m + self.config.clearance_m + r_arm
+            (p - closest_on_segment(&a, &b, p)).norm() < cap.radius_m + self.config.clearance_m + r_arm
         })
     }
 
@@ -575,6 +577,21 @@ mod tests {
         check_gradient(&mut solver, model, &s, &t, &q_prev);
     }
 
+    /// The targets of a pose's own key bodies, pelvis and torso (`fk` left at that pose), both
+    /// feet in contact or neither.
+    fn pose_targets(model: &RobotModel, pose: &IkState, fk: &mut FkState, contact: bool) -> FrameTargets {
+        model.forward(&pose.root_pose(), &pose.q_rad, fk);
+        FrameTargets {
+            root_pos: pose.root_pos_m,
+            pelvis_rot: pose.root_rot,
+            torso_rot: fk.world_from_body[model.torso_body].rotation,
+            key: fk.key_positions(model),
+            foot_dir: [None, None],
+            contact: [contact; 2],
+            stance: [if contact { 1.0 } else { 0.0 }; 2],
+        }
+    }
+
     /// From a perturbed start the solver reaches a configuration's own key bodies (the targets
     /// are exactly reachable) and stays within limits.
     #[test]
@@ -597,16 +614,7 @@ mod tests {
                 root_rot: UnitQuaternion::from_euler_angles(0.1, 0.2, 1.0),
                 q_rad: q,
             };
-            model.forward(&root.root_pose(), &q, &mut fk);
-            let t = FrameTargets {
-                root_pos: root.root_pos_m,
-                pelvis_rot: root.root_rot,
-                torso_rot: fk.world_from_body[model.torso_body].rotation,
-                key: fk.key_positions(model),
-                foot_dir: [None, None],
-                contact: [false; 2],
-                stance: [0.0; 2],
-            };
+            let t = pose_targets(model, &root, &mut fk, false);
             let mut s = root.clone();
             for (j, v) in s.q_rad.iter_mut().enumerate() {
                 *v += rng.uniform(-0.15, 0.15);
@@ -632,21 +640,12 @@ mod tests {
         assert!(cfg.weights.self_clearance > 0.0 && cfg.ik.restart_error_m > 0.0);
         let mut fk = FkState::default();
         let root = IkState { root_pos_m: Vector3::new(0.0, 0.0, 0.78), root_rot: UnitQuaternion::identity(), q_rad: model.default_pose_rad };
-        model.forward(&root.root_pose(), &root.q_rad, &mut fk);
-        let base = FrameTargets {
-            root_pos: root.root_pos_m,
-            pelvis_rot: root.root_rot,
-            torso_rot: fk.world_from_body[model.torso_body].rotation,
-            key: fk.key_positions(model),
-            foot_dir: [None, None],
-            contact: [true, true],
-            stance: [1.0, 1.0],
-        };
+        let base = pose_targets(model, &root, &mut fk, true);
         // The middle of the left thigh: between the hip pitch and knee joints.
         let thigh = 0.5 * (fk.joint_origin_world[0] + fk.joint_origin_world[3]);
         let hand = base.key[key::LEFT_HAND];
         let away = hand + Vector3::new(0.0, 1.0, 0.0) * (thigh - hand).norm();
-        let mut restarts = |target: Vector3<f64>| {
+        let restarts = |target: Vector3<f64>| {
             let mut t = base.clone();
             t.key[key::LEFT_HAND] = target;
             let mut solver = Solver::new(model, cfg.weights.clone(), cfg.ik.clone(), true, model.default_pose_rad);
